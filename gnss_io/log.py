@@ -1,0 +1,393 @@
+"""The fgo MCAP log: write a :class:`~gnss_io.types.GnssLog` to one file, read it back.
+
+Topics (schemas in :mod:`gnss_io.log_schema`, prose in ``docs/log_format.md``):
+
+==================== ========================= ==========================================
+topic                schema                    one message per
+==================== ========================= ==========================================
+/gnss/obs            fgo.v1.GnssEpoch          receiver epoch
+/gnss/ephemeris      fgo.v1.Ephemeris          broadcast record (Kepler or GLONASS)
+/gnss/iono           fgo.v1.Klobuchar          ionosphere parameter set
+/imu                 fgo.v1.ImuBatch           batch of up to IMU_BATCH samples
+/odometry            fgo.v1.Odometry           sample
+/ground_truth        foxglove.LocationFix      reference sample (for map panels)
+/ground_truth/state  fgo.v1.TruthState         reference sample (full precision, ECEF)
+/labels/nlos         fgo.v1.NlosLabels         labelled epoch
+==================== ========================= ==========================================
+
+MCAP ``log_time`` is GPS time as nanoseconds after 1970-01-01 *in the GPS time scale*
+(no leap seconds), so viewers show GPST; the messages carry GPS time explicitly as well.
+Log-level metadata sits in the MCAP metadata record named ``fgo``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from dataclasses import asdict, fields
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+import pymap3d
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+from mcap_protobuf.writer import Writer
+
+from gnss_io.errors import InputError, OutputExistsError
+from gnss_io.log_schema import SCHEMA_VERSION, messages
+from gnss_io.types import (
+    GPS_UNIX_OFFSET_S,
+    OBS_COLUMNS,
+    Epoch,
+    Ephemeris,
+    GlonassEphemeris,
+    GnssLog,
+    ImuMounting,
+    ImuSamples,
+    KeplerEphemeris,
+    KlobucharParams,
+    LogInfo,
+    NlosLabels,
+    ObservationTable,
+    OdometrySamples,
+    TruthSamples,
+    gps_week_tow,
+)
+
+__all__ = ["TOPICS", "IMU_BATCH", "write_log", "read_log", "iter_epochs", "log_time_ns", "check_output_path"]
+
+logger = logging.getLogger(__name__)
+
+TOPICS = {
+    "obs": "/gnss/obs",
+    "ephemeris": "/gnss/ephemeris",
+    "iono": "/gnss/iono",
+    "imu": "/imu",
+    "odometry": "/odometry",
+    "truth_fix": "/ground_truth",
+    "truth": "/ground_truth/state",
+    "labels": "/labels/nlos",
+}
+IMU_BATCH = 100
+_METADATA_NAME = "fgo"
+
+
+def log_time_ns(t_gps_s: float) -> int:
+    """GPS seconds since 1980-01-06 -> MCAP log time (ns after 1970-01-01, GPS scale)."""
+    return int(round((t_gps_s + GPS_UNIX_OFFSET_S) * 1e9))
+
+
+def check_output_path(path: Path, *, force: bool) -> None:
+    """Refuse to overwrite an existing file unless ``force``; the folder must exist."""
+    path = Path(path)
+    if path.exists() and not force:
+        raise OutputExistsError(f"{path}: exists (use --force to overwrite)")
+    if not path.parent.is_dir():
+        raise InputError(f"{path.parent}: output folder does not exist")
+
+
+# --------------------------------------------------------------------------- writing
+
+def write_log(path: Path, log: GnssLog, *, force: bool = False) -> None:
+    """Write ``log`` to ``path`` atomically (a temporary file renamed at the end).
+
+    Raises :class:`OutputExistsError` when ``path`` exists and ``force`` is false.
+    """
+    path = Path(path)
+    check_output_path(path, force=force)
+    if log.obs.n_epochs == 0:
+        raise InputError(f"{path}: refusing to write a log without observation epochs")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            writer = Writer(f)
+            _write_contents(writer, log)
+            writer.finish()
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _write_contents(writer: Writer, log: GnssLog) -> None:
+    m = messages()
+    t0_ns = log_time_ns(float(log.obs.epoch_t_gps_s[0]))
+    writer.add_metadata(_METADATA_NAME, _info_to_metadata(log.info))
+
+    if log.iono is not None:
+        writer.write_message(TOPICS["iono"], m.Klobuchar(alpha=log.iono.alpha, beta=log.iono.beta),
+                             log_time=t0_ns, publish_time=t0_ns)
+    for rec in log.ephemerides:
+        writer.write_message(TOPICS["ephemeris"], _ephemeris_to_msg(rec), log_time=t0_ns, publish_time=t0_ns)
+
+    obs = log.obs
+    week, tow = gps_week_tow(obs.epoch_t_gps_s)
+    for i in range(obs.n_epochs):
+        a, b = int(obs.epoch_start[i]), int(obs.epoch_start[i + 1])
+        msg = m.GnssEpoch(gps_week=int(week[i]), gps_tow_s=float(tow[i]),
+                          **{c: getattr(obs, c)[a:b].tolist() for c in OBS_COLUMNS})
+        ns = log_time_ns(float(obs.epoch_t_gps_s[i]))
+        writer.write_message(TOPICS["obs"], msg, log_time=ns, publish_time=ns)
+
+    if log.imu is not None:
+        _write_imu(writer, log.imu)
+    if log.odometry is not None:
+        od = log.odometry
+        for t, v, w in zip(od.t_gps_s.tolist(), od.speed_mps.tolist(), od.yaw_rate_radps.tolist()):
+            ns = log_time_ns(t)
+            writer.write_message(TOPICS["odometry"], m.Odometry(t_gps_s=t, speed_mps=v, yaw_rate_radps=w),
+                                 log_time=ns, publish_time=ns)
+    if log.truth is not None:
+        _write_truth(writer, log.truth)
+    if log.labels is not None:
+        _write_labels(writer, log.labels)
+
+
+def _ephemeris_to_msg(rec: Ephemeris):
+    m = messages()
+    if isinstance(rec, KeplerEphemeris):
+        return m.Ephemeris(kepler=m.KeplerEphemeris(**asdict(rec)))
+    if isinstance(rec, GlonassEphemeris):
+        d = asdict(rec)
+        return m.Ephemeris(glonass=m.GlonassEphemeris(**{k: list(v) if isinstance(v, tuple) else v
+                                                          for k, v in d.items()}))
+    raise TypeError(f"not an ephemeris record: {type(rec).__name__}")
+
+
+def _write_imu(writer: Writer, imu: ImuSamples) -> None:
+    m = messages()
+    for a in range(0, len(imu), IMU_BATCH):
+        b = min(a + IMU_BATCH, len(imu))
+        f, w = imu.f_body_mps2[a:b], imu.w_body_radps[a:b]
+        msg = m.ImuBatch(t_gps_s=imu.t_gps_s[a:b].tolist(),
+                         f_body_x_mps2=f[:, 0].tolist(), f_body_y_mps2=f[:, 1].tolist(), f_body_z_mps2=f[:, 2].tolist(),
+                         w_body_x_radps=w[:, 0].tolist(), w_body_y_radps=w[:, 1].tolist(), w_body_z_radps=w[:, 2].tolist())
+        ns = log_time_ns(float(imu.t_gps_s[a]))
+        writer.write_message(TOPICS["imu"], msg, log_time=ns, publish_time=ns)
+
+
+def _write_truth(writer: Writer, truth: TruthSamples) -> None:
+    from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
+
+    m = messages()
+    lat, lon, h = pymap3d.ecef2geodetic(truth.p_ecef_m[:, 0], truth.p_ecef_m[:, 1], truth.p_ecef_m[:, 2])
+    for i in range(len(truth)):
+        t = float(truth.t_gps_s[i])
+        ns = log_time_ns(t)
+        fix = LocationFix(frame_id="wgs84", latitude=float(lat[i]), longitude=float(lon[i]), altitude=float(h[i]))
+        fix.timestamp.FromNanoseconds(ns)
+        writer.write_message(TOPICS["truth_fix"], fix, log_time=ns, publish_time=ns)
+        state = m.TruthState(t_gps_s=t, p_ecef_m=truth.p_ecef_m[i].tolist(), v_ecef_mps=truth.v_ecef_mps[i].tolist(),
+                             q_enu_body_wxyz=truth.q_enu_body_wxyz[i].tolist())
+        writer.write_message(TOPICS["truth"], state, log_time=ns, publish_time=ns)
+
+
+def _write_labels(writer: Writer, labels: NlosLabels) -> None:
+    m = messages()
+    t = labels.t_gps_s
+    if len(t) == 0:
+        return
+    order = np.argsort(t, kind="stable")
+    t_sorted = t[order]
+    cuts = np.flatnonzero(np.diff(t_sorted) != 0) + 1
+    for group in np.split(order, cuts):
+        t_i = float(t[group[0]])
+        week, tow = gps_week_tow(t_i)
+        msg = m.NlosLabels(gps_week=int(week), gps_tow_s=float(tow), sat_id=labels.sat_id[group].tolist(),
+                           signal=labels.signal[group].tolist(), nlos=labels.nlos[group].astype(int).tolist(),
+                           pr_error_m=labels.pr_error_m[group].tolist())
+        ns = log_time_ns(t_i)
+        writer.write_message(TOPICS["labels"], msg, log_time=ns, publish_time=ns)
+
+
+def _info_to_metadata(info: LogInfo) -> dict[str, str]:
+    meta = {
+        "schema_version": SCHEMA_VERSION,
+        "source": info.source,
+        "source_files": json.dumps(list(info.source_files)),
+        "receiver": info.receiver,
+        "leap_seconds": str(info.leap_seconds),
+        "simulated": "true" if info.simulated else "false",
+        "time_scale": "GPST; log_time = ns after 1970-01-01 in GPS time (no leap seconds)",
+        "frames": "positions ECEF (WGS84) metres; IMU body frame FLU; attitude body->ENU",
+    }
+    if info.mounting is not None:
+        meta["imu_mounting"] = json.dumps(asdict(info.mounting))
+    for k, v in info.extra.items():
+        meta[f"x.{k}"] = v
+    return meta
+
+
+def _info_from_metadata(meta: dict[str, str]) -> LogInfo:
+    mounting = None
+    if "imu_mounting" in meta:
+        d = json.loads(meta["imu_mounting"])
+        mounting = ImuMounting(R_body_imu=tuple(tuple(r) for r in d["R_body_imu"]),
+                               lever_body_m=tuple(d["lever_body_m"]))
+    return LogInfo(
+        schema_version=meta.get("schema_version", ""),
+        source=meta.get("source", ""),
+        source_files=tuple(json.loads(meta.get("source_files", "[]"))),
+        receiver=meta.get("receiver", ""),
+        leap_seconds=int(meta.get("leap_seconds", "-1")),
+        mounting=mounting,
+        simulated=meta.get("simulated") == "true",
+        extra={k[2:]: v for k, v in meta.items() if k.startswith("x.")},
+    )
+
+
+# --------------------------------------------------------------------------- reading
+
+def read_log(path: Path, *, topics: Iterable[str] | None = None) -> GnssLog:
+    """Read a whole log into memory. ``topics`` (keys of :data:`TOPICS`) limits what is decoded.
+
+    Raises :class:`InputError` for a missing, truncated or foreign file.
+    """
+    path = Path(path)
+    wanted = set(TOPICS) if topics is None else set(topics)
+    collected: dict[str, list] = {k: [] for k in TOPICS}
+    meta: dict[str, str] = {}
+    with _open(path) as f:
+        try:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for record in reader.iter_metadata():
+                if record.name == _METADATA_NAME:
+                    meta = dict(record.metadata)
+            topic_names = [TOPICS[k] for k in wanted]
+            by_topic = {v: k for k, v in TOPICS.items()}
+            for _schema, channel, _message, decoded in reader.iter_decoded_messages(topics=topic_names,
+                                                                                      log_time_order=False):
+                collected[by_topic[channel.topic]].append(decoded)
+        except (McapError, EOFError, ValueError, KeyError, OSError) as err:
+            raise InputError(f"{path}: not a readable fgo MCAP log ({type(err).__name__}: {err})") from None
+        except Exception as err:  # protobuf DecodeError and friends from a damaged chunk
+            raise InputError(f"{path}: corrupt MCAP log ({type(err).__name__}: {err})") from None
+    if not meta:
+        raise InputError(f"{path}: MCAP file has no 'fgo' metadata record: not an fgo log")
+    if meta.get("schema_version") != SCHEMA_VERSION:
+        raise InputError(f"{path}: log schema version {meta.get('schema_version')!r}, this toolkit reads {SCHEMA_VERSION!r}")
+    if "obs" in wanted and not collected["obs"]:
+        raise InputError(f"{path}: log has no {TOPICS['obs']} messages")
+    iono = None
+    if collected["iono"]:
+        k = collected["iono"][-1]
+        iono = KlobucharParams(tuple(k.alpha), tuple(k.beta))
+    return GnssLog(
+        obs=_obs_from_msgs(collected["obs"]),
+        ephemerides=tuple(_ephemeris_from_msg(x) for x in collected["ephemeris"]),
+        iono=iono,
+        imu=_imu_from_msgs(collected["imu"]),
+        odometry=_odometry_from_msgs(collected["odometry"]),
+        truth=_truth_from_msgs(collected["truth"]),
+        labels=_labels_from_msgs(collected["labels"]),
+        info=_info_from_metadata(meta),
+    )
+
+
+def iter_epochs(path: Path) -> Iterator[Epoch]:
+    """Stream the observation epochs of a log in time order (constant memory)."""
+    path = Path(path)
+    with _open(path) as f:
+        try:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _s, _c, _m, msg in reader.iter_decoded_messages(topics=[TOPICS["obs"]]):
+                yield _obs_from_msgs([msg]).epoch(0)
+        except (McapError, EOFError, ValueError, OSError) as err:
+            raise InputError(f"{path}: not a readable fgo MCAP log ({type(err).__name__}: {err})") from None
+
+
+class _open:
+    def __init__(self, path: Path):
+        self.path = path
+
+    def __enter__(self):
+        if not self.path.is_file():
+            raise InputError(f"{self.path}: no such file")
+        self.f = open(self.path, "rb")
+        return self.f
+
+    def __exit__(self, *exc):
+        self.f.close()
+
+
+def _obs_from_msgs(msgs: list) -> ObservationTable:
+    t = np.array([m.gps_week * 604800.0 + m.gps_tow_s for m in msgs], dtype=np.float64)
+    counts = np.array([len(m.sat_id) for m in msgs], dtype=np.int64)
+    start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    cols = {}
+    for c in OBS_COLUMNS:
+        flat = [v for m in msgs for v in getattr(m, c)]
+        if c in ("sat_id", "signal"):
+            cols[c] = np.array(flat, dtype="<U3")
+        elif c == "lli":
+            cols[c] = np.array(flat, dtype=np.int32)
+        else:
+            cols[c] = np.array(flat, dtype=np.float64)
+    order = np.argsort(t, kind="stable")
+    table = ObservationTable(t, start, **cols)
+    if np.all(order == np.arange(len(t))):
+        return table
+    return ObservationTable.from_epochs([table.epoch(int(i)) for i in order])
+
+
+def _ephemeris_from_msg(msg) -> Ephemeris:
+    kind = msg.WhichOneof("record")
+    if kind == "kepler":
+        k = msg.kepler
+        return KeplerEphemeris(**{f.name: getattr(k, f.name) for f in fields(KeplerEphemeris)})
+    if kind == "glonass":
+        g = msg.glonass
+        vals = {}
+        for f in fields(GlonassEphemeris):
+            v = getattr(g, f.name)
+            vals[f.name] = tuple(v) if f.name.endswith(("_m", "_mps", "_mps2")) else v
+        return GlonassEphemeris(**vals)
+    raise InputError("ephemeris message holds neither a Kepler nor a GLONASS record")
+
+
+def _imu_from_msgs(msgs: list) -> ImuSamples | None:
+    if not msgs:
+        return None
+    def col(name: str) -> np.ndarray:
+        return np.array([v for m in msgs for v in getattr(m, name)], dtype=np.float64)
+    t = col("t_gps_s")
+    f = np.column_stack([col("f_body_x_mps2"), col("f_body_y_mps2"), col("f_body_z_mps2")])
+    w = np.column_stack([col("w_body_x_radps"), col("w_body_y_radps"), col("w_body_z_radps")])
+    order = np.argsort(t, kind="stable")
+    return ImuSamples(t[order], f[order], w[order])
+
+
+def _odometry_from_msgs(msgs: list) -> OdometrySamples | None:
+    if not msgs:
+        return None
+    a = np.array([(m.t_gps_s, m.speed_mps, m.yaw_rate_radps) for m in msgs], dtype=np.float64)
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    return OdometrySamples(a[:, 0].copy(), a[:, 1].copy(), a[:, 2].copy())
+
+
+def _truth_from_msgs(msgs: list) -> TruthSamples | None:
+    if not msgs:
+        return None
+    t = np.array([m.t_gps_s for m in msgs], dtype=np.float64)
+    p = np.array([list(m.p_ecef_m) for m in msgs], dtype=np.float64).reshape(-1, 3)
+    v = np.array([list(m.v_ecef_mps) for m in msgs], dtype=np.float64).reshape(-1, 3)
+    q = np.array([list(m.q_enu_body_wxyz) for m in msgs], dtype=np.float64).reshape(-1, 4)
+    order = np.argsort(t, kind="stable")
+    return TruthSamples(t[order], p[order], v[order], q[order])
+
+
+def _labels_from_msgs(msgs: list) -> NlosLabels | None:
+    if not msgs:
+        return None
+    t = np.array([m.gps_week * 604800.0 + m.gps_tow_s for m in msgs for _ in m.sat_id], dtype=np.float64)
+    return NlosLabels(
+        t_gps_s=t,
+        sat_id=np.array([s for m in msgs for s in m.sat_id], dtype="<U3"),
+        signal=np.array([s for m in msgs for s in m.signal], dtype="<U3"),
+        nlos=np.array([s for m in msgs for s in m.nlos], dtype=np.int8),
+        pr_error_m=np.array([s for m in msgs for s in m.pr_error_m], dtype=np.float64),
+    )
