@@ -107,6 +107,9 @@ def write_log(path: Path, log: GnssLog, *, force: bool = False) -> None:
             writer = Writer(f)
             _write_contents(writer, log)
             writer.finish()
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a log is an ordinary file
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

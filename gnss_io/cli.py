@@ -1,0 +1,225 @@
+"""``fgo-convert`` and ``fgo-spp``: parse arguments, build a config, call the library."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from gnss_io.cli_support import parse_triplet, prepare_output_dir, run_cli
+from gnss_io.errors import InputError
+from gnss_io.readers.imu import ImuCsvFormat
+
+__all__ = ["convert_main", "spp_main", "build_convert_parser", "build_spp_parser"]
+
+logger = logging.getLogger(__name__)
+
+_CONVERT_EXAMPLES = """examples:
+  # smartLoc Berlin drive: RINEX 2.11 + GPS/GLONASS nav, libRSF truth and odometry
+  D=../shared/data/berlin_potsdamer_platz
+  fgo-convert rinex $D/Berlin_Potsdamer_Platz.obs $D/brdc1580.16n $D/brdc1580.16g \\
+      --truth $D/ground_truth_librsf.txt --truth-time-offset 126641.7 \\
+      --odometry $D/librsf_input_preprocessed.txt -o berlin.mcap
+
+  # u-blox stream with its own ephemerides, RTK reference and IMU (rtklibexplorer walk)
+  W=../shared/data/walk_0827
+  fgo-convert ubx $W/gnss_1730.ubx --truth $W/gnss_1730_sf.pos \\
+      --imu $W/imu_1730_sf.csv --imu-rpy-deg 180,0,-90 -o walk.mcap
+
+  # smartLoc RXM-RAWX table with NLOS labels
+  fgo-convert smartloc $D/nlos_labels_rxm_rawx_first60s.csv --nav $D/brdc1580.16n --nav $D/brdc1580.16g -o labels.mcap
+"""
+
+
+def _add_side_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-o", "--out", required=True, type=Path, help="output MCAP log")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    p.add_argument("--truth", type=Path, help="reference trajectory: libRSF point3 lines, CSV week,tow,lat,lon,h, "
+                                              "or RTKLIB .pos (GPST)")
+    p.add_argument("--truth-time-offset", type=float, default=0.0, metavar="S",
+                   help="for libRSF files with relative time: GPS time of week = t + S")
+    p.add_argument("--odometry", type=Path, help="libRSF file with odom3 lines (speed, yaw rate)")
+    p.add_argument("--odometry-time-offset", type=float, default=None, metavar="S",
+                   help="like --truth-time-offset for the odometry file (default: the truth offset)")
+    p.add_argument("--imu", type=Path, help="IMU CSV (default layout: GPST s since 1970, ax,ay,az [g], gx,gy,gz [rad/s])")
+    p.add_argument("--imu-columns", default="0,1,2,3,4,5,6", metavar="T,AX,AY,AZ,GX,GY,GZ",
+                   help="0-based columns of time, accelerometer and gyroscope (default %(default)s)")
+    p.add_argument("--imu-time", choices=("unix_gps", "gps", "unix_utc"), default="unix_gps",
+                   help="IMU time scale: GPST seconds since 1970 (default), since 1980-01-06, or Unix UTC")
+    p.add_argument("--imu-accel-unit", choices=("g", "mps2"), default="g")
+    p.add_argument("--imu-gyro-unit", choices=("radps", "degps"), default="radps")
+    p.add_argument("--imu-rpy-deg", default="0,0,0", metavar="R,P,Y",
+                   help="IMU roll,pitch,yaw (deg) relative to a forward-right-down body (rtklibexplorer convention)")
+    p.add_argument("--lever", default="0,0,0", metavar="X,Y,Z",
+                   help="antenna position relative to the IMU in the forward-left-up body frame, metres")
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+
+
+def build_convert_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fgo-convert", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Convert receiver files into one fgo MCAP log (see docs/log_format.md).",
+        epilog=_CONVERT_EXAMPLES)
+    sub = parser.add_subparsers(dest="format", required=True, metavar="{rinex,ubx,smartloc}")
+    r = sub.add_parser("rinex", help="RINEX 2.11/3.x observation + navigation files",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
+    r.add_argument("obs", type=Path, help="RINEX observation file")
+    r.add_argument("nav", type=Path, nargs="+", help="RINEX navigation file(s): GPS .n, GLONASS .g, mixed .rnx")
+    _add_side_options(r)
+    u = sub.add_parser("ubx", help="u-blox UBX stream (RXM-RAWX + RXM-SFRBX)",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
+    u.add_argument("ubx", type=Path, help="UBX file")
+    u.add_argument("--nav", type=Path, action="append", default=[], help="extra RINEX navigation file (repeatable)")
+    _add_side_options(u)
+    s = sub.add_parser("smartloc", help="smartLoc RXM-RAWX CSV with NLOS labels and reference",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
+    s.add_argument("table", type=Path, help="smartLoc ;-separated RXM-RAWX table")
+    s.add_argument("--nav", type=Path, action="append", default=[], required=True,
+                   help="RINEX navigation file (repeatable)")
+    _add_side_options(s)
+    return parser
+
+
+def _side_inputs(args: argparse.Namespace):
+    from gnss_io.convert import SideInputs
+
+    try:
+        cols = [int(c) for c in args.imu_columns.split(",")]
+    except ValueError:
+        raise InputError(f"--imu-columns: expected 7 integers, got {args.imu_columns!r}") from None
+    if len(cols) != 7:
+        raise InputError(f"--imu-columns: expected 7 integers, got {args.imu_columns!r}")
+    fmt = ImuCsvFormat(time_col=cols[0], accel_cols=tuple(cols[1:4]), gyro_cols=tuple(cols[4:7]),
+                       time_scale=args.imu_time, accel_unit=args.imu_accel_unit, gyro_unit=args.imu_gyro_unit)
+    return SideInputs(truth=args.truth, truth_time_offset_s=args.truth_time_offset, imu=args.imu, imu_format=fmt,
+                      imu_rpy_deg=parse_triplet(args.imu_rpy_deg, "--imu-rpy-deg"),
+                      lever_body_m=parse_triplet(args.lever, "--lever"), odometry=args.odometry,
+                      odometry_time_offset_s=args.odometry_time_offset)
+
+
+def convert_main(argv: list[str] | None = None) -> int:
+    args = build_convert_parser().parse_args(argv)
+
+    def work() -> None:
+        from rich.console import Console
+
+        from gnss_io import convert
+        from gnss_io.log import check_output_path, write_log
+
+        check_output_path(args.out, force=args.force)
+        side = _side_inputs(args)
+        console = Console(stderr=True)
+        t0 = time.perf_counter()
+        with console.status(f"reading {args.format} input..."):
+            if args.format == "rinex":
+                log = convert.from_rinex(args.obs, args.nav, side)
+            elif args.format == "ubx":
+                log = convert.from_ubx(args.ubx, args.nav, side)
+            else:
+                log = convert.from_smartloc(args.table, args.nav, side)
+        t_read = time.perf_counter() - t0
+        with console.status(f"writing {args.out} ({log.obs.n_epochs} epochs)..."):
+            write_log(args.out, log, force=args.force)
+        dt = time.perf_counter() - t0
+        parts = [f"{log.obs.n_epochs} epochs", f"{log.obs.n_obs} observations", f"{len(log.ephemerides)} ephemerides"]
+        for name in ("truth", "imu", "odometry", "labels"):
+            item = getattr(log, name)
+            if item is not None:
+                parts.append(f"{len(item)} {name}")
+        console.print(f"wrote {args.out}: {', '.join(parts)} in {dt:.2f} s "
+                      f"({log.obs.n_epochs / dt:.0f} epochs/s; reading {t_read:.2f} s)")
+
+    return run_cli("fgo-convert", work, debug=args.debug, verbose=args.verbose)
+
+
+# --------------------------------------------------------------------------- fgo-spp
+
+_SPP_EXAMPLES = """examples:
+  fgo-spp berlin.mcap --out out/spp_berlin
+  fgo-spp walk.mcap --out out/spp_walk --elevation-mask-deg 15 --systems GE
+
+outputs (in --out):
+  trajectory.csv  gps_week, gps_tow_s, lat/lon/h, ECEF, clock per system, satellites used, PDOP
+  residuals.csv   per observation: time, satellite, elevation, azimuth, C/N0, LS residual, used
+  summary.json    epochs, epochs_solved, epochs_per_s and, with a reference in the log,
+                  h_rmse_m, h_p50_m, h_p95_m, h_max_m (horizontal error matched in GPS time)
+"""
+
+
+def build_spp_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fgo-spp", formatter_class=argparse.RawDescriptionHelpFormatter,
+                                description="Single-point positioning (iterative WLS) of every epoch of an fgo log.",
+                                epilog=_SPP_EXAMPLES)
+    p.add_argument("log", type=Path, help="fgo MCAP log (fgo-convert / fgo-sim output)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--elevation-mask-deg", type=float, default=10.0)
+    p.add_argument("--cn0-mask-dbhz", type=float, default=0.0)
+    p.add_argument("--systems", default="GREJC", help="constellation letters to use (default %(default)s)")
+    p.add_argument("--no-iono", action="store_true", help="do not apply the Klobuchar ionosphere")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs in --out")
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("--debug", action="store_true")
+    return p
+
+
+def spp_main(argv: list[str] | None = None) -> int:
+    args = build_spp_parser().parse_args(argv)
+
+    def work() -> None:
+        from rich.console import Console
+        from rich.table import Table
+
+        from evaluation.metrics import error_stats_m, horizontal_errors_m
+        from gnss_io.log import read_log
+        from gnss_io.orbits import EphemerisTable
+        from gnss_io.products import write_columns_csv, write_json, write_trajectory_csv
+        from gnss_io.spp import SppConfig, solve_spp
+        from gnss_io.types import gps_week_tow
+
+        systems = tuple(args.systems.upper())
+        if not systems or set(systems) - set("GREJC"):
+            raise InputError(f"--systems: letters from GREJC expected, got {args.systems!r}")
+        out = prepare_output_dir(args.out, ["trajectory.csv", "residuals.csv", "summary.json"], force=args.force)
+        console = Console(stderr=True)
+        t0 = time.perf_counter()
+        log = read_log(args.log, topics=("obs", "ephemeris", "iono", "truth"))
+        if not log.ephemerides:
+            raise InputError(f"{args.log}: log has no ephemerides")
+        read_s = time.perf_counter() - t0
+        config = SppConfig(elevation_mask_deg=args.elevation_mask_deg, cn0_mask_dbhz=args.cn0_mask_dbhz,
+                           systems=systems, use_ionosphere=not args.no_iono)
+        t1 = time.perf_counter()
+        table = EphemerisTable.from_records(log.ephemerides)
+        sol = solve_spp(log.obs, table, log.iono, config)
+        solve_s = time.perf_counter() - t1
+        extra = {f"clk_{s}_m": sol.clk_m[:, j] for j, s in enumerate(sol.systems)}
+        extra.update({"n_used": sol.n_used, "pdop": sol.pdop, "vx_ecef_mps": sol.v_ecef_mps[:, 0],
+                      "vy_ecef_mps": sol.v_ecef_mps[:, 1], "vz_ecef_mps": sol.v_ecef_mps[:, 2]})
+        write_trajectory_csv(out / "trajectory.csv", sol.t_gps_s, sol.p_ecef_m, extra=extra)
+        week, tow = gps_week_tow(log.obs.t_gps_s)
+        write_columns_csv(out / "residuals.csv", {
+            "gps_week": week, "gps_tow_s": tow, "sat_id": log.obs.sat_id, "signal": log.obs.signal,
+            "el_deg": np.rad2deg(sol.el_rad), "az_deg": np.rad2deg(sol.az_rad), "cn0_dbhz": log.obs.cn0_dbhz,
+            "residual_m": sol.residual_m, "used": sol.used})
+        summary = {"log": str(args.log), "epochs": log.obs.n_epochs, "epochs_solved": int(sol.solved.sum()),
+                   "epochs_per_s": log.obs.n_epochs / solve_s if solve_s > 0 else float("inf"),
+                   "solve_s": solve_s, "read_s": read_s, "n_obs": log.obs.n_obs, "n_used": int(sol.used.sum()),
+                   "systems": list(sol.systems), "config": asdict(config)}
+        if log.truth is not None:
+            stats = error_stats_m(horizontal_errors_m(sol.t_gps_s, sol.p_ecef_m, log.truth))
+            summary.update(asdict(stats))
+        write_json(out / "summary.json", summary)
+        tab = Table(title=f"fgo-spp {args.log.name}")
+        for k in ("epochs", "epochs_solved", "epochs_per_s", "h_rmse_m", "h_p50_m", "h_p95_m", "h_max_m"):
+            if k in summary:
+                v = summary[k]
+                tab.add_row(k, f"{v:.2f}" if isinstance(v, float) else str(v))
+        console.print(tab)
+        console.print(f"wrote {out}/trajectory.csv, residuals.csv, summary.json")
+
+    return run_cli("fgo-spp", work, debug=args.debug, verbose=args.verbose)

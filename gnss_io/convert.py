@@ -1,0 +1,139 @@
+"""Assemble a :class:`~gnss_io.types.GnssLog` from receiver files (what ``fgo-convert`` does).
+
+Each ``from_*`` function reads one family of receiver output plus the optional side files
+(truth, IMU, odometry) and returns the log in memory; :func:`gnss_io.log.write_log` writes it.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from gnss_io.errors import InputError
+from gnss_io.readers.imu import ImuCsvFormat, mounting_from_rpy, read_imu_csv
+from gnss_io.readers.odometry import read_librsf_odometry
+from gnss_io.readers.rinex_nav import read_rinex_nav
+from gnss_io.readers.rinex_obs import read_rinex_obs
+from gnss_io.readers.smartloc import read_smartloc
+from gnss_io.readers.truth import read_truth
+from gnss_io.types import GlonassEphemeris, GnssLog, ImuMounting, LogInfo, gps_week_tow
+
+__all__ = ["SideInputs", "from_rinex", "from_ubx", "from_smartloc", "glonass_slots"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SideInputs:
+    """Optional files next to the GNSS observations.
+
+    truth_time_offset_s / odometry_time_offset_s: for libRSF files with relative time
+    (GPS time of week = t + offset, in the week of the first observation epoch).
+    imu_rpy_deg: IMU roll/pitch/yaw relative to a forward-right-down body; lever_body_m:
+    antenna relative to the IMU in the (forward-left-up) body frame.
+    """
+
+    truth: Path | None = None
+    truth_time_offset_s: float = 0.0
+    imu: Path | None = None
+    imu_format: ImuCsvFormat = ImuCsvFormat()
+    imu_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    lever_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    odometry: Path | None = None
+    odometry_time_offset_s: float | None = None
+
+
+def glonass_slots(ephemerides) -> dict[str, int]:
+    """GLONASS FDMA channel per satellite id from the navigation records."""
+    return {e.sat_id: e.freq_slot for e in ephemerides if isinstance(e, GlonassEphemeris)}
+
+
+def from_rinex(obs_path: Path, nav_paths: Sequence[Path], side: SideInputs = SideInputs()) -> GnssLog:
+    """RINEX observation file + navigation files (+ side inputs) -> log."""
+    if not nav_paths:
+        raise InputError("at least one RINEX navigation file is needed")
+    ephemerides, iono = read_rinex_nav(list(nav_paths))
+    obs = read_rinex_obs(obs_path, glonass_slots=glonass_slots(ephemerides))
+    info = LogInfo(source="rinex", source_files=tuple(str(Path(p).name) for p in [obs_path, *nav_paths]),
+                   receiver=_rinex_receiver(obs_path), leap_seconds=-1)
+    log = GnssLog(obs=obs, ephemerides=tuple(ephemerides), iono=iono, info=info)
+    return _attach_side(log, side)
+
+
+def from_ubx(ubx_path: Path, nav_paths: Sequence[Path] = (), side: SideInputs = SideInputs()) -> GnssLog:
+    """u-blox UBX stream (observations and broadcast subframes) (+ extra nav files) -> log."""
+    from gnss_io.readers.ubx import read_ubx
+
+    ubx = read_ubx(ubx_path, progress=True)
+    ephemerides = list(ubx.ephemerides)
+    iono = ubx.iono
+    if nav_paths:
+        extra, extra_iono = read_rinex_nav(list(nav_paths))
+        ephemerides += list(extra)
+        iono = iono or extra_iono
+    if not ephemerides:
+        raise InputError(f"{ubx_path}: no broadcast ephemerides in the stream; pass --nav files")
+    info = LogInfo(source="ubx", source_files=tuple(str(Path(p).name) for p in [ubx_path, *nav_paths]),
+                   receiver=ubx.receiver, leap_seconds=ubx.leap_seconds)
+    log = GnssLog(obs=ubx.obs, ephemerides=tuple(ephemerides), iono=iono, info=info)
+    return _attach_side(log, side)
+
+
+def from_smartloc(csv_path: Path, nav_paths: Sequence[Path], side: SideInputs = SideInputs()) -> GnssLog:
+    """smartLoc RXM-RAWX table (observations, NLOS labels, reference) + navigation files -> log."""
+    if not nav_paths:
+        raise InputError("at least one navigation file (--nav) is needed")
+    contents = read_smartloc(csv_path)
+    ephemerides, iono = read_rinex_nav(list(nav_paths))
+    info = LogInfo(source="smartloc", source_files=tuple(str(Path(p).name) for p in [csv_path, *nav_paths]),
+                   receiver="u-blox (smartLoc)", leap_seconds=contents.leap_seconds)
+    log = GnssLog(obs=contents.obs, ephemerides=tuple(ephemerides), iono=iono, truth=contents.truth,
+                  labels=contents.labels, info=info)
+    return _attach_side(log, side)
+
+
+def _attach_side(log: GnssLog, side: SideInputs) -> GnssLog:
+    week = int(gps_week_tow(float(log.obs.epoch_t_gps_s[0]))[0])
+    truth = log.truth
+    if side.truth is not None:
+        truth = read_truth(side.truth, time_offset_s=side.truth_time_offset_s, gps_week=week)
+        _check_overlap(log, truth.t_gps_s, side.truth, "reference")
+    odometry = log.odometry
+    if side.odometry is not None:
+        offset = side.truth_time_offset_s if side.odometry_time_offset_s is None else side.odometry_time_offset_s
+        odometry = read_librsf_odometry(side.odometry, time_offset_s=offset, gps_week=week)
+        _check_overlap(log, odometry.t_gps_s, side.odometry, "odometry")
+    imu, mounting = log.imu, log.info.mounting
+    if side.imu is not None:
+        mounting = mounting_from_rpy(side.imu_rpy_deg, side.lever_body_m)
+        imu = read_imu_csv(side.imu, fmt=side.imu_format, mounting=mounting)
+        _check_overlap(log, imu.t_gps_s, side.imu, "IMU")
+    elif side.lever_body_m != (0.0, 0.0, 0.0):
+        mounting = ImuMounting(lever_body_m=side.lever_body_m)
+    files = log.info.source_files + tuple(str(Path(p).name) for p in (side.truth, side.imu, side.odometry) if p)
+    return replace(log, truth=truth, odometry=odometry, imu=imu,
+                   info=replace(log.info, mounting=mounting, source_files=files))
+
+
+def _check_overlap(log: GnssLog, t: np.ndarray, path: Path, what: str) -> None:
+    t0, t1 = float(log.obs.epoch_t_gps_s[0]), float(log.obs.epoch_t_gps_s[-1])
+    if len(t) == 0 or t[-1] < t0 - 1.0 or t[0] > t1 + 1.0:
+        raise InputError(f"{path}: {what} times do not overlap the observations "
+                         f"(GPS TOW {gps_week_tow(t0)[1]:.1f}–{gps_week_tow(t1)[1]:.1f}); check the time offset")
+
+
+def _rinex_receiver(path: Path) -> str:
+    try:
+        with open(path, "r", errors="replace") as f:
+            for line in f:
+                if "REC # / TYPE / VERS" in line:
+                    return " ".join(line[20:60].split())
+                if "END OF HEADER" in line:
+                    break
+    except OSError:
+        pass
+    return ""

@@ -1,0 +1,1 @@
+"""Receiver-format readers: each turns one vendor format into the shared types, once."""

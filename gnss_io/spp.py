@@ -1,0 +1,315 @@
+"""Single-point positioning: iterative weighted least squares, vectorised across epochs.
+
+Every epoch of a log is solved at once: observations are scattered into padded
+``(E, S_max)`` arrays and each Gauss-Newton step is one batched ``numpy.linalg.solve``
+over all epochs, so the cost per epoch is a few microseconds of numpy, not a Python loop.
+
+Model (per observation i of epoch k, satellite position at transmit time, ECEF):
+
+    ρ_i = |p_sat,i − p_k| + sagnac_i + b_k,sys(i) − c·dt_sat,i + I_i + T_i + ε_i
+
+with one receiver clock ``b`` (metres) per constellation (QZSS shares GPS's), Klobuchar
+ionosphere ``I``, Saastamoinen troposphere ``T``, and weights from elevation and C/N0.
+Velocity follows from Doppler by a second, linear least squares.
+
+The per-observation products (satellite states, elevation/azimuth, corrections, LS
+residuals) are kept: the gates and the smoother read them from :class:`SppSolution`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import pymap3d
+from numpy.typing import NDArray
+
+from gnss_io.corrections import elevation_azimuth_rad, klobuchar_delay_m, saastamoinen_delay_m, sagnac_m
+from gnss_io.errors import InputError
+from gnss_io.orbits import EphemerisTable, transmit_states
+from gnss_io.signals import primary_signal_mask
+from gnss_io.types import SPEED_OF_LIGHT_MPS, KlobucharParams, ObservationTable
+
+__all__ = ["SppConfig", "SppSolution", "solve_spp", "observation_sigma_m"]
+
+logger = logging.getLogger(__name__)
+
+OMEGA_EARTH_RADPS = 7.2921151467e-5
+# Clock columns: QZSS is steered to GPS time, so it shares GPS's receiver clock.
+_CLOCK_OF_SYSTEM = {"G": "G", "J": "G", "R": "R", "E": "E", "C": "C"}
+
+
+@dataclass(frozen=True)
+class SppConfig:
+    """Settings of :func:`solve_spp`.
+
+    elevation_mask_deg, cn0_mask_dbhz : observations below are not used.
+    systems : constellation letters to use.
+    sigma_zenith_m : pseudorange sigma at zenith and at ``cn0_ref_dbhz``; the sigma grows as
+        1/sin(el) and with 10^((cn0_ref − C/N0)/20) below the reference C/N0.
+    max_iterations, tol_m : Gauss-Newton stopping rule (on the position step).
+    """
+
+    elevation_mask_deg: float = 10.0
+    cn0_mask_dbhz: float = 0.0
+    systems: tuple[str, ...] = ("G", "R", "E", "C", "J")
+    sigma_zenith_m: float = 3.0
+    cn0_ref_dbhz: float = 45.0
+    max_iterations: int = 12
+    tol_m: float = 1e-3
+    use_ionosphere: bool = True
+    use_troposphere: bool = True
+    min_redundancy: int = 0  # observations beyond the number of unknowns needed for a fix
+
+
+@dataclass(frozen=True)
+class SppSolution:
+    """Per-epoch solutions ``(E, ...)`` and per-observation products ``(N, ...)``.
+
+    Per observation arrays are aligned with the rows of the ObservationTable that was
+    solved; rows not used (other signals, masked, no ephemeris) hold NaN residuals.
+    ``pr_corrected_m`` = ρ + c·dt_sat − I − T: the pseudorange a factor with satellite clock 0
+    and no atmosphere expects (geometric range + Sagnac + receiver clock).
+    """
+
+    t_gps_s: NDArray[np.float64]
+    p_ecef_m: NDArray[np.float64]
+    v_ecef_mps: NDArray[np.float64]
+    clk_m: NDArray[np.float64]
+    clk_drift_mps: NDArray[np.float64]
+    systems: tuple[str, ...]
+    solved: NDArray[np.bool_]
+    n_used: NDArray[np.int64]
+    pdop: NDArray[np.float64]
+    sat_p_ecef_m: NDArray[np.float64]
+    sat_v_ecef_mps: NDArray[np.float64]
+    sat_clk_s: NDArray[np.float64]
+    sat_clk_drift_sps: NDArray[np.float64]
+    sat_valid: NDArray[np.bool_]
+    el_rad: NDArray[np.float64]
+    az_rad: NDArray[np.float64]
+    iono_m: NDArray[np.float64]
+    tropo_m: NDArray[np.float64]
+    pr_corrected_m: NDArray[np.float64]
+    sigma_m: NDArray[np.float64]
+    residual_m: NDArray[np.float64]
+    used: NDArray[np.bool_]
+
+
+def observation_sigma_m(el_rad: NDArray, cn0_dbhz: NDArray, *, sigma_zenith_m: float = 3.0,
+                        cn0_ref_dbhz: float = 45.0) -> NDArray[np.float64]:
+    """Pseudorange sigma (m) from elevation and C/N0 (shape of the inputs)."""
+    sin_el = np.clip(np.sin(el_rad), 0.1, 1.0)
+    cn0 = np.where(np.isfinite(cn0_dbhz), cn0_dbhz, cn0_ref_dbhz)
+    cn0_factor = 10.0 ** (np.maximum(cn0_ref_dbhz - cn0, 0.0) / 20.0)
+    return sigma_zenith_m / sin_el * cn0_factor
+
+
+def solve_spp(obs: ObservationTable, ephemerides: EphemerisTable, iono: KlobucharParams | None,
+              config: SppConfig = SppConfig()) -> SppSolution:
+    """Solve every epoch of ``obs``; see the module docstring for the model."""
+    n, n_ep = obs.n_obs, obs.n_epochs
+    if n_ep == 0:
+        raise InputError("no observation epochs to solve")
+    ep = obs.epoch_index
+    t_rx = obs.epoch_t_gps_s[ep]
+    system = obs.system
+    clock_sys = np.array([_CLOCK_OF_SYSTEM.get(s, "") for s in system], dtype="<U1")
+    systems = tuple(s for s in ("G", "R", "E", "C") if s in {_CLOCK_OF_SYSTEM.get(x, "") for x in config.systems}
+                    and np.any(clock_sys == s))
+    candidate = (primary_signal_mask(obs.sat_id, obs.signal, ep) & np.isin(system, config.systems)
+                 & np.isfinite(obs.pr_m) & (obs.pr_m > 1e6))
+
+    sat = transmit_states(ephemerides, obs.sat_id, t_rx, np.where(candidate, obs.pr_m, 2.0e7))
+    candidate &= sat.valid
+    cn0 = obs.cn0_dbhz
+    if config.cn0_mask_dbhz > 0:
+        candidate &= ~(cn0 < config.cn0_mask_dbhz)
+
+    # Padded layout: row k = epoch, column = position within the epoch.
+    col = np.arange(n) - obs.epoch_start[ep]
+    s_max = int(np.diff(obs.epoch_start).max())
+    n_sys = len(systems)
+    n_x = 3 + n_sys
+    sys_col = np.full(n, -1)
+    for j, s in enumerate(systems):
+        sys_col[clock_sys == s] = j
+
+    p_sat = np.zeros((n_ep, s_max, 3))
+    p_sat[ep, col] = np.where(candidate[:, None], sat.p_ecef_m, 0.0)
+    pr = np.zeros((n_ep, s_max))
+    pr[ep, col] = np.where(candidate, obs.pr_m + SPEED_OF_LIGHT_MPS * sat.clk_s, 0.0)
+    onehot = np.zeros((n_ep, s_max, n_sys))
+    ok_sys = candidate & (sys_col >= 0)
+    onehot[ep[ok_sys], col[ok_sys], sys_col[ok_sys]] = 1.0
+    cand_pad = np.zeros((n_ep, s_max), dtype=bool)
+    cand_pad[ep, col] = ok_sys
+    cn0_pad = np.full((n_ep, s_max), np.nan)
+    cn0_pad[ep, col] = cn0
+
+    x = np.zeros((n_ep, n_x))
+    use = cand_pad.copy()
+    el = np.full((n_ep, s_max), np.pi / 2)
+    az = np.zeros((n_ep, s_max))
+    iono_pad = np.zeros((n_ep, s_max))
+    tropo_pad = np.zeros((n_ep, s_max))
+    geometry_known = np.zeros(n_ep, dtype=bool)
+    p_geometry = np.full((n_ep, 3), np.inf)  # receiver positions the geometry was computed at
+    for it in range(config.max_iterations):
+        p_rx = x[:, :3]
+        geometry_known = np.linalg.norm(p_rx, axis=1) > 6.0e6
+        # A 1 m position change moves the troposphere by < 3 mm (height, at 10° elevation) and
+        # elevation by 5e-8 rad: recompute the geometry only for epochs that moved more.
+        stale = geometry_known & (np.linalg.norm(p_rx - p_geometry, axis=1) > 1.0)
+        if stale.any():
+            el_new, az_new, iono_new, tropo_new = _geometry_and_corrections(
+                p_rx, p_sat, cand_pad, obs.epoch_t_gps_s, iono, config, stale)
+            el[stale], az[stale] = el_new[stale], az_new[stale]
+            iono_pad[stale], tropo_pad[stale] = iono_new[stale], tropo_new[stale]
+            p_geometry[stale] = p_rx[stale]
+            use = cand_pad & (~geometry_known[:, None] | (el >= np.deg2rad(config.elevation_mask_deg)))
+        diff = p_sat - p_rx[:, None, :]
+        rng = np.linalg.norm(diff, axis=2)
+        rng_safe = np.where(rng > 0, rng, 1.0)
+        los = diff / rng_safe[..., None]
+        pred = rng + sagnac_m(p_sat, p_rx[:, None, :]) + np.einsum("esj,ej->es", onehot, x[:, 3:]) + iono_pad + tropo_pad
+        res = np.where(use, pr - pred, 0.0)
+        sigma = np.where(geometry_known[:, None],
+                         observation_sigma_m(el, cn0_pad, sigma_zenith_m=config.sigma_zenith_m,
+                                             cn0_ref_dbhz=config.cn0_ref_dbhz), config.sigma_zenith_m)
+        w = np.where(use, 1.0 / sigma**2, 0.0)
+        H = np.concatenate([-los, onehot], axis=2)
+        dx = _weighted_step(H, w, res)
+        x = x + np.nan_to_num(dx)
+        if it >= 2 and geometry_known.all() and np.all(np.linalg.norm(np.nan_to_num(dx[:, :3]), axis=1) < config.tol_m):
+            break
+
+    # Final residuals at the solution.
+    p_rx = x[:, :3]
+    el, az, iono_pad, tropo_pad = _geometry_and_corrections(p_rx, p_sat, cand_pad, obs.epoch_t_gps_s, iono,
+                                                            config, np.ones(n_ep, dtype=bool))
+    use = cand_pad & (el >= np.deg2rad(config.elevation_mask_deg))
+    rng = np.linalg.norm(p_sat - p_rx[:, None, :], axis=2)
+    pred = rng + sagnac_m(p_sat, p_rx[:, None, :]) + np.einsum("esj,ej->es", onehot, x[:, 3:]) + iono_pad + tropo_pad
+    res_pad = pr - pred
+    n_used = use.sum(axis=1)
+    sys_present = (onehot * use[..., None]).sum(axis=1) > 0
+    n_unknown = 3 + sys_present.sum(axis=1)
+    sigma_pad = observation_sigma_m(el, cn0_pad, sigma_zenith_m=config.sigma_zenith_m,
+                                    cn0_ref_dbhz=config.cn0_ref_dbhz)
+    H = np.concatenate([-(p_sat - p_rx[:, None, :]) / np.where(rng > 0, rng, 1.0)[..., None], onehot], axis=2)
+    cov = _covariance(H, use.astype(np.float64))  # unit weights: dilution of precision
+    pdop = np.sqrt(np.trace(cov[:, :3, :3], axis1=1, axis2=2))
+    solved = (n_used >= n_unknown + config.min_redundancy) & np.isfinite(pdop) & \
+             (np.abs(np.linalg.norm(p_rx, axis=1) - 6.371e6) < 1.0e5)
+    clk = np.where(sys_present, x[:, 3:], np.nan)
+
+    # Back to per-observation arrays.
+    used = np.zeros(n, dtype=bool)
+    used[ok_sys] = use[ep[ok_sys], col[ok_sys]] & solved[ep[ok_sys]]
+    residual = np.where(used, res_pad[ep, col], np.nan)
+    el_obs = np.where(ok_sys, el[ep, col], np.nan)
+    az_obs = np.where(ok_sys, az[ep, col], np.nan)
+    iono_obs = np.where(ok_sys, iono_pad[ep, col], np.nan)
+    tropo_obs = np.where(ok_sys, tropo_pad[ep, col], np.nan)
+    pr_corr = np.where(ok_sys, obs.pr_m + SPEED_OF_LIGHT_MPS * sat.clk_s - iono_obs - tropo_obs, np.nan)
+    sigma_obs = np.where(ok_sys, sigma_pad[ep, col], np.nan)
+
+    v, drift = _solve_velocity(obs, sat, used, p_rx, ep, col, n_ep, s_max, sigma_pad)
+    p_out = np.where(solved[:, None], p_rx, np.nan)
+    logger.info("SPP: %d/%d epochs solved", int(solved.sum()), n_ep)
+    return SppSolution(
+        t_gps_s=obs.epoch_t_gps_s.copy(), p_ecef_m=p_out, v_ecef_mps=np.where(solved[:, None], v, np.nan),
+        clk_m=clk, clk_drift_mps=np.where(solved, drift, np.nan), systems=systems, solved=solved,
+        n_used=n_used.astype(np.int64), pdop=pdop, sat_p_ecef_m=sat.p_ecef_m, sat_v_ecef_mps=sat.v_ecef_mps,
+        sat_clk_s=sat.clk_s, sat_clk_drift_sps=sat.clk_drift_sps, sat_valid=sat.valid, el_rad=el_obs,
+        az_rad=az_obs, iono_m=iono_obs, tropo_m=tropo_obs, pr_corrected_m=pr_corr, sigma_m=sigma_obs,
+        residual_m=residual, used=used,
+    )
+
+
+def _geometry_and_corrections(p_rx, p_sat, cand, t_epoch, iono, config, rows):
+    """Elevation, azimuth and atmospheric delays on the padded grid, for epochs in ``rows``."""
+    n_ep, s_max = cand.shape
+    el = np.full((n_ep, s_max), np.pi / 2)
+    az = np.zeros((n_ep, s_max))
+    iono_d = np.zeros((n_ep, s_max))
+    tropo_d = np.zeros((n_ep, s_max))
+    mask = cand & rows[:, None]
+    if not mask.any():
+        return el, az, iono_d, tropo_d
+    k, s = np.nonzero(mask)
+    rx = p_rx[k]
+    e, a = elevation_azimuth_rad(rx, p_sat[k, s])
+    el[k, s], az[k, s] = e, a
+    lat, lon, h = pymap3d.ecef2geodetic(rx[:, 0], rx[:, 1], rx[:, 2], deg=False)
+    if config.use_ionosphere and iono is not None:
+        iono_d[k, s] = klobuchar_delay_m(iono, lat, lon, e, a, t_epoch[k], np.full(k.size, 1575.42e6))
+    if config.use_troposphere:
+        tropo_d[k, s] = saastamoinen_delay_m(lat, h, e)
+    return el, az, iono_d, tropo_d
+
+
+def _normal_equations(H: NDArray, w: NDArray, res: NDArray) -> tuple[NDArray, NDArray]:
+    """Batched normal matrix H^T W H (E, n_x, n_x) and right side H^T W r (E, n_x).
+
+    Unknowns with no information in an epoch (a constellation it does not see) get a unit
+    diagonal so the batch stays solvable; their step is zero.
+    """
+    Hw = H * w[..., None]
+    N = np.einsum("esi,esj->eij", Hw, H)
+    b = np.einsum("esi,es->ei", Hw, res)
+    empty = np.abs(np.diagonal(N, axis1=1, axis2=2)) < 1e-12
+    return N + np.eye(N.shape[1])[None] * empty[:, None, :], b
+
+
+def _weighted_step(H: NDArray, w: NDArray, res: NDArray) -> NDArray:
+    """Batched weighted LS step dx (E, n_x); NaN rows where the geometry is singular."""
+    N, b = _normal_equations(H, w, res)
+    try:
+        return np.linalg.solve(N, b[..., None])[..., 0]
+    except np.linalg.LinAlgError:  # some epoch is singular: solve the rest, NaN for it
+        ok = np.linalg.matrix_rank(N) == N.shape[1]
+        dx = np.full(b.shape, np.nan)
+        dx[ok] = np.linalg.solve(N[ok], b[ok][..., None])[..., 0]
+        return dx
+
+
+def _covariance(H: NDArray, w: NDArray) -> NDArray:
+    """(H^T W H)^-1 (E, n_x, n_x); NaN for singular epochs."""
+    N, _ = _normal_equations(H, w, np.zeros(w.shape))
+    eig = np.linalg.eigvalsh(N)
+    ok = eig[:, 0] > 1e-12 * eig[:, -1]
+    cov = np.full(N.shape, np.nan)
+    cov[ok] = np.linalg.inv(N[ok])
+    return cov
+
+
+def _solve_velocity(obs, sat, used, p_rx, ep, col, n_ep, s_max, sigma_pad):
+    """Receiver velocity (E, 3) and clock drift (E,) in m/s from Doppler of the used signals."""
+    wavelength = SPEED_OF_LIGHT_MPS / obs.freq_hz
+    rate = -wavelength * obs.doppler_hz  # m/s, positive when receding (RINEX sign convention)
+    ok = used & np.isfinite(rate)
+    v_sat = np.zeros((n_ep, s_max, 3))
+    p_sat = np.zeros((n_ep, s_max, 3))
+    meas = np.zeros((n_ep, s_max))
+    use = np.zeros((n_ep, s_max), dtype=bool)
+    v_sat[ep[ok], col[ok]] = sat.v_ecef_mps[ok]
+    p_sat[ep[ok], col[ok]] = sat.p_ecef_m[ok]
+    meas[ep[ok], col[ok]] = rate[ok] + SPEED_OF_LIGHT_MPS * sat.clk_drift_sps[ok]
+    use[ep[ok], col[ok]] = True
+    p = np.where(np.isfinite(p_rx), p_rx, 0.0)
+    diff = p_sat - p[:, None, :]
+    rng = np.linalg.norm(diff, axis=2)
+    los = diff / np.where(rng > 0, rng, 1.0)[..., None]
+    # Sagnac rate from the satellite's motion (RTKLIB's resdop without the receiver-velocity
+    # terms, which are ~1e-6 m/s for a car and would make the problem non-linear).
+    sag_rate = OMEGA_EARTH_RADPS / SPEED_OF_LIGHT_MPS * (v_sat[..., 1] * p[:, None, 0] - v_sat[..., 0] * p[:, None, 1])
+    pred_sat = np.einsum("esk,esk->es", los, v_sat) + sag_rate
+    res = np.where(use, meas - pred_sat, 0.0)
+    H = np.concatenate([-los, np.ones((n_ep, s_max, 1))], axis=2)
+    w = np.where(use, 1.0 / np.maximum(sigma_pad, 1e-3) ** 2, 0.0)
+    x = _weighted_step(H, w, res)
+    enough = use.sum(axis=1) >= 5
+    return np.where(enough[:, None], x[:, :3], np.nan), np.where(enough, x[:, 3], np.nan)
