@@ -27,7 +27,8 @@ _CONVERT_EXAMPLES = """examples:
 
   # u-blox stream with its own ephemerides, RTK reference and IMU (rtklibexplorer walk)
   W=../shared/data/walk_0827
-  fgo-convert ubx $W/gnss_1730.ubx --truth $W/gnss_1730_sf.pos \\
+  # (its .pos heights are above sea level: N = -21.39 m there, from the receiver's NAV-PVT)
+  fgo-convert ubx $W/gnss_1730.ubx --truth $W/gnss_1730_sf.pos --truth-height-offset -21.387 \\
       --imu $W/imu_1730_sf.csv --imu-rpy-deg 180,0,-90 -o walk.mcap
 
   # smartLoc RXM-RAWX table with NLOS labels
@@ -42,6 +43,8 @@ def _add_side_options(p: argparse.ArgumentParser) -> None:
                                               "or RTKLIB .pos (GPST)")
     p.add_argument("--truth-time-offset", type=float, default=0.0, metavar="S",
                    help="for libRSF files with relative time: GPS time of week = t + S")
+    p.add_argument("--truth-height-offset", type=float, default=0.0, metavar="M",
+                   help="add M to reference heights (the geoid undulation, when heights are above sea level)")
     p.add_argument("--odometry", type=Path, help="libRSF file with odom3 lines (speed, yaw rate)")
     p.add_argument("--odometry-time-offset", type=float, default=None, metavar="S",
                    help="like --truth-time-offset for the odometry file (default: the truth offset)")
@@ -96,7 +99,8 @@ def _side_inputs(args: argparse.Namespace):
         raise InputError(f"--imu-columns: expected 7 integers, got {args.imu_columns!r}")
     fmt = ImuCsvFormat(time_col=cols[0], accel_cols=tuple(cols[1:4]), gyro_cols=tuple(cols[4:7]),
                        time_scale=args.imu_time, accel_unit=args.imu_accel_unit, gyro_unit=args.imu_gyro_unit)
-    return SideInputs(truth=args.truth, truth_time_offset_s=args.truth_time_offset, imu=args.imu, imu_format=fmt,
+    return SideInputs(truth=args.truth, truth_time_offset_s=args.truth_time_offset,
+                      truth_height_offset_m=args.truth_height_offset, imu=args.imu, imu_format=fmt,
                       imu_rpy_deg=parse_triplet(args.imu_rpy_deg, "--imu-rpy-deg"),
                       lever_body_m=parse_triplet(args.lever, "--lever"), odometry=args.odometry,
                       odometry_time_offset_s=args.odometry_time_offset)

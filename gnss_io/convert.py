@@ -33,12 +33,14 @@ class SideInputs:
 
     truth_time_offset_s / odometry_time_offset_s: for libRSF files with relative time
     (GPS time of week = t + offset, in the week of the first observation epoch).
+    truth_height_offset_m: added to reference heights given above sea level (geoid undulation).
     imu_rpy_deg: IMU roll/pitch/yaw relative to a forward-right-down body; lever_body_m:
     antenna relative to the IMU in the (forward-left-up) body frame.
     """
 
     truth: Path | None = None
     truth_time_offset_s: float = 0.0
+    truth_height_offset_m: float = 0.0
     imu: Path | None = None
     imu_format: ImuCsvFormat = ImuCsvFormat()
     imu_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -100,7 +102,8 @@ def _attach_side(log: GnssLog, side: SideInputs) -> GnssLog:
     week = int(gps_week_tow(float(log.obs.epoch_t_gps_s[0]))[0])
     truth = log.truth
     if side.truth is not None:
-        truth = read_truth(side.truth, time_offset_s=side.truth_time_offset_s, gps_week=week)
+        truth = read_truth(side.truth, time_offset_s=side.truth_time_offset_s, gps_week=week,
+                           height_offset_m=side.truth_height_offset_m)
         _check_overlap(log, truth.t_gps_s, side.truth, "reference")
     odometry = log.odometry
     if side.odometry is not None:

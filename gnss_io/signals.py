@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["carrier_frequency_hz", "GLONASS_L1_BASE_HZ", "GLONASS_L1_STEP_HZ", "PRIMARY_SIGNALS", "primary_signal_mask"]
+__all__ = ["carrier_frequency_hz", "applies_broadcast_group_delay", "GLONASS_L1_BASE_HZ", "GLONASS_L1_STEP_HZ", "PRIMARY_SIGNALS", "primary_signal_mask"]
 
 GLONASS_L1_BASE_HZ = 1602.0e6
 GLONASS_L1_STEP_HZ = 0.5625e6
@@ -32,8 +32,13 @@ _BAND_FREQ_HZ = {
 #: Signal preferred per constellation for single-frequency positioning, best first.
 PRIMARY_SIGNALS = {
     "G": ("1C",), "J": ("1C",), "R": ("1C",), "S": ("1C",),
-    "E": ("1C", "1X", "1B"), "C": ("2I", "1I", "2X"),
+    "E": ("1C", "1X", "1B"), "C": ("2I", "1I", "6I"),
 }
+
+#: Signals whose pseudorange the broadcast clock refers to without a group-delay term. The
+#: BeiDou D1/D2 clock is defined on B3I (BDS-SIS-ICD-B3I §5.2.4.10), so B3I users do not apply
+#: TGD1, while B1I users do. Everything else single-frequency applies the broadcast TGD/BGD.
+_NO_GROUP_DELAY = {("C", "6I")}
 
 
 def carrier_frequency_hz(sat_id: NDArray[np.str_], signal: NDArray[np.str_],
@@ -80,3 +85,13 @@ def primary_signal_mask(sat_id: NDArray[np.str_], signal: NDArray[np.str_],
     mask = np.zeros(sat_id.shape, dtype=bool)
     mask[s[first]] = True
     return mask
+
+
+def applies_broadcast_group_delay(sat_id: NDArray[np.str_], signal: NDArray[np.str_]) -> NDArray[np.bool_]:
+    """True where the broadcast group delay (GPS TGD, Galileo BGD, BeiDou TGD1) applies, (N,)."""
+    system = np.asarray(sat_id).astype("<U1")
+    signal = np.asarray(signal)
+    out = np.ones(system.shape, dtype=bool)
+    for sys_letter, code in _NO_GROUP_DELAY:
+        out[(system == sys_letter) & (signal == code)] = False
+    return out

@@ -19,7 +19,7 @@ residuals) are kept: the gates and the smoother read them from :class:`SppSoluti
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pymap3d
@@ -27,8 +27,8 @@ from numpy.typing import NDArray
 
 from gnss_io.corrections import elevation_azimuth_rad, klobuchar_delay_m, saastamoinen_delay_m, sagnac_m
 from gnss_io.errors import InputError
-from gnss_io.orbits import EphemerisTable, transmit_states
-from gnss_io.signals import primary_signal_mask
+from gnss_io.orbits import EphemerisTable, SatelliteStates, transmit_states
+from gnss_io.signals import applies_broadcast_group_delay, primary_signal_mask
 from gnss_io.types import SPEED_OF_LIGHT_MPS, KlobucharParams, ObservationTable
 
 __all__ = ["SppConfig", "SppSolution", "solve_spp", "observation_sigma_m"]
@@ -122,6 +122,7 @@ def solve_spp(obs: ObservationTable, ephemerides: EphemerisTable, iono: Klobucha
                  & np.isfinite(obs.pr_m) & (obs.pr_m > 1e6))
 
     sat = transmit_states(ephemerides, obs.sat_id, t_rx, np.where(candidate, obs.pr_m, 2.0e7))
+    sat = _clock_for_signal(sat, obs)
     candidate &= sat.valid
     cn0 = obs.cn0_dbhz
     if config.cn0_mask_dbhz > 0:
@@ -227,6 +228,14 @@ def solve_spp(obs: ObservationTable, ephemerides: EphemerisTable, iono: Klobucha
         az_rad=az_obs, iono_m=iono_obs, tropo_m=tropo_obs, pr_corrected_m=pr_corr, sigma_m=sigma_obs,
         residual_m=residual, used=used,
     )
+
+
+def _clock_for_signal(sat: SatelliteStates, obs: ObservationTable) -> SatelliteStates:
+    """Satellite clock of each row's own signal: add back the group delay where it does not apply."""
+    no_tgd = ~applies_broadcast_group_delay(obs.sat_id, obs.signal)
+    if not no_tgd.any():
+        return sat
+    return replace(sat, clk_s=np.where(no_tgd, sat.clk_s + sat.tgd_s, sat.clk_s))
 
 
 def _geometry_and_corrections(p_rx, p_sat, cand, t_epoch, iono, config, rows):

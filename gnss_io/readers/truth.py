@@ -19,11 +19,14 @@ __all__ = ["read_truth", "read_librsf_truth", "read_csv_truth", "read_rtklib_pos
 logger = logging.getLogger(__name__)
 
 
-def read_truth(path: Path, *, time_offset_s: float = 0.0, gps_week: int | None = None) -> TruthSamples:
+def read_truth(path: Path, *, time_offset_s: float = 0.0, gps_week: int | None = None,
+               height_offset_m: float = 0.0) -> TruthSamples:
     """Read a reference trajectory, detecting the format from the content.
 
     ``time_offset_s`` and ``gps_week`` apply to formats with relative time (libRSF): GPS time of
-    week = t + ``time_offset_s`` in week ``gps_week``.
+    week = t + ``time_offset_s`` in week ``gps_week``. ``height_offset_m`` is added to the heights
+    of lat/lon/height formats: the geoid undulation N when a file gives heights above sea level
+    (h_ellipsoid = H + N; RTKLIB writes either, and its header does not always say which).
     """
     path = Path(path)
     head = _head(path)
@@ -32,8 +35,8 @@ def read_truth(path: Path, *, time_offset_s: float = 0.0, gps_week: int | None =
             raise InputError(f"{path}: libRSF truth has relative time; the GPS week is unknown")
         return read_librsf_truth(path, time_offset_s=time_offset_s, gps_week=gps_week)
     if head.startswith("%") or "GPST" in head[:2000]:
-        return read_rtklib_pos(path)
-    return read_csv_truth(path)
+        return read_rtklib_pos(path, height_offset_m=height_offset_m)
+    return read_csv_truth(path, height_offset_m=height_offset_m)
 
 
 def _head(path: Path) -> str:
@@ -72,7 +75,7 @@ def read_librsf_truth(path: Path, *, time_offset_s: float, gps_week: int) -> Tru
     return TruthSamples.from_positions(np.asarray(t)[order], a[order, 1:4])
 
 
-def read_csv_truth(path: Path) -> TruthSamples:
+def read_csv_truth(path: Path, *, height_offset_m: float = 0.0) -> TruthSamples:
     """CSV with a header naming ``week,tow,lat,lon,h`` (degrees, metres above the ellipsoid)."""
     path = Path(path)
     _head(path)
@@ -87,11 +90,11 @@ def read_csv_truth(path: Path) -> TruthSamples:
     cols = {k: data[k] for k in need}
     if any(np.isnan(v).any() for v in cols.values()):
         raise InputError(f"{path}: truth CSV has empty or non-numeric cells")
-    x, y, z = pymap3d.geodetic2ecef(cols["lat"], cols["lon"], cols["h"])
+    x, y, z = pymap3d.geodetic2ecef(cols["lat"], cols["lon"], cols["h"] + height_offset_m)
     return TruthSamples.from_positions(gps_seconds(cols["week"], cols["tow"]), np.column_stack([x, y, z]))
 
 
-def read_rtklib_pos(path: Path) -> TruthSamples:
+def read_rtklib_pos(path: Path, *, height_offset_m: float = 0.0) -> TruthSamples:
     """RTKLIB ``.pos`` solution: GPST as ``yyyy/mm/dd hh:mm:ss.sss`` or ``week tow``, then
     lat/lon/height (deg, m) or ECEF x/y/z (m); velocities ``vn ve vu`` when present."""
     path = Path(path)
@@ -127,7 +130,7 @@ def read_rtklib_pos(path: Path) -> TruthSamples:
     t = np.array(rows_t)
     p = np.array(rows_p)
     if not ecef:
-        x, y, z = pymap3d.geodetic2ecef(p[:, 0], p[:, 1], p[:, 2])
+        x, y, z = pymap3d.geodetic2ecef(p[:, 0], p[:, 1], p[:, 2] + height_offset_m)
         p = np.column_stack([x, y, z])
     v_neu = np.array(rows_v)
     v_ecef = np.full_like(v_neu, np.nan)

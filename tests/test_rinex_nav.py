@@ -1,0 +1,206 @@
+"""RINEX navigation reader on the Berlin broadcast files, and its failure modes."""
+
+from __future__ import annotations
+
+import collections
+import datetime as dt
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gnss_io.errors import InputError
+from gnss_io.readers.rinex_nav import read_rinex_nav
+from gnss_io.types import GlonassEphemeris, KeplerEphemeris, gps_seconds
+
+MIXED_NAV = "BRDC00WRD_U_20161580000_01D_MN.rnx"
+GPS_EPOCH = dt.datetime(1980, 1, 6)
+
+
+def _body(path: Path) -> list[str]:
+    lines = path.read_text().splitlines()
+    end = next(i for i, ln in enumerate(lines) if "END OF HEADER" in ln)
+    return lines[end + 1:]
+
+
+def _text_record_counts(path: Path, rinex3: bool, system: str = "") -> collections.Counter:
+    """Records per system counted from the text itself: record lines start in column 1."""
+    counts: collections.Counter = collections.Counter()
+    for ln in _body(path):
+        if rinex3 and ln[:1].isalpha():
+            counts[ln[0]] += 1
+        elif not rinex3 and ln[:2].strip():
+            counts[system] += 1
+    return counts
+
+
+def _v3_fields(lines: list[str], start: int, n_lines: int) -> list[float]:
+    """Numbers of a RINEX 3 record (4 columns of 19 characters after the first line's epoch)."""
+    text = [lines[start][23:80]] + [ln[4:80] for ln in lines[start + 1:start + n_lines]]
+    vals = []
+    for part in text:
+        part = part.ljust(76)
+        vals += [float(part[i:i + 19].replace("D", "E")) if part[i:i + 19].strip() else np.nan
+                 for i in range(0, len(part.rstrip()), 19)]
+    return vals
+
+
+@pytest.fixture(scope="module")
+def mixed(berlin_dir):
+    """Records of the RINEX 3 mixed file (read once: georinex needs ~1.3 s for it)."""
+    return read_rinex_nav([berlin_dir / MIXED_NAV])
+
+
+# --------------------------------------------------------------------------- content
+
+@pytest.mark.parametrize(("name", "rinex3", "system"), [
+    ("brdc1580.16n", False, "G"), ("brdc1580.16g", False, "R"), (MIXED_NAV, True, ""),
+])
+def test_every_record_of_the_file_is_read(berlin_dir, name, rinex3, system):
+    records, _ = read_rinex_nav([berlin_dir / name])
+    got = collections.Counter(r.sat_id[0] for r in records)
+    assert got == _text_record_counts(berlin_dir / name, rinex3, system)
+
+
+def test_mixed_rinex3_file_has_all_four_systems(mixed):
+    records, _ = mixed
+    kinds = {(r.sat_id[0], type(r)) for r in records}
+    assert kinds == {("G", KeplerEphemeris), ("E", KeplerEphemeris), ("C", KeplerEphemeris), ("R", GlonassEphemeris)}
+
+
+def test_records_shared_by_two_files_are_kept_once(berlin_dir, mixed):
+    a, _ = read_rinex_nav([berlin_dir / "brdc1580.16n"])
+    b, _ = mixed
+    both, _ = read_rinex_nav([berlin_dir / "brdc1580.16n", berlin_dir / MIXED_NAV])
+    def ident(r):  # the same broadcast, whatever number of digits the writer used
+        return (r.sat_id, r.toe_gps_s, getattr(r, "iode", None), round(getattr(r, "tgd_s", 0.0) * 1e12))
+
+    shared = {ident(r) for r in a} & {ident(r) for r in b}
+    assert len(shared) > 200  # the two files overlap for most of the day
+    assert len(both) == len(a) + len(b) - len(shared)
+    twice, _ = read_rinex_nav([berlin_dir / "brdc1580.16n"] * 2)
+    assert twice == a
+
+
+def test_klobuchar_parameters_come_from_the_rinex2_header(berlin_dir):
+    _, iono = read_rinex_nav([berlin_dir / "brdc1580.16n"])
+    header = (berlin_dir / "brdc1580.16n").read_text().splitlines()[:10]
+    alpha = [float(x.replace("D", "E")) for x in next(h for h in header if "ION ALPHA" in h)[:60].split()]
+    beta = [float(x.replace("D", "E")) for x in next(h for h in header if "ION BETA" in h)[:60].split()]
+    assert iono is not None
+    assert iono.alpha == tuple(alpha) and iono.beta == tuple(beta)
+
+
+def test_mixed_file_without_ionosphere_header_gives_none(mixed):
+    _, iono = mixed
+    assert iono is None
+
+
+def test_glonass_tb_is_utc_plus_leap_seconds_and_state_in_metres(berlin_dir):
+    records, _ = read_rinex_nav([berlin_dir / "brdc1580.16g"])
+    r01 = min((r for r in records if r.sat_id == "R01"), key=lambda r: r.toe_gps_s)
+    # First R01 record: epoch 2016-06-06 00:15:00 UTC; GPS − UTC = 17 s (header LEAP SECONDS).
+    assert r01.toe_gps_s == gps_seconds(1900, 86400.0 + 900.0 + 17.0)
+    # RINEX: X = -0.655342626953D+04 km, clock bias (−τn) -0.142809003591D-03 s, slot 1.
+    assert r01.p_ecef_m[0] == pytest.approx(-6553426.26953, abs=1e-3)
+    assert r01.clk_bias_s == pytest.approx(-0.142809003591e-03, rel=1e-11)
+    assert r01.freq_slot == 1
+    assert 25.0e6 < np.linalg.norm(r01.p_ecef_m) < 26.0e6
+
+
+def test_beidou_times_are_bdt_plus_14_s(mixed):
+    records, _ = mixed
+    c01 = min((r for r in records if r.sat_id == "C01"), key=lambda r: r.toe_gps_s)
+    # "C01 2016 06 06 16 00 00" in BDT, toe 1.44e5 s of BDT week 544 (= GPS week 1900):
+    # 14 s later in GPS time.
+    assert c01.toc_gps_s == gps_seconds(1900, 144014.0)
+    assert c01.toe_gps_s == gps_seconds(1900, 144014.0)
+
+
+def test_galileo_group_delay_matches_the_clock_of_each_message(berlin_dir, mixed):
+    # I/NAV clocks refer to E1/E5b (use BGD(E1,E5b)), F/NAV to E1/E5a (use BGD(E1,E5a)).
+    records, _ = mixed
+    ours = {(r.sat_id, r.toc_gps_s, r.af0_s): r.tgd_s for r in records if r.sat_id[0] == "E"}
+    lines = _body(berlin_dir / MIXED_NAV)
+    n_checked = collections.Counter()
+    for i, ln in enumerate(lines):
+        if ln[:1] != "E":
+            continue
+        v = _v3_fields(lines, i, 8)
+        y, mo, d, h, mi, s = (int(x) for x in ln[4:23].split())
+        toc = (dt.datetime(y, mo, d, h, mi, s) - GPS_EPOCH).total_seconds()
+        fnav = int(v[20]) & 0x100 != 0
+        assert ours[(ln[:3], toc, v[0])] == (v[25] if fnav else v[26])
+        n_checked[fnav] += 1
+    assert n_checked[True] > 10 and n_checked[False] > 10
+
+
+def test_toe_in_the_next_week_than_toc_is_rolled_over(berlin_dir, tmp_path):
+    # A record sent just before the week boundary: toc Sat 23:59:44 (week 1900), toe = 0 s of
+    # week 1901, but the writer put toc's week (1900) in the record. Built from a real record.
+    lines = (berlin_dir / "brdc1580.16n").read_text().splitlines()
+    end = next(i for i, ln in enumerate(lines) if "END OF HEADER" in ln)
+    rec = lines[end + 1:end + 9]
+    rec[0] = " 1 16  6 11 23 59 44.0" + rec[0][22:]
+    rec[3] = rec[3][:3] + " 0.000000000000D+00" + rec[3][22:]
+    assert float(rec[5][41:60].replace("D", "E")) == 1900.0
+    path = tmp_path / "rollover.16n"
+    path.write_text("\n".join(lines[:end + 1] + rec) + "\n")
+    (r,), _ = read_rinex_nav([path])
+    assert r.toc_gps_s == gps_seconds(1900, 604784.0)
+    assert r.toe_gps_s == gps_seconds(1901, 0.0)
+
+
+def test_repeated_rinex2_record_keeps_its_satellite(berlin_dir, tmp_path):
+    # Receiver-written RINEX 2 files repeat ephemerides; georinex alone would drop G01 entirely.
+    lines = (berlin_dir / "brdc1580.16n").read_text().splitlines()
+    end = next(i for i, ln in enumerate(lines) if "END OF HEADER" in ln) + 1
+    g01, g02 = lines[end:end + 8], lines[end + 8:end + 16]
+    path = tmp_path / "repeat.16n"
+    path.write_text("\n".join(lines[:end] + g01 + g02 + g01) + "\n")
+    records, _ = read_rinex_nav([path])
+    assert [r.sat_id for r in records] == ["G01", "G02"]
+
+
+# --------------------------------------------------------------------------- failures
+
+def _truncate(src: Path, dst: Path, n_records: int, lines_per_record: int) -> Path:
+    """Copy the header and ``n_records`` records, then half a record cut inside a line."""
+    lines = src.read_text().splitlines()
+    end = next(i for i, ln in enumerate(lines) if "END OF HEADER" in ln) + 1
+    cut = end + n_records * lines_per_record + 2
+    dst.write_text("\n".join(lines[:cut] + [lines[cut][:31]]) + "\n")
+    return dst
+
+
+@pytest.mark.parametrize("case", [
+    "truncated_rinex2_gps", "truncated_rinex2_glonass", "truncated_rinex3", "rinex3_bad_number",
+    "garbage_text", "empty_file", "observation_file", "missing_file",
+])
+def test_bad_input_raises_input_error_with_one_line_naming_the_file(berlin_dir, tmp_path, case):
+    if case == "truncated_rinex2_gps":
+        path = _truncate(berlin_dir / "brdc1580.16n", tmp_path / "t.16n", 20, 8)
+    elif case == "truncated_rinex2_glonass":
+        path = _truncate(berlin_dir / "brdc1580.16g", tmp_path / "t.16g", 20, 4)
+    elif case == "truncated_rinex3":
+        path = _truncate(berlin_dir / MIXED_NAV, tmp_path / "t.rnx", 7, 8)  # cut inside a record
+    elif case == "rinex3_bad_number":
+        lines = (berlin_dir / MIXED_NAV).read_text().splitlines()
+        end = next(i for i, ln in enumerate(lines) if "END OF HEADER" in ln) + 1
+        lines[end + 2] = lines[end + 2][:4] + "   not-a-number!!!" + lines[end + 2][22:]
+        path = tmp_path / "bad.rnx"
+        path.write_text("\n".join(lines) + "\n")
+    elif case == "garbage_text":
+        path = tmp_path / "garbage.16n"
+        path.write_text("this is not\na navigation file\n")
+    elif case == "empty_file":
+        path = tmp_path / "empty.16n"
+        path.write_text("")
+    elif case == "observation_file":
+        path = berlin_dir / "Berlin_Potsdamer_Platz.obs"
+    else:
+        path = tmp_path / "does_not_exist.16n"
+    with pytest.raises(InputError) as info:
+        read_rinex_nav([path])
+    msg = str(info.value)
+    assert path.name in msg and "\n" not in msg
