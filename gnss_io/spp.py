@@ -19,7 +19,7 @@ residuals) are kept: the gates and the smoother read them from :class:`SppSoluti
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import pymap3d
@@ -68,7 +68,9 @@ class SppSolution:
     """Per-epoch solutions ``(E, ...)`` and per-observation products ``(N, ...)``.
 
     Per observation arrays are aligned with the rows of the ObservationTable that was
-    solved; rows not used (other signals, masked, no ephemeris) hold NaN residuals.
+    solved. Satellite states, geometry and corrections are computed for the candidate rows
+    (each satellite's preferred single-frequency signal, selected systems, valid ephemeris;
+    ``sat_valid``) and are NaN elsewhere; ``residual_m`` is finite only where ``used``.
     ``pr_corrected_m`` = ρ + c·dt_sat − I − T: the pseudorange a factor with satellite clock 0
     and no atmosphere expects (geometric range + Sagnac + receiver clock).
     """
@@ -121,8 +123,7 @@ def solve_spp(obs: ObservationTable, ephemerides: EphemerisTable, iono: Klobucha
     candidate = (primary_signal_mask(obs.sat_id, obs.signal, ep) & np.isin(system, config.systems)
                  & np.isfinite(obs.pr_m) & (obs.pr_m > 1e6))
 
-    sat = transmit_states(ephemerides, obs.sat_id, t_rx, np.where(candidate, obs.pr_m, 2.0e7))
-    sat = _clock_for_signal(sat, obs)
+    sat = _candidate_states(ephemerides, obs, t_rx, candidate)
     candidate &= sat.valid
     cn0 = obs.cn0_dbhz
     if config.cn0_mask_dbhz > 0:
@@ -230,12 +231,24 @@ def solve_spp(obs: ObservationTable, ephemerides: EphemerisTable, iono: Klobucha
     )
 
 
-def _clock_for_signal(sat: SatelliteStates, obs: ObservationTable) -> SatelliteStates:
-    """Satellite clock of each row's own signal: add back the group delay where it does not apply."""
-    no_tgd = ~applies_broadcast_group_delay(obs.sat_id, obs.signal)
-    if not no_tgd.any():
-        return sat
-    return replace(sat, clk_s=np.where(no_tgd, sat.clk_s + sat.tgd_s, sat.clk_s))
+def _candidate_states(ephemerides: EphemerisTable, obs: ObservationTable, t_rx: NDArray,
+                      candidate: NDArray[np.bool_]) -> SatelliteStates:
+    """Transmit-time states of the candidate rows (NaN/invalid elsewhere), with each row's
+    satellite clock for its own signal (group delay added back where it does not apply)."""
+    idx = np.flatnonzero(candidate)
+    sub = transmit_states(ephemerides, obs.sat_id[idx], t_rx[idx], obs.pr_m[idx])
+    no_tgd = ~applies_broadcast_group_delay(obs.sat_id[idx], obs.signal[idx])
+    clk = np.where(no_tgd, sub.clk_s + sub.tgd_s, sub.clk_s)
+    n = obs.n_obs
+
+    def scatter(values: NDArray, fill) -> NDArray:
+        out = np.full((n, *values.shape[1:]), fill, dtype=values.dtype)
+        out[idx] = values
+        return out
+
+    return SatelliteStates(scatter(sub.p_ecef_m, np.nan), scatter(sub.v_ecef_mps, np.nan), scatter(clk, np.nan),
+                           scatter(sub.clk_drift_sps, np.nan), scatter(sub.valid, False),
+                           scatter(sub.t_gps_s, np.nan), scatter(sub.tgd_s, np.nan))
 
 
 def _geometry_and_corrections(p_rx, p_sat, cand, t_epoch, iono, config, rows):

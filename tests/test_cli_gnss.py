@@ -25,10 +25,12 @@ def berlin_log(berlin_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Pa
 
 
 def _one_error_line(capsys: pytest.CaptureFixture, prog: str) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
+    text = capsys.readouterr().err
+    assert "Traceback" not in text
+    # progress bars may share stderr; the diagnosis itself is exactly one line
+    err = [ln for ln in text.splitlines() if ln.startswith(f"{prog}:")]
+    assert len(err) == 1, text
     assert err[0].startswith(f"{prog}: error: ")
-    assert "Traceback" not in err[0]
     return err[0]
 
 
@@ -116,3 +118,40 @@ def test_help_has_examples(capsys: pytest.CaptureFixture) -> None:
             main(["--help"])
         assert e.value.code == 0
         assert "examples:" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("case", ["garbage", "truncated_header", "empty"])
+def test_convert_bad_ubx(case: str, walk_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    bad = tmp_path / "bad.ubx"
+    data = (walk_dir / "gnss_1730.ubx").read_bytes()
+    bad.write_bytes({"garbage": bytes(range(256)) * 100, "truncated_header": data[:5], "empty": b""}[case])
+    out = tmp_path / "out.mcap"
+    assert convert_main(["ubx", str(bad), "-o", str(out)]) == 1
+    _one_error_line(capsys, "fgo-convert")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("case", ["truncated_rows", "not_smartloc"])
+def test_convert_bad_smartloc(case: str, berlin_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    text = (berlin_dir / "nlos_labels_rxm_rawx_first60s.csv").read_text()
+    bad = tmp_path / "bad.csv"
+    if case == "truncated_rows":
+        cut = text[: len(text) // 2]
+        bad.write_text(cut[: cut.rfind(";", 0, len(cut) - 50)])  # last row cut in the middle
+    else:
+        bad.write_text("a;b;c\n1;2;3\n")
+    out = tmp_path / "out.mcap"
+    assert convert_main(["smartloc", str(bad), "--nav", str(berlin_dir / "brdc1580.16n"), "-o", str(out)]) == 1
+    _one_error_line(capsys, "fgo-convert")
+    assert not out.exists()
+
+
+def test_smartloc_converts_with_labels(berlin_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "labels.mcap"
+    assert convert_main(["smartloc", str(berlin_dir / "nlos_labels_rxm_rawx_first60s.csv"), "--nav",
+                         str(berlin_dir / "brdc1580.16n"), "--nav", str(berlin_dir / "brdc1580.16g"),
+                         "-o", str(out)]) == 0
+    log = read_log(out)
+    assert log.labels is not None and len(log.labels) == 4355
+    assert int((log.labels.nlos == 1).sum()) == 2574
+    assert log.truth is not None and len(log.truth) == 285
