@@ -21,6 +21,10 @@ from gnss_io.types import GPS_UNIX_OFFSET_S, ObservationTable
 
 __all__ = ["read_rinex_obs", "RINEX2_SIGNALS"]
 
+# Epoch lines: RINEX 2 (1X,I2.2,4(1X,I2),F11.7,2X,I1) and RINEX 3 ("> " I4, 4(1X,I2.2), F11.7, 2X, I1)
+_EPOCH_V2 = re.compile(rb"^ (\d\d) ([ \d]\d) ([ \d]\d) ([ \d]\d) ([ \d]\d) ?([ \d]\d\.\d{7})  [01]", re.M)
+_EPOCH_V3 = re.compile(rb"^> (\d{4}) (\d\d) (\d\d) (\d\d) (\d\d) ?([ \d]\d\.\d{7})  [01]", re.M)
+
 logger = logging.getLogger(__name__)
 
 #: RINEX 2 pseudorange code -> RINEX 3 signal (band + attribute)
@@ -65,7 +69,7 @@ def read_rinex_obs(path: Path, *, glonass_slots: dict[str, int] | None = None) -
 
     # datetime64 of GPS calendar time -> GPS seconds (no leap seconds: it is already GPST)
     t_unix_ns = ds["time"].values.astype("datetime64[ns]").astype(np.int64)
-    epoch_t = (t_unix_ns - int(GPS_UNIX_OFFSET_S) * 1_000_000_000) / 1e9
+    epoch_t = _exact_epoch_times(path, (t_unix_ns - int(GPS_UNIX_OFFSET_S) * 1_000_000_000) / 1e9)
     if time_system == "BDT":
         epoch_t = epoch_t + 14.0
     sv = ds["sv"].values.astype("<U3")
@@ -136,3 +140,29 @@ def read_rinex_obs(path: Path, *, glonass_slots: dict[str, int] | None = None) -
     )
     logger.info("%s: %d epochs, %d observations", path.name, table.n_epochs, table.n_obs)
     return table
+
+
+def _exact_epoch_times(path: Path, t_georinex_gps_s: np.ndarray) -> np.ndarray:
+    """Replace georinex's epoch times (it truncates them to whole milliseconds) with the
+    epoch lines' own seconds (0.1 µs resolution), matched within that millisecond.
+
+    A 5 Hz receiver reports epochs such as 42.3999998 s: truncated to 42.399 s the satellites
+    would be placed 1 ms early (up to ~1.6 m of position error at 800 m/s range rate).
+    """
+    try:
+        text = path.read_bytes()
+    except OSError:
+        return t_georinex_gps_s
+    rows = _EPOCH_V3.findall(text) or _EPOCH_V2.findall(text)
+    if not rows:
+        return t_georinex_gps_s
+    a = np.array([[float(v) for v in r] for r in rows], dtype=np.float64)
+    year = a[:, 0].astype(int)
+    year = np.where(year < 80, year + 2000, np.where(year < 100, year + 1900, year))
+    days = (np.array([f"{y:04d}-{int(m):02d}-{int(d):02d}" for y, m, d in zip(year, a[:, 1], a[:, 2])],
+                     dtype="datetime64[D]") - np.datetime64("1980-01-06", "D")).astype(np.int64)
+    t_exact = np.unique(days * 86400.0 + a[:, 3] * 3600.0 + a[:, 4] * 60.0 + a[:, 5])
+    idx = np.clip(np.searchsorted(t_exact, t_georinex_gps_s - 1e-6), 0, len(t_exact) - 1)
+    d = t_exact[idx] - t_georinex_gps_s
+    match = (d > -1e-6) & (d < 1e-3 + 1e-6)
+    return np.where(match, t_exact[idx], t_georinex_gps_s)
