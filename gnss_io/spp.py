@@ -325,9 +325,10 @@ def _solve_velocity(obs, sat, used, p_rx, ep, col, n_ep, s_max, sigma_pad):
     diff = p_sat - p[:, None, :]
     rng = np.linalg.norm(diff, axis=2)
     los = diff / np.where(rng > 0, rng, 1.0)[..., None]
-    # Sagnac rate from the satellite's motion (RTKLIB's resdop without the receiver-velocity
-    # terms, which are ~1e-6 m/s for a car and would make the problem non-linear).
-    sag_rate = OMEGA_EARTH_RADPS / SPEED_OF_LIGHT_MPS * (v_sat[..., 1] * p[:, None, 0] - v_sat[..., 0] * p[:, None, 1])
+    # Sagnac rate: the time derivative of the range's Sagnac term ω/c·(x_s·y_r − y_s·x_r) for
+    # the satellite's motion, as GTSAM's DopplerFactorArm and the simulator model it (RTKLIB's
+    # resdop has the opposite sign, ~1e-2 m/s apart). The receiver-velocity part is ~1e-6 m/s.
+    sag_rate = OMEGA_EARTH_RADPS / SPEED_OF_LIGHT_MPS * (v_sat[..., 0] * p[:, None, 1] - v_sat[..., 1] * p[:, None, 0])
     pred_sat = np.einsum("esk,esk->es", los, v_sat) + sag_rate
     res = np.where(use, meas - pred_sat, 0.0)
     H = np.concatenate([-los, np.ones((n_ep, s_max, 1))], axis=2)

@@ -1,0 +1,1 @@
+"""Urban-canyon scenario simulator: writes labelled logs in the fgo MCAP format (``fgo-sim``)."""
