@@ -104,3 +104,19 @@ def test_doppler_velocity_follows_the_reference(berlin) -> None:
     # velocity km/s. Urban multipath on Doppler and a 5 Hz finite-difference reference leave
     # ~1 m/s (measured median 1.1 m/s).
     assert np.nanmedian(err) < 2.0
+
+
+def test_simulated_open_sky_fix_and_velocity() -> None:
+    """The whole chain on a simulated log: simulator -> ephemerides -> SPP."""
+    from gnss_io.sim.scenario import SimConfig, simulate
+
+    log = simulate(SimConfig(preset="open_sky", duration_s=60, seed=3)).log
+    sol = solve_spp(log.obs, EphemerisTable.from_records(log.ephemerides), log.iono)
+    stats = error_stats_m(horizontal_errors_m(sol.t_gps_s, sol.p_ecef_m, log.truth))
+    # Open sky, ~30 satellites with metre-level code noise and residual atmosphere: sub-metre to
+    # metre horizontally (the truth is the IMU, 0.3 m behind the antenna).
+    assert stats.h_rmse_m < 1.5
+    v_ref = np.column_stack([np.interp(sol.t_gps_s, log.truth.t_gps_s, log.truth.v_ecef_mps[:, k]) for k in range(3)])
+    # Doppler noise ~0.1 m/s per satellite averaged over ~30: centimetres per second; a wrong
+    # Sagnac-rate sign would still pass (1e-2 m/s), a wrong Doppler sign or wavelength would not.
+    assert np.nanmedian(np.linalg.norm(sol.v_ecef_mps - v_ref, axis=1)) < 0.05
