@@ -149,6 +149,9 @@ def solve_spp(obs: ObservationTable, ephemerides: EphemerisTable, iono: Klobucha
     cand_pad[ep, col] = ok_sys
     cn0_pad = np.full((n_ep, s_max), np.nan)
     cn0_pad[ep, col] = cn0
+    # Klobuchar scales with (f_L1/f)^2: GLONASS G1 and BeiDou B1I/B3I differ from L1.
+    freq_pad = np.full((n_ep, s_max), 1575.42e6)
+    freq_pad[ep, col] = np.where(np.isfinite(obs.freq_hz), obs.freq_hz, 1575.42e6)
 
     x = np.zeros((n_ep, n_x))
     use = cand_pad.copy()
@@ -166,7 +169,7 @@ def solve_spp(obs: ObservationTable, ephemerides: EphemerisTable, iono: Klobucha
         stale = geometry_known & (np.linalg.norm(p_rx - p_geometry, axis=1) > 1.0)
         if stale.any():
             el_new, az_new, iono_new, tropo_new = _geometry_and_corrections(
-                p_rx, p_sat, cand_pad, obs.epoch_t_gps_s, iono, config, stale)
+                p_rx, p_sat, cand_pad, freq_pad, obs.epoch_t_gps_s, iono, config, stale)
             el[stale], az[stale] = el_new[stale], az_new[stale]
             iono_pad[stale], tropo_pad[stale] = iono_new[stale], tropo_new[stale]
             p_geometry[stale] = p_rx[stale]
@@ -189,7 +192,7 @@ def solve_spp(obs: ObservationTable, ephemerides: EphemerisTable, iono: Klobucha
 
     # Final residuals at the solution.
     p_rx = x[:, :3]
-    el, az, iono_pad, tropo_pad = _geometry_and_corrections(p_rx, p_sat, cand_pad, obs.epoch_t_gps_s, iono,
+    el, az, iono_pad, tropo_pad = _geometry_and_corrections(p_rx, p_sat, cand_pad, freq_pad, obs.epoch_t_gps_s, iono,
                                                             config, np.ones(n_ep, dtype=bool))
     use = cand_pad & (el >= np.deg2rad(config.elevation_mask_deg))
     rng = np.linalg.norm(p_sat - p_rx[:, None, :], axis=2)
@@ -251,7 +254,7 @@ def _candidate_states(ephemerides: EphemerisTable, obs: ObservationTable, t_rx: 
                            scatter(sub.t_gps_s, np.nan), scatter(sub.tgd_s, np.nan))
 
 
-def _geometry_and_corrections(p_rx, p_sat, cand, t_epoch, iono, config, rows):
+def _geometry_and_corrections(p_rx, p_sat, cand, freq, t_epoch, iono, config, rows):
     """Elevation, azimuth and atmospheric delays on the padded grid, for epochs in ``rows``."""
     n_ep, s_max = cand.shape
     el = np.full((n_ep, s_max), np.pi / 2)
@@ -267,7 +270,7 @@ def _geometry_and_corrections(p_rx, p_sat, cand, t_epoch, iono, config, rows):
     el[k, s], az[k, s] = e, a
     lat, lon, h = pymap3d.ecef2geodetic(rx[:, 0], rx[:, 1], rx[:, 2], deg=False)
     if config.use_ionosphere and iono is not None:
-        iono_d[k, s] = klobuchar_delay_m(iono, lat, lon, e, a, t_epoch[k], np.full(k.size, 1575.42e6))
+        iono_d[k, s] = klobuchar_delay_m(iono, lat, lon, e, a, t_epoch[k], freq[k, s])
     if config.use_troposphere:
         tropo_d[k, s] = saastamoinen_delay_m(lat, h, e)
     return el, az, iono_d, tropo_d

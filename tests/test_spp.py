@@ -52,7 +52,7 @@ def _noise_free(log, epochs: int, clock_m: dict[str, float]) -> tuple[Observatio
         tau = rng / SPEED_OF_LIGHT_MPS
     el, az = elevation_azimuth_rad(p_rx, st.p_ecef_m)
     lat, lon, h = pymap3d.ecef2geodetic(p_rx[:, 0], p_rx[:, 1], p_rx[:, 2], deg=False)
-    atmo = klobuchar_delay_m(log.iono, lat, lon, el, az, t_rx, np.full(sub.n_obs, 1575.42e6)) + \
+    atmo = klobuchar_delay_m(log.iono, lat, lon, el, az, t_rx, sub.freq_hz) + \
         saastamoinen_delay_m(lat, h, el)
     pr = rng + b - SPEED_OF_LIGHT_MPS * st.clk_s + atmo
     cols = {c: getattr(sub, c) for c in OBS_COLUMNS}

@@ -1,0 +1,204 @@
+"""``fgo-run``: parse arguments, build a config, run gate + smoother on a log, write and show results."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from gnss_io.cli_support import prepare_output_dir, run_cli
+from gnss_io.errors import InputError
+
+__all__ = ["main", "build_parser", "RunConfig", "run_pipeline"]
+
+logger = logging.getLogger(__name__)
+
+_EXAMPLES = """examples:
+  fgo-run --gate passthrough sim_open_sky.mcap --out out/open_sky --save out/open_sky.rrd
+  fgo-run --gate raim berlin.mcap --out out/berlin_raim --no-viewer
+  fgo-run --gate passthrough --robust cauchy berlin.mcap --out out/berlin_cauchy --no-viewer
+  fgo-run --gate oracle deep_urban.mcap --out out/deep_oracle --solver batch --no-viewer
+  fgo-run --gate attn_lstm --model gate/models/attn_lstm.pt --weighting predicted deep.mcap --out out/deep_attn
+
+outputs (in --out):
+  trajectory.csv  per epoch: time, antenna lat/lon/h and ECEF, body ECEF, velocity ENU, clocks,
+                  satellites offered/kept, source (fgo, or spp before the smoother started), h_err_m
+  excluded.csv    per observation the gate excluded: time, satellite, signal, el, az, C/N0,
+                  post-fit residual, p_nlos and predicted sigma when the gate gives them
+  summary.json    gate, epochs, wall_s, epochs_per_s, realtime_factor, n_obs, n_excluded and,
+                  with a reference in the log, h_rmse_m, h_p50_m, h_p95_m, h_max_m, diverged
+                  (horizontal error > 30 m for more than 3 s; see docs/fgo.md)
+"""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything ``fgo-run`` was asked to do (built once from the arguments)."""
+
+    log_path: Path
+    gate: str
+    gate_params: tuple[tuple[str, object], ...] = ()
+    out_dir: Path | None = None
+    save_rrd: Path | None = None
+    viewer: bool = True
+    force: bool = False
+    progress: bool = True
+    fgo: object = None  # fgo.smoother.FgoConfig (imported lazily: keeps --help fast)
+    settings: dict = field(default_factory=dict)
+
+    @staticmethod
+    def from_args(args: argparse.Namespace) -> "RunConfig":
+        from fgo.noise import ObservationNoise, RobustKernel, Weighting
+        from fgo.smoother import FgoConfig, SmootherConfig, SolverKind
+
+        if args.lag <= 0:
+            raise InputError(f"--lag: must be positive, got {args.lag}")
+        if args.update_every < 0:
+            raise InputError(f"--update-every: must be >= 0, got {args.update_every}")
+        params: list[tuple[str, object]] = []
+        if args.model is not None:  # a path or a shipped model's name: the gate resolves it
+            params.append(("model", args.model))
+        for item in args.gate_arg:
+            if "=" not in item:
+                raise InputError(f"--gate-arg: expected KEY=VALUE, got {item!r}")
+            k, v = item.split("=", 1)
+            params.append((k.strip(), _parse_value(v.strip())))
+        if args.pr_sigma <= 0:
+            raise InputError(f"--pr-sigma: must be positive, got {args.pr_sigma}")
+        noise = ObservationNoise(robust=RobustKernel(args.robust), robust_k=args.robust_k,
+                                 weighting=Weighting(args.weighting), elevation_mask_deg=args.elevation_mask_deg,
+                                 pr_sigma_zenith_m=args.pr_sigma)
+        smoother = SmootherConfig(lag_s=args.lag, solver=SolverKind(args.solver), update_every_s=args.update_every)
+        fgo = FgoConfig(smoother=smoother, obs=noise, use_imu=not args.no_imu, use_odometry=not args.no_odometry,
+                        use_doppler=not args.no_doppler)
+        settings = {"solver": args.solver, "lag_s": args.lag, "update_every_s": args.update_every,
+                    "robust": args.robust, "robust_k": noise.kernel_width if args.robust != "none" else None,
+                    "weighting": args.weighting, "elevation_mask_deg": args.elevation_mask_deg,
+                    "pr_sigma_zenith_m": args.pr_sigma,
+                    "use_imu": not args.no_imu, "use_odometry": not args.no_odometry,
+                    "use_doppler": not args.no_doppler,
+                    "gate_params": {k: str(v) for k, v in params}}
+        return RunConfig(log_path=args.log, gate=args.gate, gate_params=tuple(params), out_dir=args.out,
+                         save_rrd=args.save, viewer=not args.no_viewer, force=args.force,
+                         progress=not args.no_progress, fgo=fgo, settings=settings)
+
+
+def _parse_value(text: str) -> object:
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    return text
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fgo-run", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Tightly coupled GNSS(/INS) factor-graph smoother with a pluggable observation gate "
+                    "(docs/fgo.md).", epilog=_EXAMPLES)
+    p.add_argument("log", type=Path, help="fgo MCAP log (fgo-convert / fgo-sim output)")
+    p.add_argument("--gate", required=True, metavar="NAME",
+                   help="observation gate: passthrough, raim, oracle, or a learned gate (attn_lstm, lstm, svm, xgboost)")
+    p.add_argument("--model", metavar="PATH", help="model file (or shipped model name) of a learned gate")
+    p.add_argument("--gate-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="gate parameter, e.g. p_false_alarm=1e-4 for raim (repeatable)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="write trajectory.csv, excluded.csv, summary.json here")
+    p.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the Rerun recording to this file")
+    p.add_argument("--no-viewer", action="store_true", help="without --save: do not spawn a Rerun viewer")
+    p.add_argument("--lag", type=float, default=5.0, metavar="S", help="fixed-lag window, s (default %(default)s)")
+    p.add_argument("--solver", choices=("incremental", "ifl", "batch"), default="incremental",
+                   help="incremental: fixed-lag on ISAM2 (default); ifl: gtsam.IncrementalFixedLagSmoother; "
+                        "batch: the same pass, then Levenberg-Marquardt over the whole graph")
+    p.add_argument("--update-every", type=float, default=1.0, metavar="S",
+                   help="smoother update interval, s (0: every epoch; default %(default)s)")
+    p.add_argument("--robust", choices=("none", "huber", "cauchy"), default="none",
+                   help="M-estimator on the GNSS factors (default %(default)s)")
+    p.add_argument("--robust-k", type=float, default=None, metavar="K",
+                   help="kernel width in sigmas (default 1.345 Huber, 1.0 Cauchy)")
+    p.add_argument("--weighting", choices=("model", "predicted"), default="model",
+                   help="pseudorange sigma from the elevation/C/N0 model, or the gate's predicted error")
+    p.add_argument("--pr-sigma", type=float, default=3.0, metavar="M",
+                   help="pseudorange sigma at zenith and high C/N0 when the receiver reports none, m "
+                        "(default %(default)s; grows as 1/sin(el) and with low C/N0)")
+    p.add_argument("--elevation-mask-deg", type=float, default=10.0)
+    p.add_argument("--no-imu", action="store_true", help="ignore /imu (constant-velocity model)")
+    p.add_argument("--no-odometry", action="store_true", help="ignore /odometry")
+    p.add_argument("--no-doppler", action="store_true", help="do not use Doppler")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    return p
+
+
+def run_pipeline(cfg: RunConfig) -> dict:
+    """Read the log, run, write the outputs, log to Rerun; returns the summary dict."""
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.table import Table
+
+    from fgo.run import check_log, run_fgo
+    from fgo.summary import OUTPUT_FILES, run_errors_m, summarize, write_outputs
+    from gate.base import make_gate
+    from gnss_io.log import read_log
+
+    console = Console(stderr=True)
+    gate = make_gate(cfg.gate, **dict(cfg.gate_params))
+    out = prepare_output_dir(cfg.out_dir, OUTPUT_FILES, force=cfg.force) if cfg.out_dir is not None else None
+    if cfg.save_rrd is not None:
+        if cfg.save_rrd.exists() and not cfg.force:
+            raise InputError(f"{cfg.save_rrd}: exists (use --force to overwrite)")
+        if not cfg.save_rrd.parent.is_dir():
+            raise InputError(f"{cfg.save_rrd.parent}: folder for --save does not exist")
+    t0 = time.perf_counter()
+    log = read_log(cfg.log_path)
+    read_s = time.perf_counter() - t0
+    check_log(log, gate, path=str(cfg.log_path))
+
+    show = cfg.progress and sys.stderr.isatty()
+    with Progress(TextColumn(f"fgo-run {gate.name}"), BarColumn(), TextColumn("{task.completed}/{task.total} epochs"),
+                  TimeRemainingColumn(), console=console, transient=True, disable=not show) as bar:
+        task = bar.add_task("run", total=log.obs.n_epochs)
+        result = run_fgo(log, gate, cfg.fgo, path=str(cfg.log_path),
+                         progress=lambda done, total: bar.update(task, completed=done))
+    summary = summarize(result, log, log_path=str(cfg.log_path), settings=cfg.settings)
+    summary["read_s"] = read_s
+    if out is not None:
+        write_outputs(out, result, log, summary)
+    if cfg.save_rrd is not None or cfg.viewer:
+        from evaluation.rerun_view import log_run
+
+        err, _ = run_errors_m(result, log)
+        log_run(result, log, err, save=cfg.save_rrd, spawn=cfg.viewer)
+
+    tab = Table(title=f"fgo-run {cfg.log_path.name} --gate {gate.name}")
+    tab.add_column("metric")
+    tab.add_column("value", justify="right")
+    for k in ("epochs", "epochs_fgo", "n_obs", "n_excluded", "wall_s", "epochs_per_s", "realtime_factor",
+              "h_rmse_m", "h_p50_m", "h_p95_m", "h_max_m", "diverged", "resets"):
+        if k in summary:
+            v = summary[k]
+            tab.add_row(k, f"{v:.2f}" if isinstance(v, float) else str(v))
+    console.print(tab)
+    if out is not None:
+        console.print(f"wrote {out}/trajectory.csv, excluded.csv, summary.json")
+    if cfg.save_rrd is not None:
+        console.print(f"wrote {cfg.save_rrd}")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``fgo-run`` (console script ``fgo-run = "fgo.cli:main"``)."""
+    args = build_parser().parse_args(argv)
+    return run_cli("fgo-run", lambda: run_pipeline(RunConfig.from_args(args)), debug=args.debug,
+                   verbose=args.verbose)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

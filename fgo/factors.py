@@ -1,0 +1,350 @@
+"""Factor construction: navigation frame, GNSS factors, clock model, IMU and motion models.
+
+Everything here is a native GTSAM factor (C++ evaluation); Python only constructs them.
+GTSAM has no vectorised constructor, so building an epoch's factors is one constructor call
+per observation; all arithmetic feeding them (sigmas, wavelengths, time intervals) is done
+on whole arrays beforehand.
+
+Frames: the navigation frame is ENU at an origin (the first single-point fix); poses are
+``T_nav_body`` with body = IMU, forward-left-up; ``ecef_T_nav`` maps navigation to ECEF.
+Units: GTSAM's GNSS factors take receiver clock biases in **seconds** and Doppler in Hz
+(range rate = −λ·D); clock states are therefore in seconds and drift in s/s.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+import pymap3d
+from numpy.typing import NDArray
+
+from fgo.keys import ZERO_BIAS_KEY, ZERO_CLOCK_KEY, EpochKeys
+from fgo.noise import ClockNoise, ImuNoise, MotionNoise, ObservationNoise, observation_models
+from gnss_io.types import OdometrySamples
+
+__all__ = [
+    "NavFrame",
+    "add_pseudorange_factors",
+    "add_doppler_factors",
+    "zero_clock_prior",
+    "clock_dynamics_factors",
+    "imu_params",
+    "preintegrate_imu",
+    "ImuGrid",
+    "cv_params",
+    "constant_velocity_factor",
+    "level_factor",
+    "odometry_increment",
+    "odometry_factor",
+    "level_attitude_rad",
+    "normal_gravity_mps2",
+]
+
+logger = logging.getLogger(__name__)
+
+_UP = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
+
+
+@dataclass(frozen=True)
+class NavFrame:
+    """ENU navigation frame at ``origin_ecef_m`` (geodetic ``lat0_rad``, ``lon0_rad``, ``h0_m``)."""
+
+    origin_ecef_m: NDArray[np.float64]
+    lat0_rad: float
+    lon0_rad: float
+    h0_m: float
+    R_ecef_nav: NDArray[np.float64]
+    ecef_T_nav: gtsam.Pose3  # the same transform as a GTSAM pose (what the GNSS factors take)
+
+    @staticmethod
+    def at(origin_ecef_m: NDArray) -> "NavFrame":
+        o = np.asarray(origin_ecef_m, dtype=np.float64).reshape(3)
+        lat, lon, h = pymap3d.ecef2geodetic(o[0], o[1], o[2], deg=False)
+        sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
+        # Columns: east, north, up unit vectors in ECEF.
+        R = np.array([[-so, -sl * co, cl * co],
+                      [co, -sl * so, cl * so],
+                      [0.0, cl, sl]])
+        return NavFrame(o, float(lat), float(lon), float(h), R, gtsam.Pose3(gtsam.Rot3(R), o))
+
+    def to_ecef(self, p_nav_m: NDArray) -> NDArray[np.float64]:
+        """(N, 3) or (3,) navigation-frame points -> ECEF, m."""
+        return np.asarray(p_nav_m) @ self.R_ecef_nav.T + self.origin_ecef_m
+
+    def to_nav(self, p_ecef_m: NDArray) -> NDArray[np.float64]:
+        """(N, 3) or (3,) ECEF points -> navigation frame, m."""
+        return (np.asarray(p_ecef_m) - self.origin_ecef_m) @ self.R_ecef_nav
+
+    def vec_to_ecef(self, v_nav: NDArray) -> NDArray[np.float64]:
+        return np.asarray(v_nav) @ self.R_ecef_nav.T
+
+    def vec_to_nav(self, v_ecef: NDArray) -> NDArray[np.float64]:
+        return np.asarray(v_ecef) @ self.R_ecef_nav
+
+
+# --------------------------------------------------------------------------- GNSS factors
+
+def add_pseudorange_factors(graph: gtsam.NonlinearFactorGraph, pose_key: int, clock_keys: list[int],
+                            pr_corrected_m: NDArray, sat_p_ecef_m: NDArray, sigma_m: NDArray,
+                            lever_body_m: NDArray, frame: NavFrame, noise: ObservationNoise) -> None:
+    """One ``PseudorangeFactorArm`` per row.
+
+    ``pr_corrected_m`` (n,) already holds + c·dt_sat − iono − tropo, so the factors get a
+    satellite clock of 0; ``clock_keys`` (n,) names each row's receiver clock (seconds).
+    """
+    T = frame.ecef_T_nav
+    lever = np.asarray(lever_body_m, dtype=np.float64)
+    models = observation_models(sigma_m, noise)
+    for key, rho, sat, model in zip(clock_keys, pr_corrected_m.tolist(), sat_p_ecef_m, models):
+        graph.add(gtsam.PseudorangeFactorArm(pose_key, key, rho, sat, lever, T, 0.0, model))
+
+
+def add_doppler_factors(graph: gtsam.NonlinearFactorGraph, keys: EpochKeys, doppler_hz: NDArray,
+                        wavelength_m: NDArray, sat_p_ecef_m: NDArray, sat_v_ecef_mps: NDArray,
+                        sat_clk_drift_sps: NDArray, rx_nominal_ecef_m: NDArray, lever_body_m: NDArray,
+                        omega_body_radps: NDArray, sigma_mps: NDArray, frame: NavFrame,
+                        noise: ObservationNoise) -> None:
+    """One ``DopplerFactorArm`` per row (range-rate error in m/s, sigma ``sigma_mps``).
+
+    GTSAM's factor has no drift state: it takes the drift as (b_curr − b_prev)/Δt of two clock
+    keys. We give it the constant zero clock ``w0`` (held at 0, see :func:`zero_clock_prior`)
+    as b_prev, the epoch's drift state d_k (s/s) as b_curr and Δt = 1 s, so it reads d_k itself:
+    the instantaneous, constellation-common receiver drift at the epoch. (Two consecutive
+    bias states instead would be tied with weights (c/(Δt·σ))² ≈ 4e21 s⁻² at 10 Hz; chains of
+    such differences lose the absolute clock to rounding, and GTSAM reported indeterminate
+    systems.) The line of sight is taken from ``rx_nominal_ecef_m`` (the predicted antenna
+    position).
+    """
+    T = frame.ecef_T_nav
+    lever = np.asarray(lever_body_m, dtype=np.float64)
+    rx = np.asarray(rx_nominal_ecef_m, dtype=np.float64)
+    omega = np.asarray(omega_body_radps, dtype=np.float64)
+    pose, vel, drift, zero = keys.pose, keys.velocity, keys.drift, ZERO_CLOCK_KEY
+    models = observation_models(sigma_mps, noise)
+    for d, lam, sp, sv, sd, model in zip(doppler_hz.tolist(), wavelength_m.tolist(), sat_p_ecef_m, sat_v_ecef_mps,
+                                         sat_clk_drift_sps.tolist(), models):
+        graph.add(gtsam.DopplerFactorArm(pose, vel, zero, drift, d, lam, sp, sv, rx, lever, T, omega,
+                                         1.0, sd, model))
+
+
+_ZERO_CLOCK_MODEL = gtsam.noiseModel.Isotropic.Sigma(1, 1e-12)
+
+
+def zero_clock_prior() -> gtsam.PriorFactorDouble:
+    """Holds the zero clock ``w0`` at 0 (1 ps: exact for every purpose here)."""
+    return gtsam.PriorFactorDouble(ZERO_CLOCK_KEY, 0.0, _ZERO_CLOCK_MODEL)
+
+
+# --------------------------------------------------------------------------- receiver clock
+
+def clock_dynamics_factors(prev: EpochKeys, cur: EpochKeys, systems: tuple[str, ...], dt_s: float,
+                           clock: ClockNoise, linearization: gtsam.Values, *,
+                           bias_continuity: bool = True) -> list[gtsam.NonlinearFactor]:
+    """Clock model between two epochs: b_s,k − b_s,k−1 − d_{k−1}·Δt = w_b per constellation s,
+    and d_k − d_{k−1} = w_d.
+
+    The bias rows are linear in the states, so they are exact Gaussian factors
+    (``JacobianFactor`` in a ``LinearContainerFactor``): native, three keys each, expressed
+    at ``linearization`` (any point holding the three states: the factor is linear, so the
+    choice does not change it). Inter-system biases follow as the difference of two such
+    walks. With ``bias_continuity`` false (a receiver clock jump) only the drift row is added.
+    """
+    factors: list[gtsam.NonlinearFactor] = []
+    sigma_d = float(np.sqrt(clock.q_drift_s2_per_s3 * dt_s))
+    factors.append(gtsam.BetweenFactorDouble(prev.drift, cur.drift, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, sigma_d)))
+    if not bias_continuity:
+        return factors
+    sigma_b = float(np.sqrt(clock.q_bias_s2_per_s * dt_s))
+    model = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_b]))
+    one, minus_one, minus_dt = np.array([[1.0]]), np.array([[-1.0]]), np.array([[-dt_s]])
+    d0 = linearization.atDouble(prev.drift)
+    for s in systems:
+        kc, kp = cur.clock(s), prev.clock(s)
+        # Residual at the linearisation point r0; the factor is A·δ = −r0 (exact: linear).
+        r0 = linearization.atDouble(kc) - linearization.atDouble(kp) - dt_s * d0
+        jf = gtsam.JacobianFactor(kc, one, kp, minus_one, prev.drift, minus_dt, np.array([-r0]), model)
+        factors.append(gtsam.LinearContainerFactor(jf, linearization))
+    return factors
+
+
+# --------------------------------------------------------------------------- IMU
+
+def normal_gravity_mps2(lat_rad: float, h_m: float) -> float:
+    """WGS 84 normal gravity (Somigliana, with the free-air height term), m/s²."""
+    s2 = np.sin(lat_rad) ** 2
+    g0 = 9.7803253359 * (1 + 0.00193185265241 * s2) / np.sqrt(1 - 0.00669437999013 * s2)
+    return float(g0 - 3.086e-6 * h_m)
+
+
+def imu_params(noise: ImuNoise, gravity_mps2: float) -> gtsam.PreintegrationCombinedParams:
+    """Combined preintegration parameters for an ENU (z up) navigation frame."""
+    p = gtsam.PreintegrationCombinedParams.MakeSharedU(gravity_mps2)
+    p.setAccelerometerCovariance(np.eye(3) * noise.accel_noise_mps2_rthz ** 2)
+    p.setGyroscopeCovariance(np.eye(3) * noise.gyro_noise_radps_rthz ** 2)
+    p.setIntegrationCovariance(np.eye(3) * noise.integration_sigma_m ** 2)
+    p.setBiasAccCovariance(np.eye(3) * noise.accel_bias_rw_mps3_rthz ** 2)
+    p.setBiasOmegaCovariance(np.eye(3) * noise.gyro_bias_rw_radps2_rthz ** 2)
+    return p
+
+
+def preintegrate_imu(pim: gtsam.PreintegratedCombinedMeasurements, t_imu_s: NDArray, fw_imu: NDArray, t0_s: float,
+                     t1_s: float) -> gtsam.PreintegratedCombinedMeasurements:
+    """Integrate the IMU between two times into ``pim`` (reset by the caller), and return it.
+
+    ``t_imu_s`` (N,) sample times and ``fw_imu`` (N, 6) specific force (m/s², body) and angular
+    rate (rad/s, body) side by side. The interval is cut at every sample time; each piece uses
+    the measurement linearly interpolated at its midpoint (exact for measurements linear in
+    time). Gaps are bridged by the interpolation.
+    """
+    a, b = np.searchsorted(t_imu_s, [t0_s, t1_s], side="right")
+    cuts = np.concatenate([[t0_s], t_imu_s[a:b], [t1_s]])
+    cuts = cuts[np.concatenate([[True], np.diff(cuts) > 1e-9])]
+    if cuts[-1] < t1_s - 1e-9:
+        cuts = np.append(cuts, t1_s)
+    if cuts.size < 2:
+        return pim
+    mid = 0.5 * (cuts[1:] + cuts[:-1])
+    dt = np.diff(cuts).tolist()
+    n = t_imu_s.shape[0]
+    j = np.clip(np.searchsorted(t_imu_s, mid), 1, n - 1)
+    t_lo, t_hi = t_imu_s[j - 1], t_imu_s[j]
+    frac = np.clip((mid - t_lo) / np.where(t_hi > t_lo, t_hi - t_lo, 1.0), 0.0, 1.0)[:, None]
+    m = fw_imu[j - 1] + frac * (fw_imu[j] - fw_imu[j - 1])
+    for row, dti in zip(m, dt):
+        pim.integrateMeasurement(row[:3], row[3:], dti)
+    return pim
+
+
+@dataclass(frozen=True)
+class ImuGrid:
+    """IMU measurements prepared once for a whole run: the time axis cut at every IMU sample
+    and every GNSS epoch, with the measurement interpolated at each piece's midpoint.
+
+    ``cuts_s`` (P + 1,), ``fw_mid`` (P, 6) specific force and rate, ``dt_s`` (P,). Integrating
+    from one epoch to the next is then a slice (what :func:`preintegrate_imu` computes, without
+    its per-call searching and interpolation).
+    """
+
+    cuts_s: NDArray[np.float64]
+    fw_mid: NDArray[np.float64]
+    dt_s: NDArray[np.float64]
+    t_imu_s: NDArray[np.float64]
+    fw_imu: NDArray[np.float64]
+    t_epochs_s: NDArray[np.float64]
+    fw_epochs: NDArray[np.float64]
+
+    @staticmethod
+    def build(t_imu_s: NDArray, fw_imu: NDArray, t_epochs_s: NDArray) -> "ImuGrid":
+        cuts = np.union1d(t_imu_s, t_epochs_s)
+        mid = 0.5 * (cuts[1:] + cuts[:-1])
+        t_ep = np.asarray(t_epochs_s, dtype=np.float64)
+        return ImuGrid(cuts, _interp_rows(t_imu_s, fw_imu, mid), np.diff(cuts), t_imu_s, fw_imu, t_ep,
+                       _interp_rows(t_imu_s, fw_imu, t_ep))
+
+    def integrate(self, pim: gtsam.PreintegratedCombinedMeasurements, t0_s: float, t1_s: float) -> bool:
+        """Integrate [t0, t1] into ``pim`` if both are cut points; False (nothing done) otherwise."""
+        i0, i1 = np.searchsorted(self.cuts_s, [t0_s, t1_s])
+        n = self.cuts_s.shape[0]
+        if i0 >= n or i1 >= n or self.cuts_s[i0] != t0_s or self.cuts_s[i1] != t1_s:
+            return False
+        for row, dt in zip(self.fw_mid[i0:i1], self.dt_s[i0:i1].tolist()):
+            pim.integrateMeasurement(row[:3], row[3:], dt)
+        return True
+
+    def at(self, t_s: float) -> NDArray[np.float64]:
+        """Measurement (6,) linearly interpolated at ``t_s`` (precomputed at the epoch times)."""
+        i = int(np.searchsorted(self.t_epochs_s, t_s))
+        if i < self.t_epochs_s.shape[0] and self.t_epochs_s[i] == t_s:
+            return self.fw_epochs[i]
+        return _interp_rows(self.t_imu_s, self.fw_imu, np.array([t_s]))[0]
+
+
+def _interp_rows(t: NDArray, values: NDArray, tq: NDArray) -> NDArray[np.float64]:
+    """Row-wise linear interpolation of ``values`` (N, k) sampled at ``t`` (N,) at times ``tq``; clamped."""
+    n = t.shape[0]
+    if n == 1:
+        return np.repeat(values[:1], tq.shape[0], axis=0)
+    j = np.clip(np.searchsorted(t, tq), 1, n - 1)
+    t_lo, t_hi = t[j - 1], t[j]
+    frac = np.clip((tq - t_lo) / np.where(t_hi > t_lo, t_hi - t_lo, 1.0), 0.0, 1.0)[:, None]
+    return values[j - 1] + frac * (values[j] - values[j - 1])
+
+
+def level_attitude_rad(f_body_mps2: NDArray) -> tuple[float, float]:
+    """Roll and pitch (rad) of a body at rest from its mean specific force ``(3,)`` (FLU)."""
+    fx, fy, fz = (float(v) for v in f_body_mps2)
+    return float(np.arctan2(fy, fz)), float(np.arctan2(-fx, np.hypot(fy, fz)))
+
+
+# --------------------------------------------------------------------------- without an IMU
+
+def cv_params(motion: MotionNoise) -> gtsam.PreintegrationParams:
+    """Preintegration parameters of the constant-velocity model: a 'virtual IMU' that reads
+    zero specific force and rate in a gravity-free frame, so ``ImuFactor`` encodes
+    p_j = p_i + v_i·Δt, v_j = v_i, R_j = R_i with white acceleration and rate noise."""
+    p = gtsam.PreintegrationParams.MakeSharedU(0.0)
+    p.setAccelerometerCovariance(np.diag([motion.cv_accel_h_mps2_rthz ** 2, motion.cv_accel_h_mps2_rthz ** 2,
+                                          motion.cv_accel_v_mps2_rthz ** 2]))
+    p.setGyroscopeCovariance(np.eye(3) * motion.cv_gyro_radps_rthz ** 2)
+    p.setIntegrationCovariance(np.eye(3) * 1e-8)
+    return p
+
+
+_ZERO3 = np.zeros(3)
+_CV_STEPS = 4  # covariance of position from white acceleration needs a few steps to get the dt³/3 shape
+
+
+def constant_velocity_factor(prev: EpochKeys, cur: EpochKeys, dt_s: float,
+                             params: gtsam.PreintegrationParams) -> gtsam.ImuFactor:
+    """Constant-velocity motion factor between two epochs (see :func:`cv_params`)."""
+    pim = gtsam.PreintegratedImuMeasurements(params, gtsam.imuBias.ConstantBias())
+    step = dt_s / _CV_STEPS
+    for _ in range(_CV_STEPS):
+        pim.integrateMeasurement(_ZERO3, _ZERO3, step)
+    return gtsam.ImuFactor(prev.pose, prev.velocity, cur.pose, cur.velocity, ZERO_BIAS_KEY, pim)
+
+
+def level_factor(keys: EpochKeys, sigma_rad: float) -> gtsam.AttitudeFactorPose3:
+    """Keep the body z axis near the navigation up axis (a car without IMU is level)."""
+    return gtsam.AttitudeFactorPose3(keys.pose, _UP, gtsam.noiseModel.Isotropic.Sigma(2, sigma_rad), _UP)
+
+
+def odometry_increment(odo: OdometrySamples, t0_s: float, t1_s: float) -> tuple[float, NDArray[np.float64], float]:
+    """Planar motion between two times from wheel speed and yaw rate (unicycle model).
+
+    Returns ``(dyaw_rad, dp_body0_m (3,), mean_speed_mps)``: heading change and translation
+    expressed in the body frame at ``t0_s``. Speed and yaw rate are linearly interpolated;
+    the interval is integrated in ~20 ms steps (midpoint rule).
+    """
+    dt = t1_s - t0_s
+    n = max(int(np.ceil(dt / 0.02)), 1)
+    edges = np.linspace(t0_s, t1_s, n + 1)
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    h = dt / n
+    v = np.interp(mid, odo.t_gps_s, odo.speed_mps)
+    w = np.interp(mid, odo.t_gps_s, odo.yaw_rate_radps)
+    yaw_edges = np.concatenate([[0.0], np.cumsum(w * h)])
+    yaw_mid = 0.5 * (yaw_edges[1:] + yaw_edges[:-1])
+    dx = float(np.sum(v * np.cos(yaw_mid)) * h)
+    dy = float(np.sum(v * np.sin(yaw_mid)) * h)
+    return float(yaw_edges[-1]), np.array([dx, dy, 0.0]), float(np.mean(np.abs(v)))
+
+
+def odometry_factor(prev: EpochKeys, cur: EpochKeys, odo: OdometrySamples, t0_s: float, t1_s: float,
+                    motion: MotionNoise, *, increment: tuple[float, NDArray, float] | None = None
+                    ) -> gtsam.BetweenFactorPose3:
+    """Relative-pose factor from wheel odometry between two epochs (body frame FLU).
+
+    ``increment`` is :func:`odometry_increment`'s result when the caller has it already.
+    """
+    dyaw, dp, speed = increment if increment is not None else odometry_increment(odo, t0_s, t1_s)
+    dt = t1_s - t0_s
+    s_along = (motion.odo_speed_sigma_mps + motion.odo_scale_sigma * speed) * dt
+    sigmas = np.array([motion.odo_tilt_sigma_radps * dt, motion.odo_tilt_sigma_radps * dt,
+                       motion.odo_yaw_rate_sigma_radps * dt,
+                       s_along, motion.odo_lateral_sigma_mps * dt, motion.odo_vertical_sigma_mps * dt])
+    delta = gtsam.Pose3(gtsam.Rot3.Yaw(dyaw), dp)
+    return gtsam.BetweenFactorPose3(prev.pose, cur.pose, delta, gtsam.noiseModel.Diagonal.Sigmas(sigmas))

@@ -1,0 +1,433 @@
+"""One run of the smoother over a log with a gate: geometry, gating, smoothing, results.
+
+:func:`run_fgo` is the library call (log in memory -> :class:`RunResult`); the command line
+(:mod:`fgo.cli`) reads the log, calls it and writes the files (:func:`write_outputs`).
+
+Pipeline per log:
+
+1. single-point solution of every epoch (:func:`gnss_io.spp.solve_spp`): satellite states,
+   elevation/azimuth, corrected pseudoranges, LS residuals, first fix, velocity and clock;
+2. per epoch (in time order): the gate sees the candidate observations (one primary signal
+   per satellite with a valid ephemeris), a window of past epochs and the smoother's
+   prediction, and decides; the kept observations become factors; the smoother updates;
+3. at the end the smoothed (or batch) trajectory, per-observation decisions and post-fit
+   residuals, and timing.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import pymap3d
+from numpy.typing import NDArray
+
+from fgo.noise import Weighting, doppler_sigma_mps, pseudorange_sigma_m
+from fgo.smoother import EpochObservations, EpochState, FgoConfig, FgoEstimator
+from gate.base import GateEpoch, ObservationGate, PredictedState, PredictionSource, check_decision
+from gnss_io.corrections import elevation_azimuth_rad, geometric_range_m, klobuchar_delay_m, saastamoinen_delay_m
+from gnss_io.errors import InputError
+from gnss_io.orbits import EphemerisTable
+from gnss_io.spp import SppConfig, SppSolution, solve_spp
+from gnss_io.types import SPEED_OF_LIGHT_MPS, GnssLog, NlosLabels, ObservationTable
+
+__all__ = ["RunResult", "run_fgo", "check_log", "align_labels", "EpochSource"]
+
+logger = logging.getLogger(__name__)
+
+C = SPEED_OF_LIGHT_MPS
+
+# Per-epoch source codes of the output trajectory.
+EpochSource = {"none": 0, "spp": 1, "fgo": 2}
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """Outcome of :func:`run_fgo`.
+
+    Per epoch ``(E,)`` (all epochs of the log): ``t_gps_s``; ``source`` ("fgo", "spp" before
+    the smoother started, "none" without any fix); ``p_ecef_m`` (E, 3) final antenna position
+    (smoothed, or batch); ``p_body_ecef_m`` (E, 3) the body origin (IMU) of the same states
+    (equal to the antenna for single-point rows); ``p_online_ecef_m`` / ``p_online_body_ecef_m``
+    (E, 3) what was known at the epoch's own time (its update, or its prediction inside an
+    update batch, see ``SmootherConfig.update_every_s``); ``v_ecef_mps`` (E, 3); ``clk_m`` (E, S) receiver clock per constellation
+    ``systems`` (m); ``drift_mps`` (E,); ``n_candidates`` / ``n_kept`` (E,).
+
+    Per candidate observation ``(M,)``: ``obs_row`` (row in the log's ObservationTable),
+    ``obs_epoch`` (epoch index), ``keep``, ``p_nlos``, ``sigma_pred_m`` (NaN where the gate
+    gave none), ``el_rad``, ``az_rad``, ``pr_sigma_m`` (the sigma used), ``residual_m``
+    (pseudorange residual w.r.t. the final trajectory, m).
+
+    ``wall_s``: processing time (single-point solution + gating + smoothing, not reading or
+    writing files); ``timings_s`` splits it (``spp_s``, ``gate_s``) and gives the process CPU
+    time ``cpu_s`` (a fairer figure on a machine shared with other jobs). ``origin_ecef_m``: navigation-frame origin (NaN if never started).
+    """
+
+    gate: str
+    t_gps_s: NDArray[np.float64]
+    source: NDArray[np.str_]
+    p_ecef_m: NDArray[np.float64]
+    p_body_ecef_m: NDArray[np.float64]
+    p_online_ecef_m: NDArray[np.float64]
+    p_online_body_ecef_m: NDArray[np.float64]
+    v_ecef_mps: NDArray[np.float64]
+    clk_m: NDArray[np.float64]
+    drift_mps: NDArray[np.float64]
+    systems: tuple[str, ...]
+    n_candidates: NDArray[np.int64]
+    n_kept: NDArray[np.int64]
+    obs_row: NDArray[np.int64]
+    obs_epoch: NDArray[np.int64]
+    keep: NDArray[np.bool_]
+    p_nlos: NDArray[np.float64]
+    sigma_pred_m: NDArray[np.float64]
+    el_rad: NDArray[np.float64]
+    az_rad: NDArray[np.float64]
+    pr_sigma_m: NDArray[np.float64]
+    residual_m: NDArray[np.float64]
+    ls_residual_m: NDArray[np.float64]
+    wall_s: float
+    resets: int
+    clock_jumps: int
+    origin_ecef_m: NDArray[np.float64]
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def n_epochs(self) -> int:
+        return int(self.t_gps_s.shape[0])
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_gps_s[-1] - self.t_gps_s[0]) if self.n_epochs > 1 else 0.0
+
+
+def check_log(log: GnssLog, gate: ObservationGate, *, path: str = "log") -> None:
+    """Refuse logs the run cannot use, with one clear message (InputError)."""
+    if log.obs.n_epochs == 0 or log.obs.n_obs == 0:
+        raise InputError(f"{path}: no GNSS observations")
+    if not log.ephemerides:
+        raise InputError(f"{path}: no ephemerides (topic /gnss/ephemeris is empty)")
+    if gate.needs_labels and (log.labels is None or len(log.labels) == 0):
+        raise InputError(f"{path}: gate {gate.name!r} needs NLOS labels but the log has no /labels/nlos")
+
+
+def align_labels(obs: ObservationTable, labels: NlosLabels | None) -> tuple[NDArray[np.int8], NDArray[np.float64]]:
+    """NLOS label and labelled pseudorange error of every observation row, ``(N,)`` each.
+
+    Labels match on (time to 1 ms, satellite, signal); a label with an empty signal applies
+    to every signal of its satellite at that time. Unlabelled rows get −1 / NaN.
+    """
+    n = obs.n_obs
+    nlos = np.full(n, -1, dtype=np.int8)
+    err = np.full(n, np.nan)
+    if labels is None or len(labels) == 0:
+        return nlos, err
+    t_ms = np.round(obs.t_gps_s * 1000.0).astype(np.int64)
+    obs_key = np.char.add(np.char.add(obs.sat_id.astype("<U3"), "|"), t_ms.astype("<U20"))
+    lab_ms = np.round(labels.t_gps_s * 1000.0).astype(np.int64)
+    lab_key = np.char.add(np.char.add(labels.sat_id.astype("<U3"), "|"), lab_ms.astype("<U20"))
+    for specific in (False, True):  # "any signal" labels first, so signal-specific ones win
+        sel = (labels.signal != "") if specific else (labels.signal == "")
+        if not sel.any():
+            continue
+        lk = lab_key[sel]
+        ok_ = obs_key
+        if specific:
+            lk = np.char.add(np.char.add(lk, "|"), labels.signal[sel].astype("<U3"))
+            ok_ = np.char.add(np.char.add(obs_key, "|"), obs.signal.astype("<U3"))
+        order = np.argsort(lk, kind="stable")
+        lk_sorted = lk[order]
+        pos = np.clip(np.searchsorted(lk_sorted, ok_), 0, len(lk_sorted) - 1)
+        hit = lk_sorted[pos] == ok_
+        src = np.flatnonzero(sel)[order[pos[hit]]]
+        nlos[hit] = labels.nlos[src]
+        err[hit] = labels.pr_error_m[src]
+    return nlos, err
+
+
+@dataclass
+class _Candidates:
+    """Flat per-candidate arrays (M,) over the whole log, built once (vectorised)."""
+
+    row: NDArray[np.int64]
+    epoch: NDArray[np.int64]
+    start: NDArray[np.int64]  # (E + 1,) slices of the candidates of each epoch
+    table: ObservationTable  # the candidate rows only (same epochs)
+    clock_system: NDArray[np.str_]
+    wavelength_m: NDArray[np.float64]
+    pr_sigma_m: NDArray[np.float64]
+    doppler_sigma_mps: NDArray[np.float64]
+    sat_p_ecef_m: NDArray[np.float64]
+    sat_v_ecef_mps: NDArray[np.float64]
+    sat_clk_s: NDArray[np.float64]
+    sat_clk_drift_sps: NDArray[np.float64]
+    el_rad: NDArray[np.float64]
+    az_rad: NDArray[np.float64]
+    pr_corrected_m: NDArray[np.float64]
+    ls_residual_m: NDArray[np.float64]
+
+
+_CLOCK_OF_SYSTEM = {"G": "G", "J": "G", "R": "R", "E": "E", "C": "C"}
+
+
+def _candidates(obs: ObservationTable, sol: SppSolution, cfg: FgoConfig) -> _Candidates:
+    ep = obs.epoch_index
+    clock_sys = np.array([_CLOCK_OF_SYSTEM.get(s, "") for s in obs.system.tolist()], dtype="<U1")
+    ok = (np.isfinite(sol.pr_corrected_m) & sol.sat_valid & np.isin(clock_sys, sol.systems)
+          & np.all(np.isfinite(sol.sat_p_ecef_m), axis=1))
+    # Elevation mask where the single-point geometry is trustworthy; unsolved epochs are
+    # re-evaluated at the smoother's prediction during the run.
+    solved_obs = sol.solved[ep]
+    mask_rad = np.deg2rad(cfg.obs.elevation_mask_deg)
+    ok &= ~solved_obs | (sol.el_rad >= mask_rad)
+    row = np.flatnonzero(ok).astype(np.int64)
+    epoch = ep[row]
+    start = np.searchsorted(epoch, np.arange(obs.n_epochs + 1)).astype(np.int64)
+    wavelength = C / obs.freq_hz[row]
+    return _Candidates(
+        row=row, epoch=epoch, start=start, table=obs.select(ok), clock_system=clock_sys[row], wavelength_m=wavelength,
+        sat_p_ecef_m=sol.sat_p_ecef_m[row], sat_v_ecef_mps=sol.sat_v_ecef_mps[row], sat_clk_s=sol.sat_clk_s[row],
+        sat_clk_drift_sps=sol.sat_clk_drift_sps[row], el_rad=sol.el_rad[row], az_rad=sol.az_rad[row],
+        pr_corrected_m=sol.pr_corrected_m[row], ls_residual_m=sol.residual_m[row],
+        pr_sigma_m=pseudorange_sigma_m(sol.el_rad[row], obs.cn0_dbhz[row], cfg.obs, obs.pr_std_m[row]),
+        doppler_sigma_mps=doppler_sigma_mps(sol.el_rad[row], obs.cn0_dbhz[row], cfg.obs,
+                                            wavelength * obs.doppler_std_hz[row]),
+    )
+
+
+def _gate_epoch(sol: SppSolution, cand: _Candidates, i: int,
+                labels: tuple[NDArray, NDArray] | None) -> tuple[GateEpoch, slice]:
+    """The gate's view of epoch ``i``: views into the flat candidate arrays (no copies)."""
+    a, b = int(cand.start[i]), int(cand.start[i + 1])
+    ge = GateEpoch(
+        epoch=cand.table.epoch(i), index=i, obs_row=cand.row[a:b], clock_system=cand.clock_system[a:b],
+        sat_p_ecef_m=cand.sat_p_ecef_m[a:b], sat_v_ecef_mps=cand.sat_v_ecef_mps[a:b], sat_clk_s=cand.sat_clk_s[a:b],
+        sat_clk_drift_sps=cand.sat_clk_drift_sps[a:b], el_rad=cand.el_rad[a:b], az_rad=cand.az_rad[a:b],
+        pr_corrected_m=cand.pr_corrected_m[a:b], pr_sigma_m=cand.pr_sigma_m[a:b],
+        ls_residual_m=cand.ls_residual_m[a:b], spp_p_ecef_m=sol.p_ecef_m[i],
+        nlos_label=None if labels is None else labels[0][a:b],
+        label_pr_error_m=None if labels is None else labels[1][a:b],
+    )
+    return ge, slice(a, b)
+
+
+def _regeometry(ge: GateEpoch, p_ecef_m: NDArray, obs_pr_m: NDArray, iono, cfg: FgoConfig) -> GateEpoch:
+    """Elevation, azimuth and atmosphere at ``p_ecef_m`` (epochs whose SPP did not solve)."""
+    from dataclasses import replace
+
+    el, az = elevation_azimuth_rad(p_ecef_m, ge.sat_p_ecef_m)
+    lat, lon, h = pymap3d.ecef2geodetic(p_ecef_m[0], p_ecef_m[1], p_ecef_m[2], deg=False)
+    i_m = klobuchar_delay_m(iono, lat, lon, el, az, ge.t_gps_s, ge.epoch.freq_hz)
+    t_m = saastamoinen_delay_m(lat, h, el)
+    pr_corr = obs_pr_m + C * ge.sat_clk_s - i_m - t_m
+    sigma = pseudorange_sigma_m(el, ge.cn0_dbhz, cfg.obs, ge.epoch.pr_std_m)
+    return replace(ge, el_rad=el, az_rad=az, pr_corrected_m=pr_corr, pr_sigma_m=sigma)
+
+
+def _spp_prediction(sol: SppSolution, i: int) -> PredictedState:
+    t = float(sol.t_gps_s[i])
+    if not sol.solved[i]:
+        return PredictedState.unknown(t, sol.systems)
+    return PredictedState(t, PredictionSource.SPP, sol.p_ecef_m[i], sol.v_ecef_mps[i], sol.systems, sol.clk_m[i],
+                          clk_drift_mps=float(sol.clk_drift_mps[i]))
+
+
+def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig(), *,
+            spp_config: SppConfig | None = None, progress: Callable[[int, int], None] | None = None,
+            path: str = "log") -> RunResult:
+    """Run gate + smoother over every epoch of ``log``.
+
+    Parameters
+    ----------
+    log : the log (observations, ephemerides; IMU / odometry / labels when present).
+    gate : the observation gate.
+    config : smoother and model settings.
+    spp_config : settings of the single-point solution (defaults: SPP defaults with the
+        smoother's elevation mask).
+    progress : called as ``progress(done, total)`` every few epochs.
+    """
+    check_log(log, gate, path=path)
+    t_start = time.perf_counter()
+    cpu_start = time.process_time()
+    obs = log.obs
+    spp_cfg = spp_config or SppConfig(elevation_mask_deg=config.obs.elevation_mask_deg)
+    try:
+        table = EphemerisTable.from_records(log.ephemerides)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"{path}: unusable ephemerides: {err}") from None
+    sol = solve_spp(obs, table, log.iono, spp_cfg)
+    t_spp = time.perf_counter() - t_start
+    cand = _candidates(obs, sol, config)
+    if cand.row.size == 0:
+        missing = sorted(set(obs.sat_id[~sol.sat_valid].tolist()))
+        raise InputError(f"{path}: no observation has a usable ephemeris (satellites without one: "
+                         f"{', '.join(missing[:12])}{' ...' if len(missing) > 12 else ''})")
+    no_eph = sorted(set(obs.sat_id[~sol.sat_valid & np.isin(obs.system, ("G", "R", "E", "C", "J"))].tolist()))
+    if no_eph:
+        logger.warning("%s: no ephemeris for %d satellites, their observations are skipped: %s", path, len(no_eph),
+                       ", ".join(no_eph[:20]))
+    labels = None
+    if log.labels is not None:
+        nlos, err = align_labels(obs, log.labels)
+        labels = (nlos[cand.row], err[cand.row])
+    systems = sol.systems
+    lever = np.asarray(log.info.mounting.lever_body_m) if log.info.mounting is not None else np.zeros(3)
+    est = FgoEstimator(config, systems, imu=log.imu, odometry=log.odometry, lever_body_m=lever)
+    est.prepare(obs.epoch_t_gps_s)
+
+    n_ep, m = obs.n_epochs, cand.row.size
+    keep_all = np.zeros(m, dtype=bool)
+    p_nlos = np.full(m, np.nan)
+    sigma_pred = np.full(m, np.nan)
+    sigma_used = cand.pr_sigma_m.copy()
+    el_all = sol.el_rad[cand.row].copy()
+    az_all = sol.az_rad[cand.row].copy()
+    pr_corr_all = sol.pr_corrected_m[cand.row].copy()
+    k_of_epoch = np.full(n_ep, -1, dtype=np.int64)
+    window: deque[GateEpoch] = deque()
+    window_s = float(getattr(gate, "window_s", 0.0) or 0.0)
+    static_since: float | None = None
+    gate_s = 0.0
+    progress_every = max(n_ep // 200, 1)
+
+    for i in range(n_ep):
+        t = float(obs.epoch_t_gps_s[i])
+        ge, sl = _gate_epoch(sol, cand, i, labels)
+        if est.started:
+            pred_state = est.predict(t)
+            predicted = est.predicted_state(pred_state)
+        else:
+            pred_state = None
+            predicted = _spp_prediction(sol, i)
+        if not sol.solved[i] and predicted.known and len(ge):
+            ge = _regeometry(ge, predicted.p_ecef_m, obs.pr_m[ge.obs_row], log.iono, config)
+            mask = ge.el_rad >= np.deg2rad(config.obs.elevation_mask_deg)
+            el_all[sl], az_all[sl], pr_corr_all[sl] = ge.el_rad, ge.az_rad, ge.pr_corrected_m
+            sigma_used[sl] = ge.pr_sigma_m
+        else:
+            mask = np.ones(len(ge), dtype=bool)
+        tg = time.perf_counter()
+        decision = check_decision(gate.decide(ge, tuple(window), predicted), len(ge), gate.name)
+        gate_s += time.perf_counter() - tg
+        keep = np.asarray(decision.keep, dtype=bool) & mask
+        keep_all[sl] = keep
+        if decision.p_nlos is not None:
+            p_nlos[sl] = decision.p_nlos
+        if decision.sigma_m is not None:
+            sigma_pred[sl] = decision.sigma_m
+            if config.obs.weighting is Weighting.PREDICTED:
+                s = np.asarray(decision.sigma_m, dtype=np.float64)
+                sigma_used[sl] = np.where(np.isfinite(s), np.maximum(s, config.obs.min_sigma_m), sigma_used[sl])
+        if window_s > 0:
+            window.append(ge)
+            while window and window[0].t_gps_s < t - window_s:
+                window.popleft()
+
+        epoch_obs = _epoch_observations(ge, keep, mask, sigma_used[sl], cand, sl, sol, i, config)
+        if est.started:
+            est.step(pred_state, epoch_obs)
+            k_of_epoch[i] = est.last_k
+        elif sol.solved[i] and _ready(est, sol, i, config, static_since):
+            est.start(t, sol.p_ecef_m[i], sol.v_ecef_mps[i], sol.clk_m[i], float(sol.clk_drift_mps[i]), epoch_obs)
+            k_of_epoch[i] = est.last_k
+        if not est.started and sol.solved[i]:
+            speed = float(np.linalg.norm(sol.v_ecef_mps[i])) if np.all(np.isfinite(sol.v_ecef_mps[i])) else np.inf
+            if speed < config.align_speed_mps:
+                static_since = t if static_since is None else static_since
+            else:
+                static_since = None
+        if progress is not None and (i % progress_every == 0 or i == n_ep - 1):
+            progress(i + 1, n_ep)
+
+    final = est.finish()
+    wall_s = time.perf_counter() - t_start
+    timings = {"spp_s": t_spp, "gate_s": gate_s, "cpu_s": time.process_time() - cpu_start}
+    return _assemble(gate, obs, sol, cand, est, final, k_of_epoch, keep_all, p_nlos, sigma_pred, sigma_used,
+                     el_all, az_all, pr_corr_all, wall_s, timings)
+
+
+def _ready(est: FgoEstimator, sol: SppSolution, i: int, cfg: FgoConfig, static_since: float | None) -> bool:
+    """Start the smoother now? Without an IMU: at the first fix. With one: once moving
+    (yaw from the velocity), or after ``max_static_wait_s`` at rest."""
+    if not est.has_imu:
+        return True
+    v = sol.v_ecef_mps[i]
+    if np.all(np.isfinite(v)) and np.linalg.norm(v) >= cfg.align_speed_mps:
+        return True
+    t = float(sol.t_gps_s[i])
+    return static_since is not None and t - static_since >= cfg.max_static_wait_s
+
+
+def _epoch_observations(ge: GateEpoch, keep: NDArray, usable: NDArray, sigma: NDArray, cand: _Candidates,
+                        sl: slice, sol: SppSolution, i: int, cfg: FgoConfig) -> EpochObservations:
+    """The factors' inputs: kept pseudoranges; Dopplers of kept rows (or of all usable rows
+    when ``cfg.gate_doppler`` is false)."""
+    k = np.flatnonzero(keep)
+    d = np.flatnonzero(keep if cfg.gate_doppler else usable)
+    dop = ge.epoch.doppler_hz[d]
+    lam = cand.wavelength_m[sl][d]
+    d = d[np.isfinite(dop) & np.isfinite(lam)]
+    return EpochObservations(
+        clock_system=ge.clock_system[k], pr_corrected_m=ge.pr_corrected_m[k], pr_sigma_m=sigma[k],
+        sat_p_ecef_m=ge.sat_p_ecef_m[k],
+        doppler_clock_system=ge.clock_system[d], doppler_hz=ge.epoch.doppler_hz[d], wavelength_m=cand.wavelength_m[sl][d],
+        doppler_sat_p_ecef_m=ge.sat_p_ecef_m[d], sat_v_ecef_mps=ge.sat_v_ecef_mps[d],
+        sat_clk_drift_sps=ge.sat_clk_drift_sps[d], doppler_sigma_mps=cand.doppler_sigma_mps[sl][d],
+        spp_clk_m=sol.clk_m[i],
+    )
+
+
+def _assemble(gate, obs, sol, cand, est, final, k_of_epoch, keep, p_nlos, sigma_pred, sigma_used, el, az, pr_corr,
+              wall_s, timings) -> RunResult:
+    n_ep, n_sys = obs.n_epochs, len(sol.systems)
+    p = np.full((n_ep, 3), np.nan)
+    p_body = np.full((n_ep, 3), np.nan)
+    p_online = np.full((n_ep, 3), np.nan)
+    p_online_body = np.full((n_ep, 3), np.nan)
+    v = np.full((n_ep, 3), np.nan)
+    clk = np.full((n_ep, n_sys), np.nan)
+    drift = np.full(n_ep, np.nan)
+    source = np.full(n_ep, "none", dtype="<U4")
+    for i in np.flatnonzero(k_of_epoch >= 0).tolist():
+        k = int(k_of_epoch[i])
+        s: EpochState | None = final.get(k)
+        if s is None:
+            continue
+        p[i], v[i] = est.antenna_ecef(s)
+        p_body[i] = est.frame.to_ecef(s.pose.translation())
+        on = est.online[k]
+        p_online[i] = est.antenna_ecef(on)[0]
+        p_online_body[i] = est.frame.to_ecef(on.pose.translation())
+        clk[i] = s.clk_s * C
+        drift[i] = s.drift_sps * C
+        source[i] = "fgo"
+    spp_rows = (source == "none") & sol.solved
+    p[spp_rows] = sol.p_ecef_m[spp_rows]
+    p_body[spp_rows] = sol.p_ecef_m[spp_rows]
+    p_online[spp_rows] = sol.p_ecef_m[spp_rows]
+    p_online_body[spp_rows] = sol.p_ecef_m[spp_rows]
+    v[spp_rows] = sol.v_ecef_mps[spp_rows]
+    clk[spp_rows] = sol.clk_m[spp_rows]
+    source[spp_rows] = "spp"
+
+    # Post-fit pseudorange residuals w.r.t. the final trajectory, all candidates at once.
+    e = cand.epoch
+    clk_obs = np.full(e.shape, np.nan)
+    for j, s_ in enumerate(sol.systems):
+        sel = cand.clock_system == s_
+        clk_obs[sel] = clk[e[sel], j]
+    residual = pr_corr - geometric_range_m(sol.sat_p_ecef_m[cand.row], p[e]) - clk_obs
+    n_cand = np.diff(cand.start)
+    n_kept = np.bincount(cand.epoch[keep], minlength=n_ep)
+    origin = est.frame.origin_ecef_m if est.frame is not None else np.full(3, np.nan)
+    return RunResult(
+        gate=gate.name, t_gps_s=obs.epoch_t_gps_s.copy(), source=source, p_ecef_m=p, p_body_ecef_m=p_body, p_online_ecef_m=p_online, p_online_body_ecef_m=p_online_body,
+        v_ecef_mps=v, clk_m=clk, drift_mps=drift, systems=sol.systems, n_candidates=n_cand.astype(np.int64),
+        n_kept=n_kept.astype(np.int64), obs_row=cand.row, obs_epoch=cand.epoch, keep=keep, p_nlos=p_nlos,
+        sigma_pred_m=sigma_pred, el_rad=el, az_rad=az, pr_sigma_m=sigma_used, residual_m=residual, ls_residual_m=sol.residual_m[cand.row], wall_s=wall_s,
+        resets=est.resets, clock_jumps=est.clock_jumps, origin_ecef_m=origin, timings_s=timings,
+    )
