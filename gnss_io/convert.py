@@ -118,8 +118,13 @@ def _attach_side(log: GnssLog, side: SideInputs) -> GnssLog:
     elif side.lever_body_m != (0.0, 0.0, 0.0):
         mounting = ImuMounting(lever_body_m=side.lever_body_m)
     files = log.info.source_files + tuple(str(Path(p).name) for p in (side.truth, side.imu, side.odometry) if p)
+    extra = dict(log.info.extra)
+    if truth is not None:
+        # Receiver-side references (RTK of the same antenna, smartLoc's reference receiver,
+        # libRSF's ground truth) describe an antenna, not the IMU; say so for evaluation.
+        extra.setdefault("truth_point", "antenna")
     return replace(log, truth=truth, odometry=odometry, imu=imu,
-                   info=replace(log.info, mounting=mounting, source_files=files))
+                   info=replace(log.info, mounting=mounting, source_files=files, extra=extra))
 
 
 def _check_overlap(log: GnssLog, t: np.ndarray, path: Path, what: str) -> None:

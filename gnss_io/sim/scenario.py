@@ -442,6 +442,7 @@ def simulate(config: SimConfig, *, progress: Callable[[int, int], None] | None =
         mounting=ImuMounting(lever_body_m=tuple(float(x) for x in lever)),
         simulated=True,
         extra={
+            "truth_point": "body",
             "preset": cfg.preset,
             "seed": str(cfg.seed),
             "origin_lla": json.dumps(list(origin)),
