@@ -14,7 +14,7 @@ Units: GTSAM's GNSS factors take receiver clock biases in **seconds** and Dopple
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -140,6 +140,26 @@ def zero_clock_prior() -> gtsam.PriorFactorDouble:
 
 # --------------------------------------------------------------------------- receiver clock
 
+_ONE_1x1, _MINUS_ONE_1x1 = np.array([[1.0]]), np.array([[-1.0]])
+_CLOCK_MODELS: dict[tuple[float, float, float], tuple] = {}
+
+
+def _clock_models(q_drift: float, q_bias: float, dt_s: float) -> tuple:
+    """Noise models (drift, bias) and the −Δt block of the clock factors for one interval,
+    cached: the epoch interval repeats (models are immutable), so an epoch builds none."""
+    key = (q_drift, q_bias, dt_s)
+    out = _CLOCK_MODELS.get(key)
+    if out is None:
+        sigma_d = float(np.sqrt(q_drift * dt_s))
+        sigma_b = float(np.sqrt(q_bias * dt_s))
+        out = (gtsam.noiseModel.Isotropic.Sigma(1, sigma_d), gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_b])),
+               np.array([[-dt_s]]))
+        if len(_CLOCK_MODELS) > 10_000:  # irregular intervals: bounded
+            _CLOCK_MODELS.clear()
+        _CLOCK_MODELS[key] = out
+    return out
+
+
 def clock_dynamics_factors(prev: EpochKeys, cur: EpochKeys, systems: tuple[str, ...], dt_s: float,
                            clock: ClockNoise, linearization: gtsam.Values, *,
                            bias_continuity: bool = True) -> list[gtsam.NonlinearFactor]:
@@ -153,13 +173,11 @@ def clock_dynamics_factors(prev: EpochKeys, cur: EpochKeys, systems: tuple[str, 
     walks. With ``bias_continuity`` false (a receiver clock jump) only the drift row is added.
     """
     factors: list[gtsam.NonlinearFactor] = []
-    sigma_d = float(np.sqrt(clock.q_drift_s2_per_s3 * dt_s))
-    factors.append(gtsam.BetweenFactorDouble(prev.drift, cur.drift, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, sigma_d)))
+    drift_model, bias_model, minus_dt = _clock_models(clock.q_drift_s2_per_s3, clock.q_bias_s2_per_s, dt_s)
+    factors.append(gtsam.BetweenFactorDouble(prev.drift, cur.drift, 0.0, drift_model))
     if not bias_continuity:
         return factors
-    sigma_b = float(np.sqrt(clock.q_bias_s2_per_s * dt_s))
-    model = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_b]))
-    one, minus_one, minus_dt = np.array([[1.0]]), np.array([[-1.0]]), np.array([[-dt_s]])
+    model, one, minus_one = bias_model, _ONE_1x1, _MINUS_ONE_1x1
     d0 = linearization.atDouble(prev.drift)
     for s in systems:
         kc, kp = cur.clock(s), prev.clock(s)
@@ -235,14 +253,22 @@ class ImuGrid:
     fw_imu: NDArray[np.float64]
     t_epochs_s: NDArray[np.float64]
     fw_epochs: NDArray[np.float64]
+    # The pieces as Python lists of contiguous (3,) rows and floats, made once: integrating
+    # then creates no numpy object per IMU sample (before: two slices and a row per sample).
+    _acc_rows: list = field(default_factory=list, repr=False, compare=False)
+    _gyr_rows: list = field(default_factory=list, repr=False, compare=False)
+    _dt_list: list = field(default_factory=list, repr=False, compare=False)
 
     @staticmethod
     def build(t_imu_s: NDArray, fw_imu: NDArray, t_epochs_s: NDArray) -> "ImuGrid":
         cuts = np.union1d(t_imu_s, t_epochs_s)
         mid = 0.5 * (cuts[1:] + cuts[:-1])
         t_ep = np.asarray(t_epochs_s, dtype=np.float64)
-        return ImuGrid(cuts, _interp_rows(t_imu_s, fw_imu, mid), np.diff(cuts), t_imu_s, fw_imu, t_ep,
-                       _interp_rows(t_imu_s, fw_imu, t_ep))
+        fw_mid = _interp_rows(t_imu_s, fw_imu, mid)
+        dt = np.diff(cuts)
+        return ImuGrid(cuts, fw_mid, dt, t_imu_s, fw_imu, t_ep, _interp_rows(t_imu_s, fw_imu, t_ep),
+                       list(np.ascontiguousarray(fw_mid[:, :3])), list(np.ascontiguousarray(fw_mid[:, 3:])),
+                       dt.tolist())
 
     def integrate(self, pim: gtsam.PreintegratedCombinedMeasurements, t0_s: float, t1_s: float) -> bool:
         """Integrate [t0, t1] into ``pim`` if both are cut points; False (nothing done) otherwise."""
@@ -250,6 +276,12 @@ class ImuGrid:
         n = self.cuts_s.shape[0]
         if i0 >= n or i1 >= n or self.cuts_s[i0] != t0_s or self.cuts_s[i1] != t1_s:
             return False
+        i0, i1 = int(i0), int(i1)
+        if self._dt_list:
+            integrate = pim.integrateMeasurement
+            for acc, gyr, dt in zip(self._acc_rows[i0:i1], self._gyr_rows[i0:i1], self._dt_list[i0:i1]):
+                integrate(acc, gyr, dt)
+            return True
         for row, dt in zip(self.fw_mid[i0:i1], self.dt_s[i0:i1].tolist()):
             pim.integrateMeasurement(row[:3], row[3:], dt)
         return True

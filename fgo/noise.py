@@ -187,6 +187,7 @@ def doppler_sigma_mps(el_rad: NDArray, cn0_dbhz: NDArray, noise: ObservationNois
 
 
 _MODEL_CACHE: dict[tuple[int, RobustKernel, float], gtsam.noiseModel.Base] = {}
+_MODELS_BY_KERNEL: dict[tuple[RobustKernel, float], dict[int, gtsam.noiseModel.Base]] = {}
 _CACHE_STEPS_PER_DECADE = 200  # sigmas are rounded to 1.2 % steps: far below their own uncertainty
 
 
@@ -206,16 +207,18 @@ def observation_model(sigma: float, noise: ObservationNoise) -> gtsam.noiseModel
 def observation_models(sigma: NDArray, noise: ObservationNoise) -> list[gtsam.noiseModel.Base]:
     """:func:`observation_model` for every sigma of ``sigma`` (n,), one list."""
     q = np.rint(np.log10(np.asarray(sigma, dtype=np.float64)) * _CACHE_STEPS_PER_DECADE).astype(np.int64).tolist()
-    robust, width = noise.robust, noise.kernel_width
-    cache = _MODEL_CACHE
-    out = []
+    # One dict per kernel keyed by the step alone: an epoch's lookups are one comprehension
+    # without building key tuples (the models repeat: 200 steps per decade of sigma).
+    cache = _MODELS_BY_KERNEL.setdefault((noise.robust, noise.kernel_width), {})
+    try:
+        return [cache[qi] for qi in q]
+    except KeyError:
+        pass
     for qi in q:
-        model = cache.get((qi, robust, width))
-        if model is None:
-            model = _make_model(10.0 ** (qi / _CACHE_STEPS_PER_DECADE), noise)
-            cache[(qi, robust, width)] = model
-        out.append(model)
-    return out
+        if qi not in cache:
+            model = _MODEL_CACHE.get((qi, noise.robust, noise.kernel_width))
+            cache[qi] = model if model is not None else _make_model(10.0 ** (qi / _CACHE_STEPS_PER_DECADE), noise)
+    return [cache[qi] for qi in q]
 
 
 def _make_model(sigma: float, noise: ObservationNoise) -> gtsam.noiseModel.Base:
