@@ -30,6 +30,7 @@ __all__ = [
     "FREQ_L1_HZ",
     "KLOBUCHAR_DEFAULT",
     "elevation_azimuth_rad",
+    "elevation_azimuth_at_rad",
     "sagnac_m",
     "geometric_range_m",
     "klobuchar_delay_m",
@@ -66,10 +67,22 @@ def elevation_azimuth_rad(p_rx_ecef_m: ArrayLike, p_sat_ecef_m: ArrayLike) -> tu
     """
     p_sat = np.atleast_2d(np.asarray(p_sat_ecef_m, dtype=np.float64))
     p_rx = np.broadcast_to(np.asarray(p_rx_ecef_m, dtype=np.float64), p_sat.shape)
-    lat0, lon0, h0 = pymap3d.ecef2geodetic(p_rx[:, 0], p_rx[:, 1], p_rx[:, 2], deg=False)
-    # deg=False: pymap3d then takes lat0/lon0 in radians *and* returns az/el in radians.
-    az, el, _ = pymap3d.ecef2aer(p_sat[:, 0], p_sat[:, 1], p_sat[:, 2], lat0, lon0, h0, deg=False)
-    return np.asarray(el, dtype=np.float64), np.mod(np.asarray(az, dtype=np.float64), 2.0 * np.pi)
+    lat0, lon0, _h0 = pymap3d.ecef2geodetic(p_rx[:, 0], p_rx[:, 1], p_rx[:, 2], deg=False)
+    return elevation_azimuth_at_rad(p_rx, lat0, lon0, p_sat)
+
+
+def elevation_azimuth_at_rad(p_rx_ecef_m: ArrayLike, lat0_rad: ArrayLike, lon0_rad: ArrayLike,
+                             p_sat_ecef_m: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """:func:`elevation_azimuth_rad` for receivers whose geodetic latitude/longitude (rad) are
+    already known: skips the iterative ECEF→geodetic step (batch solvers reuse it per epoch)."""
+    p_sat = np.atleast_2d(np.asarray(p_sat_ecef_m, dtype=np.float64))
+    d = p_sat - np.asarray(p_rx_ecef_m, dtype=np.float64)
+    # deg=False: pymap3d then takes lat0/lon0 in radians.
+    e, n, u = pymap3d.uvw2enu(d[:, 0], d[:, 1], d[:, 2], lat0_rad, lon0_rad, deg=False)
+    el = np.arctan2(u, np.hypot(e, n))
+    az = np.mod(np.arctan2(e, n), 2.0 * np.pi)
+    az = np.where(az >= 2.0 * np.pi, 0.0, az)  # mod of −0.0/−tiny rounds to 2π
+    return np.asarray(el, dtype=np.float64), np.asarray(az, dtype=np.float64)
 
 
 def sagnac_m(p_sat_ecef_m: ArrayLike, p_rx_ecef_m: ArrayLike) -> FloatArray:

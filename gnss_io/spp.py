@@ -25,7 +25,7 @@ import numpy as np
 import pymap3d
 from numpy.typing import NDArray
 
-from gnss_io.corrections import elevation_azimuth_rad, klobuchar_delay_m, saastamoinen_delay_m, sagnac_m
+from gnss_io.corrections import elevation_azimuth_at_rad, klobuchar_delay_m, saastamoinen_delay_m, sagnac_m
 from gnss_io.errors import InputError
 from gnss_io.orbits import EphemerisTable, SatelliteStates, transmit_states
 from gnss_io.signals import applies_broadcast_group_delay, primary_signal_mask
@@ -265,10 +265,11 @@ def _geometry_and_corrections(p_rx, p_sat, cand, freq, t_epoch, iono, config, ro
     if not mask.any():
         return el, az, iono_d, tropo_d
     k, s = np.nonzero(mask)
-    rx = p_rx[k]
-    e, a = elevation_azimuth_rad(rx, p_sat[k, s])
+    # one (iterative) ECEF->geodetic conversion per epoch, not per observation
+    lat_e, lon_e, h_e = pymap3d.ecef2geodetic(p_rx[:, 0], p_rx[:, 1], p_rx[:, 2], deg=False)
+    lat, lon, h = lat_e[k], lon_e[k], h_e[k]
+    e, a = elevation_azimuth_at_rad(p_rx[k], lat, lon, p_sat[k, s])
     el[k, s], az[k, s] = e, a
-    lat, lon, h = pymap3d.ecef2geodetic(rx[:, 0], rx[:, 1], rx[:, 2], deg=False)
     if config.use_ionosphere and iono is not None:
         iono_d[k, s] = klobuchar_delay_m(iono, lat, lon, e, a, t_epoch[k], freq[k, s])
     if config.use_troposphere:
