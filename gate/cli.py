@@ -1,0 +1,267 @@
+"""``fgo-train`` and ``fgo-eval``: parse arguments, call :mod:`gate.train` / :mod:`gate.evaluate`.
+
+Console scripts (pyproject): ``fgo-train = "gate.cli:train_main"``,
+``fgo-eval = "gate.cli:eval_main"``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gnss_io.cli_support import prepare_output_dir, run_cli
+from gnss_io.errors import InputError, OutputExistsError
+
+__all__ = ["train_main", "eval_main", "build_train_parser", "build_eval_parser"]
+
+logger = logging.getLogger(__name__)
+
+_KINDS = ("attn_lstm", "lstm", "svm", "xgboost")
+
+_TRAIN_EXAMPLES = """\
+examples:
+  # 3 h of simulated high-rise driving at 1 Hz (18 drives), the paper's network
+  for s in $(seq 101 118); do fgo-sim --preset deep_urban --duration 600 --rate 1 --seed $s -o du_$s.mcap; done
+  fgo-train --model attn_lstm du_1*.mcap -o my_attn_lstm.npz
+
+  # ablation (paper Table VI), separate validation drive, 10 s windows
+  fgo-train --model attn_lstm --no-attention du_1*.mcap --val du_150.mcap --steps 10 -o no_att.npz
+
+  # classical models; SVM* trains on equal classes
+  fgo-train --model xgboost du_1*.mcap -o xgb.npz
+  fgo-train --model svm --balanced du_1*.mcap -o svm_star.npz
+
+  # then run it as a gate
+  fgo-run --gate attn_lstm --model my_attn_lstm.npz drive.mcap
+"""
+
+_EVAL_EXAMPLES = """\
+examples:
+  # a shipped model on unseen simulated drives
+  fgo-eval --model attn_lstm du_201.mcap du_202.mcap --out eval_attn
+
+  # your own model, with feature permutation importance
+  fgo-eval --model my_attn_lstm.npz test.mcap --out eval_mine --importance
+
+  # the real smartLoc labels (convert first)
+  D=../shared/data/berlin_potsdamer_platz
+  fgo-convert smartloc $D/nlos_labels_rxm_rawx_first60s.csv --nav $D/brdc1580.16n --nav $D/brdc1580.16g -o berlin_labels.mcap
+  fgo-eval --model xgboost berlin_labels.mcap --out eval_berlin_xgb
+"""
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cache-dir", type=Path, metavar="DIR",
+                   help="feature cache folder (default $FGO_CACHE_DIR/features or ~/.cache/fgo/features)")
+    p.add_argument("--no-cache", action="store_true", help="neither read nor write the feature cache")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    p.add_argument("--threads", type=int, default=2, metavar="N", help="CPU threads (default %(default)s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+
+
+def build_train_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fgo-train", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Train an NLOS detector on labelled fgo MCAP logs (features: elevation, azimuth, C/N0, "
+                    "LS residual and its RSS over a window; see docs/gates.md). Writes one model file and, "
+                    "for the networks, the loss curves as PNG next to it.",
+        epilog=_TRAIN_EXAMPLES)
+    p.add_argument("--model", required=True, choices=_KINDS, help="model kind")
+    p.add_argument("train", type=Path, nargs="+", metavar="TRAIN.mcap", help="labelled training log(s)")
+    p.add_argument("--val", type=Path, nargs="+", action="extend", default=[], metavar="VAL.mcap",
+                   help="validation log(s) (default: time blocks cut from the training logs)")
+    p.add_argument("-o", "--out", type=Path, required=True, metavar="MODEL.npz", help="model file to write")
+    g = p.add_argument_group("features")
+    g.add_argument("--steps", type=int, default=5, metavar="T", help="window length in steps (default %(default)s)")
+    g.add_argument("--step-s", type=float, default=1.0, metavar="S", help="step spacing, s (default %(default)s)")
+    g.add_argument("--elevation-mask", type=float, default=10.0, metavar="DEG",
+                   help="candidate elevation mask, as the smoother's (default %(default)s)")
+    g = p.add_argument_group("validation")
+    g.add_argument("--val-fraction", type=float, default=0.15, help="share of time blocks (default %(default)s)")
+    g.add_argument("--val-block-s", type=float, default=60.0, metavar="S", help="block length (default %(default)s)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the split, initialisation and shuffling")
+    g = p.add_argument_group("networks (attn_lstm, lstm)")
+    g.add_argument("--epochs", type=int, help="training epochs (default 30)")
+    g.add_argument("--batch-size", type=int, help="receiver epochs per step (default 32)")
+    g.add_argument("--lr", type=float, help="Adam learning rate (default 2e-3)")
+    g.add_argument("--hidden", type=int, help="LSTM width (default 32)")
+    g.add_argument("--heads", type=int, help="attention heads (attn_lstm, default 4)")
+    g.add_argument("--error-weight", type=float, help="weight of the L1 error loss (default 0.2)")
+    g.add_argument("--no-attention", action="store_true", help="attn_lstm ablation: no cross-satellite attention")
+    g.add_argument("--no-bilstm", action="store_true", help="attn_lstm ablation: unidirectional LSTM header")
+    g.add_argument("--no-azimuth-augment", action="store_true",
+                   help="do not turn each training epoch's azimuths by a random angle (see docs/gates.md)")
+    g = p.add_argument_group("classical (svm, xgboost)")
+    g.add_argument("--balanced", action="store_true", help="svm: undersample to equal classes (the paper's SVM*)")
+    g.add_argument("--max-train-samples", type=int, help="svm: training subsample size (default 20000)")
+    _common(p)
+    return p
+
+
+def build_eval_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fgo-eval", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Score an NLOS model on labelled fgo MCAP logs: precision, recall and F1 of LOS and NLOS, "
+                    "accuracy, balanced accuracy and the error MAE, as JSON and as a table in the paper's format.",
+        epilog=_EVAL_EXAMPLES)
+    p.add_argument("--model", required=True, metavar="NAME|PATH",
+                   help=f"shipped model ({', '.join(_KINDS)}) or a model file")
+    p.add_argument("test", type=Path, nargs="+", metavar="TEST.mcap", help="labelled log(s)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="write metrics.json, metrics.md (and importance.png) here")
+    p.add_argument("--threshold", type=float, default=0.5, help="NLOS when p(NLOS) > this (default %(default)s)")
+    p.add_argument("--name", help="model name in the table (default: the --model argument)")
+    p.add_argument("--importance", action="store_true", help="feature permutation importance (PNG with --out)")
+    p.add_argument("--importance-repeats", type=int, default=3, metavar="N", help="shuffles per feature")
+    _common(p)
+    return p
+
+
+def _progress_bar(total: int, desc: str, disable: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="epoch", disable=disable or None, file=sys.stderr, leave=False)
+
+
+def _feature_config(args: argparse.Namespace):
+    from gate.features import FeatureConfig
+
+    return FeatureConfig(n_steps=args.steps, step_s=args.step_s, elevation_mask_deg=args.elevation_mask)
+
+
+def _net_params(args: argparse.Namespace) -> dict:
+    params: dict = {"n_threads": args.threads, "azimuth_augment": not args.no_azimuth_augment}
+    for opt, key in (("epochs", "epochs"), ("batch_size", "batch_size"), ("lr", "lr"), ("hidden", "hidden_size"),
+                     ("error_weight", "error_weight")):
+        v = getattr(args, opt)
+        if v is not None:
+            params[key] = v
+    if args.model == "attn_lstm":
+        if args.heads is not None:
+            params["n_heads"] = args.heads
+        params["attention"] = not args.no_attention
+        params["bilstm"] = not args.no_bilstm
+    return params
+
+
+def _params(args: argparse.Namespace) -> dict:
+    if args.model in ("attn_lstm", "lstm"):
+        if args.model == "lstm" and (args.no_attention or args.no_bilstm or args.heads is not None):
+            raise InputError("--no-attention, --no-bilstm and --heads apply to attn_lstm only")
+        if args.balanced or args.max_train_samples is not None:
+            raise InputError("--balanced and --max-train-samples apply to svm only")
+        return _net_params(args)
+    if args.no_attention or args.no_bilstm or args.no_azimuth_augment or any(getattr(args, k) is not None for k in
+                                                  ("epochs", "batch_size", "lr", "hidden", "heads", "error_weight")):
+        raise InputError(f"network options (--epochs, --lr, --hidden, ...) do not apply to {args.model}")
+    if args.model == "svm":
+        params = {"balanced": args.balanced}
+        if args.max_train_samples is not None:
+            params["max_train_samples"] = args.max_train_samples
+        return params
+    if args.balanced or args.max_train_samples is not None:
+        raise InputError("--balanced and --max-train-samples apply to svm only")
+    return {"n_jobs": args.threads}
+
+
+def _check_inputs(paths: list[Path]) -> None:
+    for p in paths:
+        if not Path(p).is_file():
+            raise InputError(f"{p}: no such log file")
+
+
+def _train(args: argparse.Namespace) -> None:
+    import torch
+
+    from gate.features import load_feature_sets
+    from gate.learned import save_model
+    from gate.train import plot_loss_curves, train_model
+
+    torch.set_num_threads(max(1, args.threads))
+    params = _params(args)
+    cfg = _feature_config(args)
+    _check_inputs(args.train + args.val)
+    out = args.out if args.out.suffix == ".npz" else args.out.with_name(args.out.name + ".npz")
+    png = out.with_name(out.stem + "_loss.png")
+    for p in (out, png):
+        if p.exists() and not args.force:
+            raise OutputExistsError(f"{p}: exists (use --force to overwrite)")
+    t0 = time.perf_counter()
+    cache = dict(cache_dir=args.cache_dir, use_cache=not args.no_cache, require_labels=True)
+    train = load_feature_sets(args.train, cfg, **cache)
+    val = load_feature_sets(args.val, cfg, **cache) if args.val else None
+    t_feat = time.perf_counter() - t0
+    n_ep = int(params.get("epochs", 30)) if args.model in ("attn_lstm", "lstm") else 1
+    with _progress_bar(n_ep, f"fgo-train {args.model}", args.no_progress) as bar:
+        def progress(done: int, total: int, stats: dict) -> None:
+            bar.set_postfix({k: f"{v:.4g}" for k, v in stats.items()})
+            bar.update(done - bar.n)
+        model, report = train_model(args.model, train, val, params=params, val_fraction=args.val_fraction,
+                                    val_block_s=args.val_block_s, seed=args.seed, progress=progress)
+    save_model(model, out, force=args.force)
+    if report.history.get("train_loss"):
+        plot_loss_curves(report.history, png, title=f"{args.model}: {out.name}")
+    vm = report.val_metrics
+    val_txt = (f"validation NLOS F1 {vm['nlos_f1']:.3f}, balanced accuracy {vm['balanced_accuracy']:.3f} "
+               f"({report.n_val_obs} obs)") if vm else "no validation observations"
+    print(f"fgo-train: wrote {out} ({args.model}, {out.stat().st_size / 1024:.0f} kB): {report.n_train_obs} training "
+          f"observations ({100 * report.train_nlos_fraction:.1f} % NLOS) from {len(args.train)} log(s); {val_txt}; "
+          f"features {t_feat:.1f} s, training {report.seconds:.1f} s")
+
+
+def _eval(args: argparse.Namespace) -> None:
+    import torch
+
+    from gate.evaluate import evaluate_model, metrics_table, permutation_importance, plot_importance
+    from gate.features import load_feature_sets
+    from gate.learned import load_model
+
+    torch.set_num_threads(max(1, args.threads))
+    if not 0.0 <= args.threshold <= 1.0:
+        raise InputError(f"--threshold must be in [0, 1], got {args.threshold}")
+    model = load_model(args.model)
+    _check_inputs(args.test)
+    products = ["metrics.json", "metrics.md"] + (["importance.png"] if args.importance else [])
+    out_dir = prepare_output_dir(args.out, products, force=args.force) if args.out else None
+    fs = load_feature_sets(args.test, model.features, cache_dir=args.cache_dir, use_cache=not args.no_cache,
+                           require_labels=True)
+    if not np.any(fs.labelled):
+        raise InputError(f"{', '.join(map(str, args.test))}: no observation with a 0/1 NLOS label")
+    res = evaluate_model(model, fs, threshold=args.threshold)
+    name = args.name or str(args.model)
+    metrics = {**res.metrics, "model": name, "model_kind": model.kind, "test_logs": [str(p) for p in args.test]}
+    if args.importance:
+        imp = permutation_importance(model, fs, n_repeats=args.importance_repeats, threshold=args.threshold)
+        metrics["permutation_importance"] = imp
+        if out_dir is not None:
+            plot_importance(imp, out_dir / "importance.png", title=f"{name}: feature permutation importance")
+    table = metrics_table([(name, res.metrics)])
+    print(table, end="")
+    if res.metrics["error_mae_m"] is not None:
+        print(f"pseudorange error MAE {res.metrics['error_mae_m']:.2f} m")
+    if args.importance:
+        print("permutation importance (drop of balanced accuracy): " +
+              ", ".join(f"{k} {v['mean']:.3f}" for k, v in metrics["permutation_importance"].items()))
+    if out_dir is not None:
+        (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+        (out_dir / "metrics.md").write_text(table)
+        print(f"fgo-eval: wrote {out_dir / 'metrics.json'}")
+
+
+def train_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``fgo-train``."""
+    args = build_train_parser().parse_args(argv)
+    return run_cli("fgo-train", lambda: _train(args), debug=args.debug, verbose=args.verbose)
+
+
+def eval_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``fgo-eval``."""
+    args = build_eval_parser().parse_args(argv)
+    return run_cli("fgo-eval", lambda: _eval(args), debug=args.debug, verbose=args.verbose)

@@ -1,0 +1,557 @@
+"""Features of the learned NLOS gates (paper Sec. II-C): five per satellite, as time series.
+
+Per observation (satellite k at epoch t) the paper's five features,
+
+=====  ===================  =====================================================
+index  name                 meaning
+=====  ===================  =====================================================
+0      ``el_rad``           elevation at the receiver (single-point fix), rad
+1      ``az_rad``           azimuth, clockwise from north, rad
+2      ``cn0_dbhz``         carrier-to-noise density ratio, dB-Hz
+3      ``ls_residual_m``    residual of the epoch's single-point LS fix, m
+4      ``rss_m``            root-sum-square of that satellite's LS residuals over the
+                            window, sqrt(sum_tau r_tau^2) (paper eq. 4), m
+=====  ===================  =====================================================
+
+are sampled on a grid of ``n_steps`` times ``t - (n_steps - 1 - j) * step_s`` (j = 0 ...
+n_steps-1, the last step is the observation itself): a ``(T, 5)`` sequence per
+observation. Default T = 5 steps of 1 s (a 4 s history): at the 5–11 m/s of the urban
+presets that spans 20–45 m of road, about one to two building lots, so the window sees a
+satellite's transition from free to blocked while staying local; longer windows mostly
+mix neighbouring lots and cost inference time (the attention network's LSTMs run over T).
+The grid is in seconds, not epochs, so a model trained on 1 Hz logs reads 5 Hz or 10 Hz
+logs the same way: each step takes the same satellite's observation nearest in time
+within ``step_s / 2``.
+
+Steps where the satellite was not observed are filled with its nearest earlier observed
+step (and the first observed step before it), so every sequence looks like a satellite
+that kept its values; ``step_valid`` says which steps were real. The RSS sums only real
+steps with a residual. A missing residual (observation not used by the LS fix) reads 0.
+
+One pure kernel, :func:`build_sequences`, does this for any flat set of observations; it
+serves the whole-log extraction for training and evaluation (:func:`log_features`,
+cached as ``.npz`` keyed by the log file's SHA-256 and the feature settings) and the
+per-epoch inference of the gates (:func:`epoch_features` from a
+:class:`~gate.base.GateEpoch` and its window). The observations are the gates'
+candidates, exactly as ``fgo.run`` builds them: each satellite's primary signal with an
+ephemeris, from epochs whose single-point fix solved, above the elevation mask.
+
+Labels (``/labels/nlos``) are matched to observations by satellite, signal (a label with
+an empty signal names every signal of its satellite) and time within a tolerance
+(:func:`align_labels`).
+
+Normalisation (:class:`FeatureScaler`): the residual and the RSS are heavy-tailed (metres
+to hundreds of metres), so they pass through ``asinh(x / 1 m)`` first (linear below a
+metre, logarithmic above, sign kept); then every feature is standardised with mean and
+standard deviation fitted on the training observations. The fitted statistics travel in
+the model file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gnss_io.errors import InputError
+from gnss_io.types import GnssLog, NlosLabels
+
+__all__ = [
+    "FEATURE_NAMES",
+    "N_FEATURES",
+    "FEATURE_VERSION",
+    "FeatureConfig",
+    "FeatureSet",
+    "FeatureScaler",
+    "build_sequences",
+    "align_labels",
+    "candidate_rows",
+    "features_from_log",
+    "log_features",
+    "load_feature_sets",
+    "epoch_features",
+    "gate_epochs",
+    "pack_groups",
+    "file_sha256",
+    "default_cache_dir",
+]
+
+logger = logging.getLogger(__name__)
+
+FEATURE_NAMES = ("el_rad", "az_rad", "cn0_dbhz", "ls_residual_m", "rss_m")
+N_FEATURES = len(FEATURE_NAMES)
+#: Bumped whenever the extraction changes what it computes (invalidates caches).
+FEATURE_VERSION = "1"
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """How sequences are built; saved in every model file.
+
+    n_steps : sequence length T (steps, the last one is the observation itself).
+    step_s : spacing of the steps, seconds.
+    elevation_mask_deg : observations below are not candidates (as the smoother's default).
+    label_tolerance_s : labels match observations within this time difference.
+    """
+
+    n_steps: int = 5
+    step_s: float = 1.0
+    elevation_mask_deg: float = 10.0
+    label_tolerance_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        if int(self.n_steps) < 1:
+            raise InputError(f"n_steps must be >= 1, got {self.n_steps}")
+        if not float(self.step_s) > 0:
+            raise InputError(f"step_s must be > 0, got {self.step_s}")
+
+    @property
+    def window_s(self) -> float:
+        """How far back (s) a gate needs past epochs: the oldest step plus its tolerance."""
+        return (self.n_steps - 1) * self.step_s + 0.5 * self.step_s
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "FeatureConfig":
+        return FeatureConfig(**{k: d[k] for k in ("n_steps", "step_s", "elevation_mask_deg", "label_tolerance_s")
+                                if k in d})
+
+
+# --------------------------------------------------------------------------- kernel
+
+def build_sequences(t_gps_s: NDArray, key: NDArray, el_rad: NDArray, az_rad: NDArray, cn0_dbhz: NDArray,
+                    ls_residual_m: NDArray, query: NDArray | None = None, *, n_steps: int = 5,
+                    step_s: float = 1.0) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    """Feature sequences of the ``query`` observations from a flat set of observations.
+
+    Parameters
+    ----------
+    t_gps_s : (N,) observation times, GPS seconds.
+    key : (N,) integer satellite identity (same satellite and signal = same key).
+    el_rad, az_rad, cn0_dbhz, ls_residual_m : (N,) per-observation values (residual NaN
+        where the LS fix did not use the observation).
+    query : (Q,) rows to build sequences for (default: every row).
+    n_steps, step_s : the time grid (see the module docstring).
+
+    Returns
+    -------
+    X : (Q, n_steps, 5) float32 features in physical units, in :data:`FEATURE_NAMES` order.
+    step_valid : (Q, n_steps) true where the satellite was observed within ``step_s / 2``
+        of the step time (the last step always is).
+
+    Notes
+    -----
+    Pure and vectorised: observations are sorted once by (key, time) and every (query,
+    step) pair is one ``searchsorted``; cost O((N + Q·T) log N). Never looks past the
+    query's own time.
+    """
+    t = np.asarray(t_gps_s, dtype=np.float64)
+    n = t.shape[0]
+    qry = np.arange(n) if query is None else np.asarray(query, dtype=np.int64)
+    T = int(n_steps)
+    if n == 0 or qry.size == 0:
+        return np.zeros((qry.size, T, N_FEATURES), np.float32), np.zeros((qry.size, T), bool)
+    _, key_rank = np.unique(np.asarray(key), return_inverse=True)
+    t0 = float(t.min())
+    # One sortable number per observation: satellites are `span` seconds apart, more than
+    # any time difference searched, so a match within the tolerance is the same satellite.
+    span = float(t.max() - t0) + 4.0 * T * step_s + 10.0
+    c = key_rank.astype(np.float64) * span + (t - t0)
+    order = np.argsort(c, kind="stable")
+    cs = c[order]
+    offsets = (np.arange(T, dtype=np.float64) - (T - 1)) * step_s
+    target = c[qry][:, None] + offsets[None, :]
+    pos = np.searchsorted(cs, target, side="left")
+    lo = np.clip(pos - 1, 0, n - 1)
+    hi = np.clip(pos, 0, n - 1)
+    d_lo = np.abs(target - cs[lo])
+    d_hi = np.abs(cs[hi] - target)
+    take_hi = d_hi <= d_lo
+    best = np.where(take_hi, hi, lo)
+    dist = np.where(take_hi, d_hi, d_lo)
+    valid = dist <= 0.5 * step_s + 1e-6
+    valid[:, -1] = True  # the observation itself (distance 0; guards float round-off)
+    rows = order[best]
+    rows[:, -1] = qry
+
+    # Fill unobserved steps from the nearest earlier observed step, leading ones from the first.
+    steps = np.arange(T)
+    last = np.maximum.accumulate(np.where(valid, steps[None, :], -1), axis=1)
+    first = np.argmax(valid, axis=1)
+    src = np.where(last >= 0, last, first[:, None])
+    rows_filled = np.take_along_axis(rows, src, axis=1)
+
+    res = np.asarray(ls_residual_m, dtype=np.float64)
+    res_real = np.where(valid, res[rows], np.nan)
+    rss = np.sqrt(np.nansum(res_real**2, axis=1))  # all-NaN rows sum to 0
+    X = np.empty((qry.size, T, N_FEATURES), dtype=np.float32)
+    X[..., 0] = np.asarray(el_rad, dtype=np.float64)[rows_filled]
+    X[..., 1] = np.asarray(az_rad, dtype=np.float64)[rows_filled]
+    X[..., 2] = np.asarray(cn0_dbhz, dtype=np.float64)[rows_filled]
+    X[..., 3] = np.nan_to_num(res[rows_filled], nan=0.0)
+    X[..., 4] = rss[:, None]
+    return X, valid
+
+
+# --------------------------------------------------------------------------- labels
+
+def align_labels(t_gps_s: NDArray, sat_id: NDArray, signal: NDArray, labels: NlosLabels | None, *,
+                 tolerance_s: float = 0.01) -> tuple[NDArray[np.int8], FloatArray]:
+    """NLOS label and labelled pseudorange error of every observation, ``(N,)`` each.
+
+    A label matches an observation with the same satellite, the same signal (a label with
+    an empty signal applies to every signal of its satellite; a signal-specific label wins
+    over it) and a time within ``tolerance_s``. Unmatched observations get −1 / NaN.
+    """
+    t = np.asarray(t_gps_s, dtype=np.float64)
+    n = t.shape[0]
+    nlos = np.full(n, -1, dtype=np.int8)
+    err = np.full(n, np.nan)
+    if labels is None or len(labels) == 0 or n == 0:
+        return nlos, err
+    sat = np.asarray(sat_id).astype("<U4")
+    sig = np.asarray(signal).astype("<U4")
+    lab_sat = labels.sat_id.astype("<U4")
+    lab_sig = labels.signal.astype("<U4")
+    t0 = float(min(t.min(), labels.t_gps_s.min()))
+    span = float(max(t.max(), labels.t_gps_s.max()) - t0) + 100.0 * max(tolerance_s, 1.0)
+    for specific in (False, True):  # "any signal" labels first, so signal-specific ones win
+        sel = (lab_sig != "") if specific else (lab_sig == "")
+        if not sel.any():
+            continue
+        obs_name = np.char.add(np.char.add(sat, "|"), sig) if specific else sat
+        lab_name = np.char.add(np.char.add(lab_sat[sel], "|"), lab_sig[sel]) if specific else lab_sat[sel]
+        names, inv = np.unique(np.concatenate([obs_name, lab_name]), return_inverse=True)
+        c_obs = inv[:n].astype(np.float64) * span + (t - t0)
+        c_lab = inv[n:].astype(np.float64) * span + (labels.t_gps_s[sel] - t0)
+        order = np.argsort(c_lab, kind="stable")
+        cl = c_lab[order]
+        pos = np.searchsorted(cl, c_obs)
+        lo = np.clip(pos - 1, 0, cl.size - 1)
+        hi = np.clip(pos, 0, cl.size - 1)
+        take_hi = np.abs(cl[hi] - c_obs) <= np.abs(c_obs - cl[lo])
+        best = np.where(take_hi, hi, lo)
+        hit = np.abs(cl[best] - c_obs) <= tolerance_s
+        src = np.flatnonzero(sel)[order[best[hit]]]
+        nlos[hit] = labels.nlos[src]
+        err[hit] = labels.pr_error_m[src]
+    return nlos, err
+
+
+# --------------------------------------------------------------------------- whole logs
+
+@dataclass(frozen=True)
+class FeatureSet:
+    """Feature sequences of many observations (M rows), from one or more logs.
+
+    Attributes
+    ----------
+    X : (M, T, 5) float32 features in physical units (:data:`FEATURE_NAMES`).
+    step_valid : (M, T) bool, which steps were observed.
+    group : (M,) int64 epoch id, unique across the logs of the set (the satellites of one
+        epoch share it: the attention network sees them together).
+    t_gps_s : (M,) observation time, GPS seconds.
+    sat_id : (M,) satellite ids.
+    nlos : (M,) int8 label (1 NLOS, 0 LOS, −1 unknown).
+    pr_error_m : (M,) labelled pseudorange error, m (NaN unknown).
+    source : (M,) int index into ``sources``.
+    sources : the log files (or names) the rows come from.
+    config : the :class:`FeatureConfig` used.
+    """
+
+    X: NDArray[np.float32]
+    step_valid: NDArray[np.bool_]
+    group: NDArray[np.int64]
+    t_gps_s: FloatArray
+    sat_id: NDArray[np.str_]
+    nlos: NDArray[np.int8]
+    pr_error_m: FloatArray
+    source: NDArray[np.int64]
+    sources: tuple[str, ...]
+    config: FeatureConfig = field(default_factory=FeatureConfig)
+
+    def __len__(self) -> int:
+        return int(self.X.shape[0])
+
+    @property
+    def labelled(self) -> NDArray[np.bool_]:
+        """(M,) rows with a 0/1 label."""
+        return self.nlos >= 0
+
+    def select(self, mask: NDArray[np.bool_]) -> "FeatureSet":
+        m = np.asarray(mask)
+        return FeatureSet(self.X[m], self.step_valid[m], self.group[m], self.t_gps_s[m], self.sat_id[m],
+                          self.nlos[m], self.pr_error_m[m], self.source[m], self.sources, self.config)
+
+    @staticmethod
+    def concat(sets: Sequence["FeatureSet"]) -> "FeatureSet":
+        """Rows of all ``sets`` (same config); epoch ids and sources are renumbered."""
+        if not sets:
+            raise InputError("no feature sets to concatenate")
+        cfg = sets[0].config
+        if any(s.config != cfg for s in sets):
+            raise InputError("feature sets built with different settings cannot be combined")
+        groups, sources, src_idx = [], [], []
+        g_off = 0
+        for s in sets:
+            groups.append(s.group + g_off)
+            g_off += int(s.group.max()) + 1 if len(s) else 0
+            src_idx.append(s.source + len(sources))
+            sources.extend(s.sources)
+        return FeatureSet(
+            np.concatenate([s.X for s in sets]), np.concatenate([s.step_valid for s in sets]),
+            np.concatenate(groups), np.concatenate([s.t_gps_s for s in sets]),
+            np.concatenate([s.sat_id for s in sets]), np.concatenate([s.nlos for s in sets]),
+            np.concatenate([s.pr_error_m for s in sets]), np.concatenate(src_idx), tuple(sources), cfg)
+
+
+def candidate_rows(solved_obs: NDArray, sat_valid: NDArray, pr_corrected_m: NDArray, el_rad: NDArray,
+                   elevation_mask_deg: float) -> NDArray[np.bool_]:
+    """(N,) observations a gate is asked about, as ``fgo.run`` selects them (solved epochs only:
+    their elevation and azimuth come from a converged fix)."""
+    with np.errstate(invalid="ignore"):
+        above = el_rad >= np.deg2rad(elevation_mask_deg)
+    return np.asarray(solved_obs, bool) & np.asarray(sat_valid, bool) & np.isfinite(pr_corrected_m) & above
+
+
+def features_from_log(log: GnssLog, config: FeatureConfig = FeatureConfig(), *, name: str = "log") -> FeatureSet:
+    """Single-point solution of every epoch, then the sequences of every candidate observation."""
+    from gnss_io.orbits import EphemerisTable
+    from gnss_io.spp import SppConfig, solve_spp
+
+    obs = log.obs
+    if obs.n_obs == 0:
+        raise InputError(f"{name}: no GNSS observations")
+    if not log.ephemerides:
+        raise InputError(f"{name}: no ephemerides (topic /gnss/ephemeris is empty)")
+    sol = solve_spp(obs, EphemerisTable.from_records(log.ephemerides), log.iono,
+                    SppConfig(elevation_mask_deg=config.elevation_mask_deg))
+    ep = obs.epoch_index
+    cand = candidate_rows(sol.solved[ep], sol.sat_valid, sol.pr_corrected_m, sol.el_rad, config.elevation_mask_deg)
+    rows = np.flatnonzero(cand)
+    t = obs.epoch_t_gps_s[ep[rows]]
+    sat = obs.sat_id[rows]
+    # Key = satellite: the candidates hold one (primary) signal per satellite and epoch.
+    _, key = np.unique(sat, return_inverse=True)
+    X, valid = build_sequences(t, key, sol.el_rad[rows], sol.az_rad[rows], obs.cn0_dbhz[rows],
+                               sol.residual_m[rows], n_steps=config.n_steps, step_s=config.step_s)
+    nlos, err = align_labels(t, sat, obs.signal[rows], log.labels, tolerance_s=config.label_tolerance_s)
+    logger.info("%s: %d candidate observations in %d epochs (%d labelled)", name, rows.size,
+                np.unique(ep[rows]).size, int(np.sum(nlos >= 0)))
+    return FeatureSet(X, valid, ep[rows].astype(np.int64), t, sat.astype("<U3"), nlos, err,
+                      np.zeros(rows.size, dtype=np.int64), (name,), config)
+
+
+def file_sha256(path: Path, chunk_bytes: int = 1 << 22) -> str:
+    """Hex SHA-256 of a file's contents."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(chunk_bytes)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()
+
+
+def default_cache_dir() -> Path:
+    """``$FGO_CACHE_DIR/features`` or ``~/.cache/fgo/features``."""
+    base = os.environ.get("FGO_CACHE_DIR")
+    return Path(base) / "features" if base else Path.home() / ".cache" / "fgo" / "features"
+
+
+_CACHE_FIELDS = ("X", "step_valid", "group", "t_gps_s", "sat_id", "nlos", "pr_error_m")
+
+
+def log_features(path: Path, config: FeatureConfig = FeatureConfig(), *, cache_dir: Path | None = None,
+                 use_cache: bool = True, require_labels: bool = False) -> FeatureSet:
+    """Features of one MCAP log, from the cache when the same file was extracted before.
+
+    The cache entry is keyed by the file's SHA-256, :data:`FEATURE_VERSION` and ``config``;
+    ``cache_dir`` defaults to :func:`default_cache_dir`. ``require_labels`` raises
+    :class:`InputError` for a log without ``/labels/nlos``.
+    """
+    from gnss_io.log import read_log
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such log file")
+    digest = file_sha256(path)
+    cfg_key = json.dumps({"v": FEATURE_VERSION, **config.to_dict()}, sort_keys=True)
+    entry = hashlib.sha256((digest + cfg_key).encode()).hexdigest()[:32]
+    cache_file = (Path(cache_dir) if cache_dir is not None else default_cache_dir()) / f"{entry}.npz"
+    if use_cache and cache_file.is_file():
+        try:
+            with np.load(cache_file, allow_pickle=False) as z:
+                has_labels = bool(z["has_labels"])
+                if require_labels and not has_labels:
+                    raise InputError(f"{path}: log has no NLOS labels (/labels/nlos)")
+                cols = {k: z[k] for k in _CACHE_FIELDS}
+            n = cols["X"].shape[0]
+            logger.info("%s: features from cache %s", path, cache_file)
+            return FeatureSet(**cols, source=np.zeros(n, np.int64), sources=(str(path),), config=config)
+        except (OSError, KeyError, ValueError) as err:
+            logger.warning("%s: unreadable feature cache %s (%s); extracting again", path, cache_file, err)
+    log = read_log(path, topics=("obs", "ephemeris", "iono", "labels"))
+    has_labels = log.labels is not None and len(log.labels) > 0
+    if require_labels and not has_labels:
+        raise InputError(f"{path}: log has no NLOS labels (/labels/nlos)")
+    fs = features_from_log(log, config, name=str(path))
+    if use_cache:
+        try:
+            cache_file.parent.mkdir(parents=True, exist_ok=True)
+            tmp = cache_file.with_suffix(".tmp.npz")
+            np.savez_compressed(tmp, has_labels=np.array(has_labels), **{k: getattr(fs, k) for k in _CACHE_FIELDS})
+            os.replace(tmp, cache_file)
+        except OSError as err:  # a read-only cache must not stop the work
+            logger.warning("could not write feature cache %s: %s", cache_file, err)
+    return fs
+
+
+def load_feature_sets(paths: Iterable[Path], config: FeatureConfig = FeatureConfig(), *,
+                      cache_dir: Path | None = None, use_cache: bool = True,
+                      require_labels: bool = False) -> FeatureSet:
+    """:func:`log_features` of several logs, concatenated."""
+    sets = [log_features(p, config, cache_dir=cache_dir, use_cache=use_cache, require_labels=require_labels)
+            for p in paths]
+    return FeatureSet.concat(sets)
+
+
+# --------------------------------------------------------------------------- per epoch
+
+def epoch_features(epoch, window: Sequence, config: FeatureConfig) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    """Sequences ``(n, T, 5)`` and step validity ``(n, T)`` of one :class:`~gate.base.GateEpoch`.
+
+    ``window`` holds the past GateEpochs (oldest first; entries at or after the epoch's
+    time are ignored). Same kernel as the whole-log extraction, so a gate sees exactly the
+    features its model was trained on.
+    """
+    t_now = epoch.t_gps_s
+    past = [w for w in window if w.t_gps_s < t_now - 1e-6 and w.t_gps_s >= t_now - config.window_s - 1e-6]
+    eps = past + [epoch]
+    n = len(epoch)
+    if n == 0:
+        return np.zeros((0, config.n_steps, N_FEATURES), np.float32), np.zeros((0, config.n_steps), bool)
+    if len(eps) == 1:
+        sat = epoch.sat_id
+        t = np.full(n, t_now)
+        el, az, cn0, res = epoch.el_rad, epoch.az_rad, epoch.cn0_dbhz, epoch.ls_residual_m
+    else:
+        sat = np.concatenate([e.sat_id for e in eps])
+        t = np.concatenate([np.full(len(e), e.t_gps_s) for e in eps])
+        el = np.concatenate([e.el_rad for e in eps])
+        az = np.concatenate([e.az_rad for e in eps])
+        cn0 = np.concatenate([e.cn0_dbhz for e in eps])
+        res = np.concatenate([e.ls_residual_m for e in eps])
+    _, key = np.unique(sat, return_inverse=True)
+    m = t.shape[0]
+    return build_sequences(t, key, el, az, cn0, res, np.arange(m - n, m), n_steps=config.n_steps,
+                           step_s=config.step_s)
+
+
+def gate_epochs(log: GnssLog, config: FeatureConfig = FeatureConfig()) -> list:
+    """The :class:`~gate.base.GateEpoch` of every epoch, as the smoother's run builds them
+    from the single-point solution (for benchmarks and tests of the per-epoch path; the
+    smoother itself builds its own)."""
+    from gate.base import GateEpoch
+    from gnss_io.orbits import EphemerisTable
+    from gnss_io.spp import SppConfig, solve_spp
+
+    obs = log.obs
+    sol = solve_spp(obs, EphemerisTable.from_records(log.ephemerides), log.iono,
+                    SppConfig(elevation_mask_deg=config.elevation_mask_deg))
+    ep = obs.epoch_index
+    cand = candidate_rows(sol.solved[ep], sol.sat_valid, sol.pr_corrected_m, sol.el_rad, config.elevation_mask_deg)
+    cols = ("sat_id", "signal", "freq_hz", "pr_m", "cp_cyc", "doppler_hz", "cn0_dbhz", "pr_std_m", "cp_std_cyc",
+            "doppler_std_hz", "lock_s", "lli")
+    out = []
+    for i in range(obs.n_epochs):
+        a, b = int(obs.epoch_start[i]), int(obs.epoch_start[i + 1])
+        local = np.flatnonzero(cand[a:b])
+        rows = a + local
+        e = obs.epoch(i)
+        sub = type(e)(e.t_gps_s, **{k: getattr(e, k)[local] for k in cols})
+        clock = np.where(np.char.equal(sub.sat_id.astype("<U1"), "J"), "G", sub.sat_id.astype("<U1"))
+        out.append(GateEpoch(
+            epoch=sub, index=i, obs_row=rows.astype(np.int64), clock_system=clock,
+            sat_p_ecef_m=sol.sat_p_ecef_m[rows], sat_v_ecef_mps=sol.sat_v_ecef_mps[rows],
+            sat_clk_s=sol.sat_clk_s[rows], sat_clk_drift_sps=sol.sat_clk_drift_sps[rows], el_rad=sol.el_rad[rows],
+            az_rad=sol.az_rad[rows], pr_corrected_m=sol.pr_corrected_m[rows], pr_sigma_m=sol.sigma_m[rows],
+            ls_residual_m=sol.residual_m[rows], spp_p_ecef_m=sol.p_ecef_m[i]))
+    return out
+
+
+# --------------------------------------------------------------------------- normalisation
+
+@dataclass(frozen=True)
+class FeatureScaler:
+    """Per-feature transform + standardisation, fitted on training rows.
+
+    ``mean`` and ``std`` (5,) are of the transformed features (residual and RSS through
+    ``asinh(x / 1 m)``). Non-finite inputs (an unknown C/N0) map to 0, the training mean.
+    """
+
+    mean: NDArray[np.float64]
+    std: NDArray[np.float64]
+
+    #: features passed through asinh(x / 1 m) before standardising
+    ASINH = (3, 4)
+
+    @staticmethod
+    def _transform(X: NDArray) -> NDArray[np.float64]:
+        Z = np.asarray(X, dtype=np.float64).copy()
+        for j in FeatureScaler.ASINH:
+            Z[..., j] = np.arcsinh(Z[..., j])
+        return Z
+
+    @staticmethod
+    def fit(X: NDArray) -> "FeatureScaler":
+        """Fit on ``X`` of shape (M, T, 5) or (M, 5)."""
+        Z = FeatureScaler._transform(X).reshape(-1, N_FEATURES)
+        mean = np.nanmean(Z, axis=0)
+        std = np.nanstd(Z, axis=0)
+        std = np.where(np.isfinite(std) & (std > 1e-9), std, 1.0)
+        return FeatureScaler(np.nan_to_num(mean), std)
+
+    def __call__(self, X: NDArray) -> NDArray[np.float32]:
+        """Normalised copy of ``X`` (..., 5), float32."""
+        Z = (self._transform(X) - self.mean) / self.std
+        return np.nan_to_num(Z, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+
+    def to_arrays(self, prefix: str = "scaler.") -> dict[str, NDArray]:
+        return {prefix + "mean": self.mean, prefix + "std": self.std}
+
+    @staticmethod
+    def from_arrays(arrays: dict, prefix: str = "scaler.") -> "FeatureScaler":
+        return FeatureScaler(np.asarray(arrays[prefix + "mean"], np.float64), np.asarray(arrays[prefix + "std"], np.float64))
+
+
+# --------------------------------------------------------------------------- packing
+
+def pack_groups(group: NDArray) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], int]:
+    """Layout of rows into padded (G, S_max) epoch slots, keeping the rows' order per group.
+
+    Returns ``(g, s, order, s_max)``: row i goes to slot ``(g[i], s[i])``; ``order`` lists
+    the distinct group ids (``g`` indexes it).
+    """
+    grp = np.asarray(group)
+    if grp.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+    uniq, g = np.unique(grp, return_inverse=True)
+    idx = np.argsort(g, kind="stable")
+    counts = np.bincount(g, minlength=uniq.size)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    s = np.empty(grp.size, dtype=np.int64)
+    s[idx] = np.arange(grp.size) - np.repeat(starts, counts)
+    return g.astype(np.int64), s, uniq.astype(np.int64), int(counts.max())

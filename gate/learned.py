@@ -1,0 +1,333 @@
+"""Learned NLOS gates (``attn_lstm``, ``lstm``, ``svm``, ``xgboost``) and their model files.
+
+A model file is one ``.npz`` archive (read with ``allow_pickle=False``: no code runs on
+load) holding the learned arrays (network weights, support vectors, the XGBoost booster
+in its own UBJSON format), the feature normalisation, and a JSON record ``__meta__``:
+model kind, hyper-parameters, feature settings (window length and step), the versions of
+this toolkit and of numpy/torch/scikit-learn/xgboost that wrote it, and what it was
+trained on. Loading warns (:class:`ModelVersionWarning`) when the toolkit, the feature
+extraction or the model's backend library differs from the writer's.
+
+``--model`` / ``model=`` takes a shipped model's name (``attn_lstm``, ``lstm``, ``svm``,
+``xgboost``: ``gate/models/<name>.npz``, trained on simulated data only, see
+``examples/train_models.sh``) or a path.
+
+Each model is an :class:`~gate.base.ObservationGate`: it excludes an observation when
+p(NLOS) > ``threshold``, reports ``p_nlos``, and for the networks ``sigma_m`` = |predicted
+pseudorange error| floored at ``min_sigma_m`` (used by ``--weighting predicted``).
+``window_s`` is the model's feature window.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gate.base import GateEpoch, PredictedState, register_gate
+from gate.classical import SvmClassifier, XgbClassifier
+from gate.features import FEATURE_NAMES, FEATURE_VERSION, FeatureConfig, FeatureSet, epoch_features
+from gate.nets import AttnLstmClassifier, LstmClassifier
+from gnss_io import __version__ as TOOLKIT_VERSION
+from gnss_io.errors import FgoError, InputError, OutputExistsError
+from gnss_io.types import GateDecision
+
+__all__ = [
+    "MODEL_KINDS",
+    "ESTIMATORS",
+    "SHIPPED_MODEL_DIR",
+    "MODEL_FORMAT_VERSION",
+    "ModelVersionWarning",
+    "NlosModel",
+    "make_estimator",
+    "resolve_model_path",
+    "save_model",
+    "load_model",
+    "library_versions",
+    "LearnedGate",
+    "AttnLstmGate",
+    "LstmGate",
+    "SvmGate",
+    "XgboostGate",
+]
+
+logger = logging.getLogger(__name__)
+
+ESTIMATORS = {"attn_lstm": AttnLstmClassifier, "lstm": LstmClassifier, "svm": SvmClassifier,
+              "xgboost": XgbClassifier}
+MODEL_KINDS = tuple(ESTIMATORS)
+SHIPPED_MODEL_DIR = Path(__file__).resolve().parent / "models"
+MODEL_FORMAT = "fgo-nlos-model"
+MODEL_FORMAT_VERSION = 1
+_BACKEND = {"attn_lstm": "torch", "lstm": "torch", "svm": "numpy", "xgboost": "xgboost"}
+
+
+class ModelVersionWarning(UserWarning):
+    """A model file was written by another version of the toolkit or of its backend library."""
+
+
+def library_versions() -> dict[str, str]:
+    """Versions of the toolkit and the libraries a model depends on."""
+    import sklearn
+    import torch
+    import xgboost
+
+    return {"fgo_toolkit": TOOLKIT_VERSION, "feature_version": FEATURE_VERSION, "numpy": np.__version__,
+            "torch": torch.__version__.split("+")[0], "scikit_learn": sklearn.__version__,
+            "xgboost": xgboost.__version__, "python": platform.python_version()}
+
+
+def make_estimator(kind: str, **params: object):
+    """A fresh estimator of ``kind`` (one of :data:`MODEL_KINDS`) with ``params``."""
+    cls = ESTIMATORS.get(kind)
+    if cls is None:
+        raise InputError(f"unknown model kind {kind!r}; choose one of {', '.join(MODEL_KINDS)}")
+    try:
+        return cls(**params)
+    except TypeError as err:
+        raise InputError(f"{kind}: bad parameters {sorted(params)}: {err}") from None
+
+
+@dataclass(frozen=True)
+class NlosModel:
+    """A trained estimator with the feature settings it needs and its file record.
+
+    Attributes
+    ----------
+    kind : one of :data:`MODEL_KINDS`.
+    estimator : the fitted estimator (``predict_proba``, ``predict_error_m``).
+    features : the :class:`FeatureConfig` of its inputs (window length, step).
+    meta : the model file's record (versions, hyper-parameters, training data).
+    """
+
+    kind: str
+    estimator: object
+    features: FeatureConfig
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def predicts_error(self) -> bool:
+        return bool(getattr(self.estimator, "predicts_error", False))
+
+    def predict(self, fs: FeatureSet) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        """p(NLOS) ``(M,)`` and predicted error ``(M,)`` (None for classifiers) of a feature set."""
+        if fs.config.n_steps != self.features.n_steps or fs.config.step_s != self.features.step_s:
+            raise InputError(f"features built with {fs.config.n_steps} steps of {fs.config.step_s} s, the {self.kind} "
+                             f"model needs {self.features.n_steps} of {self.features.step_s} s")
+        p = self.estimator.predict_proba(fs.X, groups=fs.group)[:, 1]
+        e = self.estimator.predict_error_m(fs.X, groups=fs.group) if self.predicts_error else None
+        return p, e
+
+    def predict_epoch(self, X: NDArray) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        """p(NLOS) and error (or None) of one receiver epoch's sequences ``X`` (n, T, 5)."""
+        est = self.estimator
+        if hasattr(est, "predict_epoch"):
+            import torch
+
+            return est.predict_epoch(torch.from_numpy(est.scaler_(X)))
+        return est.predict_proba(X)[:, 1], None
+
+
+# --------------------------------------------------------------------------- files
+
+def resolve_model_path(name_or_path: str | Path) -> Path:
+    """A shipped model's name -> its file in ``gate/models``; otherwise the path itself.
+
+    Raises :class:`InputError` when the file does not exist.
+    """
+    text = str(name_or_path)
+    if text in MODEL_KINDS and not Path(text).exists():
+        path = SHIPPED_MODEL_DIR / f"{text}.npz"
+        if not path.is_file():
+            raise InputError(f"shipped model {text!r} is missing ({path}); "
+                             f"rebuild it with examples/train_models.sh")
+        return path
+    path = Path(text)
+    if not path.is_file():
+        hint = f"; shipped models: {', '.join(MODEL_KINDS)}" if path.suffix == "" else ""
+        raise InputError(f"{path}: no such model file{hint}")
+    return path
+
+
+def save_model(model: NlosModel, path: Path, *, force: bool = False) -> Path:
+    """Write ``model`` to ``path`` (``.npz``; the suffix is added if missing)."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        path = path.with_name(path.name + ".npz")
+    if path.exists() and not force:
+        raise OutputExistsError(f"{path}: exists (use --force to overwrite)")
+    est = model.estimator
+    meta = {
+        "format": MODEL_FORMAT, "format_version": MODEL_FORMAT_VERSION, "kind": model.kind,
+        "params": _jsonable(est.get_params()), "features": model.features.to_dict(),
+        "feature_names": list(FEATURE_NAMES), "predicts_error": model.predicts_error,
+        "versions": library_versions(), "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **{k: v for k, v in model.meta.items() if k not in ("format", "format_version", "kind", "params", "features",
+                                                            "feature_names", "versions", "written_utc")},
+        "learned": _jsonable(est.learned_meta()),
+    }
+    arrays = est.to_arrays()
+    if "__meta__" in arrays:
+        raise FgoError("estimator arrays may not use the name __meta__")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, __meta__=np.array(json.dumps(meta)), **arrays)
+    tmp.replace(path)
+    logger.info("wrote %s (%s, %.0f kB)", path, model.kind, path.stat().st_size / 1024)
+    return path
+
+
+def load_model(name_or_path: str | Path) -> NlosModel:
+    """Read a model file (or a shipped model by name); warns on version mismatches."""
+    path = resolve_model_path(name_or_path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as err:
+        raise InputError(f"{path}: not a readable model file ({type(err).__name__}: {err})") from None
+    if "__meta__" not in arrays:
+        raise InputError(f"{path}: not an fgo NLOS model file (no __meta__ record)")
+    try:
+        meta = json.loads(str(arrays.pop("__meta__")))
+    except json.JSONDecodeError as err:
+        raise InputError(f"{path}: damaged model record: {err}") from None
+    if meta.get("format") != MODEL_FORMAT:
+        raise InputError(f"{path}: not an fgo NLOS model file (format {meta.get('format')!r})")
+    if int(meta.get("format_version", -1)) > MODEL_FORMAT_VERSION:
+        raise InputError(f"{path}: model file format {meta.get('format_version')} is newer than this toolkit reads "
+                         f"({MODEL_FORMAT_VERSION})")
+    kind = meta.get("kind")
+    if kind not in ESTIMATORS:
+        raise InputError(f"{path}: unknown model kind {kind!r}")
+    _check_versions(path, kind, meta.get("versions", {}))
+    params = _params_from_json(meta.get("params", {}))
+    try:
+        est = ESTIMATORS[kind].from_arrays(params, arrays)
+    except KeyError as err:
+        raise InputError(f"{path}: model file lacks array {err}") from None
+    except TypeError as err:
+        raise InputError(f"{path}: model parameters do not fit {kind}: {err}") from None
+    return NlosModel(kind, est, FeatureConfig.from_dict(meta.get("features", {})), meta)
+
+
+def _check_versions(path: Path, kind: str, written: dict) -> None:
+    now = library_versions()
+    checks = ["fgo_toolkit", "feature_version"]
+    backend = _BACKEND[kind]
+    if backend != "numpy":
+        checks.append(backend)
+    for key in checks:
+        if key in written and written[key] != now[key]:
+            warnings.warn(f"{path}: written by {key} {written[key]}, running {now[key]}; predictions may differ "
+                          f"(retrain with fgo-train)", ModelVersionWarning, stacklevel=3)
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    return obj
+
+
+def _params_from_json(params: dict) -> dict:
+    # JSON turns tuples into lists; the estimators' tuple parameters go back to tuples
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in params.items()}
+
+
+# --------------------------------------------------------------------------- gates
+
+class LearnedGate:
+    """Excludes observations whose p(NLOS) from a trained model exceeds ``threshold``.
+
+    Parameters
+    ----------
+    model : a shipped model's name or a model file path (default: the shipped model of
+        this gate's kind). The file must hold a model of this gate's kind.
+    threshold : exclusion threshold on p(NLOS).
+    min_sigma_m : floor of the predicted error magnitude reported as ``sigma_m``.
+    threads : CPU threads of the per-epoch inference (torch's intra-op threads for the
+        networks, XGBoost's ``nthread``). One epoch is ~20 sequences: splitting that work
+        across threads costs more in synchronisation than it saves (XGBoost: 0.3 ms with
+        one thread, 17 ms with two on a busy 2-core machine), and it leaves the other core
+        to the smoother. For the networks this sets ``torch.set_num_threads`` for the process.
+
+    The model is loaded when the gate is built (a bad path fails at once, not mid-run).
+    """
+
+    kind = ""
+    needs_labels = False
+
+    def __init__(self, *, model: str | Path | None = None, threshold: float = 0.5, min_sigma_m: float = 0.5,
+                 threads: int = 1):
+        self.model = model
+        self.threshold = threshold
+        self.min_sigma_m = min_sigma_m
+        self.threads = threads
+        if not 0.0 <= float(threshold) <= 1.0:
+            raise FgoError(f"{self.kind}: threshold must be in [0, 1], got {threshold}")
+        self.model_ = load_model(self.kind if model is None else model)
+        if self.model_.kind != self.kind:
+            raise FgoError(f"{model}: holds a {self.model_.kind!r} model, not {self.kind!r} "
+                           f"(use --gate {self.model_.kind})")
+        self.window_s = self.model_.features.window_s
+        if self.kind in ("attn_lstm", "lstm"):
+            import torch
+
+            torch.set_num_threads(max(1, int(threads)))
+        elif self.kind == "xgboost":
+            self.model_.estimator.booster_.set_param({"nthread": max(1, int(threads))})
+
+    def decide(self, epoch: GateEpoch, window: Sequence[GateEpoch], predicted: PredictedState) -> GateDecision:
+        n = len(epoch)
+        if n == 0:
+            empty = np.zeros(0)
+            return GateDecision(keep=np.zeros(0, dtype=bool), p_nlos=empty,
+                                sigma_m=empty.copy() if self.model_.predicts_error else None)
+        X, _ = epoch_features(epoch, window, self.model_.features)
+        p, err = self.model_.predict_epoch(X)
+        keep = ~(p > float(self.threshold))
+        sigma = None if err is None else np.maximum(np.abs(err), float(self.min_sigma_m))
+        return GateDecision(keep=keep, p_nlos=p, sigma_m=sigma)
+
+
+@register_gate("attn_lstm")
+class AttnLstmGate(LearnedGate):
+    """The paper's attention-enhanced LSTM as a gate (p(NLOS) and predicted error)."""
+
+    kind = "attn_lstm"
+
+
+@register_gate("lstm")
+class LstmGate(LearnedGate):
+    """The LSTM baseline (G. Zhang et al. 2021) as a gate (p(NLOS) and predicted error)."""
+
+    kind = "lstm"
+
+
+@register_gate("svm")
+class SvmGate(LearnedGate):
+    """The RBF SVM as a gate (p(NLOS) only)."""
+
+    kind = "svm"
+
+
+@register_gate("xgboost")
+class XgboostGate(LearnedGate):
+    """XGBoost as a gate (p(NLOS) only)."""
+
+    kind = "xgboost"

@@ -1,0 +1,499 @@
+"""The neural NLOS detectors: the paper's attention-enhanced LSTM and the LSTM baseline.
+
+Both read the five-feature sequences of :mod:`gate.features` and predict, per
+observation, p(NLOS) and the pseudorange error (paper eq. 7). Both are trained as in the
+paper's Sec. III-C: Adam, a multi-step learning-rate schedule, MSE loss on the NLOS
+output and L1 loss on the error (:func:`fit_network`).
+
+``attn_lstm`` (paper Sec. III-B, Fig. 3), per epoch with S satellites and T steps:
+
+1. a 2-layer LSTM runs over each satellite's sequence (shared weights): outputs
+   ``(S, T, H)`` and final states ``(h, c)``;
+2. one fully connected layer maps the LSTM outputs of all satellites to the contextual
+   features from which keys and values are taken, and (the same layer) the target
+   satellite's to its queries;
+3. multi-head attention across the satellites of the epoch, at every step, with a padding
+   mask for the slots of absent satellites: ``(S, T, H)`` spatially weighted features;
+4. a Bi-LSTM header over the T attended features of the target satellite, both directions
+   initialised with the target's final LSTM state ``(h, c)``;
+5. its final outputs (forward and backward, 2H) concatenated with the target's final LSTM
+   features (H);
+6. two MLPs with three ReLU hidden layers: p(NLOS) (sigmoid) and the pseudorange error.
+
+Ablations (paper Table VI): ``attention=False`` feeds the Bi-LSTM the target's own
+projected LSTM features (no cross-satellite context); ``bilstm=False`` replaces the Bi-LSTM
+by a unidirectional LSTM with the same initialisation.
+
+``lstm``: the baseline of G. Zhang et al. (IEEE Sensors J. 21(18), 2021) as the paper
+describes it: a fully connected layer per step, an LSTM over the window, and fully
+connected output layers for visibility and error; each satellite on its own. Its heads
+are the same three-hidden-layer MLPs, so the two networks differ only in the
+cross-satellite attention and the Bi-LSTM header.
+
+Every satellite of an epoch is a target at once: the LSTMs run on the flat ``(n, T, 5)``
+sequences of real observations only; the attention scatters them into padded
+``(B, S, T, H)`` epoch slots. The estimators (:class:`AttnLstmClassifier`,
+:class:`LstmClassifier`) follow scikit-learn's conventions: parameters in ``__init__``,
+``fit`` returns ``self``, learned state ends in ``_``.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from typing import Callable
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import nn
+
+from gate.features import N_FEATURES, FeatureScaler, pack_groups
+from gnss_io.errors import FgoError, InputError
+
+__all__ = ["AttnLstmNet", "LstmNet", "AttnLstmClassifier", "LstmClassifier", "NetEstimator", "mlp"]
+
+logger = logging.getLogger(__name__)
+
+
+def mlp(n_in: int, n_hidden: int, n_out: int = 1, n_layers: int = 3) -> nn.Sequential:
+    """``n_layers`` hidden ReLU layers of ``n_hidden`` units, then a linear output."""
+    layers: list[nn.Module] = []
+    d = n_in
+    for _ in range(n_layers):
+        layers += [nn.Linear(d, n_hidden), nn.ReLU()]
+        d = n_hidden
+    layers.append(nn.Linear(d, n_out))
+    return nn.Sequential(*layers)
+
+
+class AttnLstmNet(nn.Module):
+    """The paper's network (see the module docstring).
+
+    forward(x, g, s, n_groups, n_slots) with x ``(n, T, F)`` the normalised sequences of n
+    observations, ``g``/``s`` ``(n,)`` their epoch and slot within the epoch; returns
+    ``(logit, error)`` each ``(n,)`` (error in units of the estimator's error scale).
+    """
+
+    def __init__(self, n_features: int = N_FEATURES, hidden_size: int = 32, n_heads: int = 4,
+                 mlp_hidden: int = 64, attention: bool = True, bilstm: bool = True):
+        super().__init__()
+        self.hidden_size = hidden_size
+        self.attention = attention
+        self.bilstm = bilstm
+        self.lstm = nn.LSTM(n_features, hidden_size, num_layers=2, batch_first=True)
+        self.context = nn.Linear(hidden_size, hidden_size)  # the shared FC: keys, values and queries
+        self.attn = nn.MultiheadAttention(hidden_size, n_heads, batch_first=True) if attention else None
+        self.header = nn.LSTM(hidden_size, hidden_size, num_layers=1, batch_first=True, bidirectional=bilstm)
+        n_cat = hidden_size * (3 if bilstm else 2)
+        self.cls_head = mlp(n_cat, mlp_hidden)
+        self.err_head = mlp(n_cat, mlp_hidden)
+
+    def forward(self, x: torch.Tensor, g: torch.Tensor, s: torch.Tensor, n_groups: int,
+                n_slots: int) -> tuple[torch.Tensor, torch.Tensor]:
+        n, T, _ = x.shape
+        H = self.hidden_size
+        out, (h, c) = self.lstm(x)                       # (n, T, H), (2, n, H)
+        z = self.context(out)                            # (n, T, H)
+        if self.attn is not None:
+            slots = z.new_zeros((n_groups, n_slots, T, H))
+            slots[g, s] = z
+            present = torch.zeros((n_groups, n_slots), dtype=torch.bool, device=x.device)
+            present[g, s] = True
+            # attention across satellites at every step: (B*T, S, H) with padded slots masked
+            q = slots.permute(0, 2, 1, 3).reshape(n_groups * T, n_slots, H)
+            pad = (~present).repeat_interleave(T, dim=0)
+            a, _ = self.attn(q, q, q, key_padding_mask=pad, need_weights=False)
+            z = a.reshape(n_groups, T, n_slots, H).permute(0, 2, 1, 3)[g, s]   # (n, T, H)
+        h0 = h[-1:].contiguous()
+        c0 = c[-1:].contiguous()
+        if self.bilstm:
+            h0, c0 = h0.expand(2, n, H).contiguous(), c0.expand(2, n, H).contiguous()
+        y, _ = self.header(z, (h0, c0))
+        if self.bilstm:
+            head_in = torch.cat([y[:, -1, :H], y[:, 0, H:], out[:, -1]], dim=1)
+        else:
+            head_in = torch.cat([y[:, -1], out[:, -1]], dim=1)
+        return self.cls_head(head_in).squeeze(1), self.err_head(head_in).squeeze(1)
+
+    def _attend_epoch(self, z: torch.Tensor) -> torch.Tensor:
+        """The attention module's computation for one unpadded epoch ``z`` (n, T, H), written
+        out with its own weights: ``nn.MultiheadAttention``'s argument checks cost more than
+        the arithmetic at n ≈ 20."""
+        n, T, H = z.shape
+        heads = self.attn.num_heads
+        qkv = nn.functional.linear(z.transpose(0, 1), self.attn.in_proj_weight, self.attn.in_proj_bias)
+        q, k, v = (t.reshape(T, n, heads, H // heads).transpose(1, 2) for t in qkv.chunk(3, dim=-1))
+        o = nn.functional.scaled_dot_product_attention(q, k, v)           # (T, heads, n, H/heads)
+        o = self.attn.out_proj(o.transpose(1, 2).reshape(T, n, H))
+        return o.transpose(0, 1)
+
+    def forward_epoch(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward` for the n satellites of one epoch ``x`` (n, T, F): no padding, no
+        scatter (the gates' per-epoch path)."""
+        n, T, _ = x.shape
+        H = self.hidden_size
+        out, (h, c) = self.lstm(x)
+        z = self.context(out)
+        if self.attn is not None:
+            z = self._attend_epoch(z)
+        h0 = h[-1:]
+        c0 = c[-1:]
+        if self.bilstm:
+            h0, c0 = h0.expand(2, n, H).contiguous(), c0.expand(2, n, H).contiguous()
+        y, _ = self.header(z, (h0.contiguous(), c0.contiguous()))
+        if self.bilstm:
+            head_in = torch.cat([y[:, -1, :H], y[:, 0, H:], out[:, -1]], dim=1)
+        else:
+            head_in = torch.cat([y[:, -1], out[:, -1]], dim=1)
+        return self.cls_head(head_in).squeeze(1), self.err_head(head_in).squeeze(1)
+
+
+class LstmNet(nn.Module):
+    """The LSTM baseline (G. Zhang et al. 2021): FC per step, 2-layer LSTM, MLP heads.
+
+    Same call signature as :class:`AttnLstmNet`; ``g``, ``s`` and the epoch sizes are ignored
+    (every satellite on its own).
+    """
+
+    def __init__(self, n_features: int = N_FEATURES, hidden_size: int = 32, mlp_hidden: int = 64,
+                 lstm_layers: int = 2):
+        super().__init__()
+        self.hidden_size = hidden_size
+        self.embed = nn.Sequential(nn.Linear(n_features, hidden_size), nn.ReLU())
+        self.lstm = nn.LSTM(hidden_size, hidden_size, num_layers=lstm_layers, batch_first=True)
+        self.cls_head = mlp(hidden_size, mlp_hidden)
+        self.err_head = mlp(hidden_size, mlp_hidden)
+
+    def forward(self, x: torch.Tensor, g: torch.Tensor, s: torch.Tensor, n_groups: int,
+                n_slots: int) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.forward_epoch(x)
+
+    def forward_epoch(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-satellite outputs of ``x`` (n, T, F) (one epoch or many: no context)."""
+        out, _ = self.lstm(self.embed(x))
+        f = out[:, -1]
+        return self.cls_head(f).squeeze(1), self.err_head(f).squeeze(1)
+
+
+# --------------------------------------------------------------------------- estimators
+
+class NetEstimator:
+    """Shared training and inference of the two networks (scikit-learn conventions).
+
+    Parameters
+    ----------
+    hidden_size : LSTM width H.
+    mlp_hidden : width of the heads' hidden layers.
+    epochs : passes over the training epochs (receiver epochs are the samples: all
+        satellites of one epoch go through the network together).
+    batch_size : receiver epochs per optimisation step.
+    lr : Adam learning rate; ``milestones`` (fractions of ``epochs``) and ``gamma``: the
+        multi-step schedule (lr × gamma at each milestone).
+    weight_decay : Adam L2 penalty.
+    error_weight : weight of the L1 error loss against the NLOS MSE loss.
+    error_scale_m : the error head predicts error / error_scale_m (keeps both losses O(1)).
+    azimuth_augment : rotate all azimuths of a training epoch by one random angle (per
+        epoch and pass): the street grid's orientation is then unknown to the network,
+        which must read blockage from the satellites' relative geometry instead of
+        memorising the orientations of the training cities.
+    seed : torch and shuffling seed.
+    n_threads : torch CPU threads.
+    """
+
+    kind = "net"
+    predicts_error = True
+
+    def __init__(self, *, hidden_size: int = 32, mlp_hidden: int = 64, epochs: int = 30, batch_size: int = 32,
+                 lr: float = 2e-3, milestones: tuple[float, ...] = (0.6, 0.85), gamma: float = 0.1,
+                 weight_decay: float = 0.0, error_weight: float = 0.2, error_scale_m: float = 10.0,
+                 azimuth_augment: bool = True, seed: int = 0, n_threads: int = 2):
+        self.hidden_size = hidden_size
+        self.mlp_hidden = mlp_hidden
+        self.epochs = epochs
+        self.batch_size = batch_size
+        self.lr = lr
+        self.milestones = milestones
+        self.gamma = gamma
+        self.weight_decay = weight_decay
+        self.error_weight = error_weight
+        self.error_scale_m = error_scale_m
+        self.azimuth_augment = azimuth_augment
+        self.seed = seed
+        self.n_threads = n_threads
+
+    # -- parameters (the get_params of scikit-learn, enough for saving) ---------------
+    def get_params(self) -> dict:
+        import inspect
+
+        names = [p for p in inspect.signature(type(self).__init__).parameters if p != "self"]
+        return {k: getattr(self, k) for k in names}
+
+    def _build(self) -> nn.Module:
+        raise NotImplementedError
+
+    # -- fitting -------------------------------------------------------------------------
+    def fit(self, X: NDArray, y: NDArray, *, groups: NDArray, error_m: NDArray | None = None,
+            X_val: NDArray | None = None, y_val: NDArray | None = None, groups_val: NDArray | None = None,
+            error_val_m: NDArray | None = None,
+            progress: Callable[[int, int, dict], None] | None = None) -> "NetEstimator":
+        """Train on sequences ``X`` (n, T, 5) in physical units with labels ``y`` (n,) (1 NLOS,
+        0 LOS, −1 unknown: no classification loss) and epoch ids ``groups`` (n,).
+
+        ``error_m`` (n,) is the labelled pseudorange error (NaN: no error loss). With a
+        validation set the weights of the epoch with the lowest validation loss are kept;
+        ``history_`` holds the loss curves. ``progress(epoch, epochs, stats)`` is called
+        after every epoch.
+        """
+        X = np.asarray(X)
+        if X.ndim != 3 or X.shape[2] != N_FEATURES:
+            raise InputError(f"X must have shape (n, T, {N_FEATURES}), got {X.shape}")
+        torch.set_num_threads(int(self.n_threads))
+        torch.manual_seed(int(self.seed))
+        rng = np.random.default_rng(int(self.seed))
+        self.scaler_ = FeatureScaler.fit(X)
+        self.n_steps_ = int(X.shape[1])
+        self.net_ = self._build()
+        train = _Packed.build(self.scaler_(X), y, groups, error_m, self.error_scale_m)
+        val = None
+        if X_val is not None and len(X_val):
+            val = _Packed.build(self.scaler_(X_val), y_val, groups_val, error_val_m, self.error_scale_m)
+        opt = torch.optim.Adam(self.net_.parameters(), lr=float(self.lr), weight_decay=float(self.weight_decay))
+        ms = sorted({max(1, int(round(f * self.epochs))) for f in self.milestones})
+        sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=ms, gamma=float(self.gamma))
+        hist: dict[str, list[float]] = {"train_loss": [], "train_cls": [], "train_err": [], "val_loss": [],
+                                        "val_cls": [], "val_err": [], "val_f1": [], "lr": [], "seconds": []}
+        best_loss, best_state, best_epoch = np.inf, None, -1
+        t_start = time.perf_counter()
+        for ep in range(int(self.epochs)):
+            self.net_.train()
+            order = rng.permutation(train.n_groups)
+            tot = np.zeros(3)
+            for b0 in range(0, order.size, int(self.batch_size)):
+                batch = order[b0:b0 + int(self.batch_size)]
+                b = train.batch(batch)
+                if self.azimuth_augment:
+                    b.x = self._rotate_azimuth(b.x, b.g, batch.size, rng)
+                loss, l_cls, l_err = self._loss(b)
+                opt.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.net_.parameters(), 5.0)
+                opt.step()
+                tot += [loss.item() * batch.size, l_cls * batch.size, l_err * batch.size]
+            hist["lr"].append(opt.param_groups[0]["lr"])
+            sched.step()
+            tot /= max(train.n_groups, 1)
+            hist["train_loss"].append(float(tot[0]))
+            hist["train_cls"].append(float(tot[1]))
+            hist["train_err"].append(float(tot[2]))
+            stats = {"loss": float(tot[0])}
+            if val is not None:
+                vl, vc, ve, vf1 = self._evaluate(val)
+                for k, v in zip(("val_loss", "val_cls", "val_err", "val_f1"), (vl, vc, ve, vf1)):
+                    hist[k].append(v)
+                stats.update(val_loss=vl, val_f1=vf1)
+                if vl < best_loss:
+                    best_loss, best_epoch = vl, ep
+                    best_state = copy.deepcopy(self.net_.state_dict())
+            hist["seconds"].append(time.perf_counter() - t_start)
+            if progress is not None:
+                progress(ep + 1, int(self.epochs), stats)
+        if best_state is not None:
+            self.net_.load_state_dict(best_state)
+        self.best_epoch_ = best_epoch if best_state is not None else int(self.epochs) - 1
+        self.history_ = hist
+        self.net_.eval()
+        return self
+
+    def _rotate_azimuth(self, x: torch.Tensor, g: torch.Tensor, n_groups: int, rng: np.random.Generator) -> torch.Tensor:
+        """Normalised sequences with every epoch's azimuths turned by one random angle."""
+        mean, std = float(self.scaler_.mean[1]), float(self.scaler_.std[1])
+        turn = torch.from_numpy(rng.uniform(0.0, 2.0 * np.pi, n_groups).astype(np.float32))[g]
+        az = torch.remainder(x[:, :, 1] * std + mean + turn[:, None], 2.0 * np.pi)
+        x = x.clone()
+        x[:, :, 1] = (az - mean) / std
+        return x
+
+    def _loss(self, b: "_Batch") -> tuple[torch.Tensor, float, float]:
+        logit, err = self.net_(b.x, b.g, b.s, b.n_groups, b.n_slots)
+        p = torch.sigmoid(logit)
+        lab = b.y >= 0
+        l_cls = ((p[lab] - b.y[lab]) ** 2).mean() if bool(lab.any()) else p.sum() * 0.0
+        has_e = torch.isfinite(b.e)
+        l_err = (err[has_e] - b.e[has_e]).abs().mean() if bool(has_e.any()) else err.sum() * 0.0
+        loss = l_cls + float(self.error_weight) * l_err
+        return loss, float(l_cls.detach()), float(l_err.detach())
+
+    def _evaluate(self, val: "_Packed") -> tuple[float, float, float, float]:
+        self.net_.eval()
+        n_tot, tot = 0, np.zeros(3)
+        tp = fp = fn = 0
+        with torch.inference_mode():
+            for b0 in range(0, val.n_groups, 256):
+                idx = np.arange(b0, min(b0 + 256, val.n_groups))
+                b = val.batch(idx)
+                loss, l_cls, l_err = self._loss(b)
+                tot += [loss.item() * idx.size, l_cls * idx.size, l_err * idx.size]
+                n_tot += idx.size
+                logit, _ = self.net_(b.x, b.g, b.s, b.n_groups, b.n_slots)
+                pred = logit > 0
+                lab = b.y >= 0
+                yt = b.y > 0.5
+                tp += int((pred & yt & lab).sum())
+                fp += int((pred & ~yt & lab).sum())
+                fn += int((~pred & yt & lab).sum())
+        self.net_.train()
+        tot /= max(n_tot, 1)
+        f1 = 2 * tp / max(2 * tp + fp + fn, 1)
+        return float(tot[0]), float(tot[1]), float(tot[2]), float(f1)
+
+    # -- inference -----------------------------------------------------------------------
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "net_"):
+            raise FgoError(f"{type(self).__name__} is not fitted")
+
+    def _forward(self, X: NDArray, groups: NDArray | None) -> tuple[NDArray, NDArray]:
+        self._check_fitted()
+        X = np.asarray(X)
+        n = X.shape[0]
+        if n == 0:
+            return np.zeros(0), np.zeros(0)
+        grp = np.zeros(n, np.int64) if groups is None else np.asarray(groups)
+        g, s, uniq, s_max = pack_groups(grp)
+        Z = torch.from_numpy(self.scaler_(X))
+        out_p = np.empty(n)
+        out_e = np.empty(n)
+        # chunks of whole epochs keep the padded attention tensors small
+        order = np.argsort(g, kind="stable")
+        bounds = np.searchsorted(g[order], np.arange(0, uniq.size + 512, 512))
+        with torch.inference_mode():
+            for a, b in zip(bounds[:-1], bounds[1:]):
+                if a == b:
+                    continue
+                rows = order[a:b]
+                gg = g[rows] - g[rows].min()
+                logit, err = self.net_(Z[rows], torch.from_numpy(gg), torch.from_numpy(s[rows]),
+                                       int(gg.max()) + 1, s_max)
+                out_p[rows] = torch.sigmoid(logit).numpy()
+                out_e[rows] = err.numpy() * float(self.error_scale_m)
+        return out_p, out_e
+
+    def predict_proba(self, X: NDArray, *, groups: NDArray | None = None) -> NDArray[np.float64]:
+        """(n, 2) probabilities of LOS and NLOS. ``groups`` (n,) epoch ids (default: one epoch)."""
+        p, _ = self._forward(X, groups)
+        return np.stack([1.0 - p, p], axis=1)
+
+    def predict(self, X: NDArray, *, groups: NDArray | None = None, threshold: float = 0.5) -> NDArray[np.int8]:
+        """(n,) 1 where p(NLOS) > ``threshold``."""
+        return (self.predict_proba(X, groups=groups)[:, 1] > threshold).astype(np.int8)
+
+    def predict_error_m(self, X: NDArray, *, groups: NDArray | None = None) -> NDArray[np.float64]:
+        """(n,) predicted pseudorange error, m."""
+        _, e = self._forward(X, groups)
+        return e
+
+    def predict_epoch(self, Z: torch.Tensor) -> tuple[NDArray, NDArray]:
+        """Fast path for one receiver epoch: normalised ``Z`` (n, T, 5) tensor -> (p, error_m)."""
+        with torch.inference_mode():
+            logit, err = self.net_.forward_epoch(Z)
+            p = torch.sigmoid(logit)
+        return p.numpy().astype(np.float64), err.numpy().astype(np.float64) * float(self.error_scale_m)
+
+    # -- persistence -----------------------------------------------------------------------
+    def to_arrays(self) -> dict[str, NDArray]:
+        self._check_fitted()
+        out = {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net_.state_dict().items()}
+        out.update(self.scaler_.to_arrays())
+        out["n_steps"] = np.array(self.n_steps_)
+        return out
+
+    def learned_meta(self) -> dict:
+        return {"best_epoch": int(getattr(self, "best_epoch_", -1)), "history": getattr(self, "history_", {})}
+
+    @classmethod
+    def from_arrays(cls, params: dict, arrays: dict) -> "NetEstimator":
+        est = cls(**params)
+        est.scaler_ = FeatureScaler.from_arrays(arrays)
+        est.n_steps_ = int(arrays["n_steps"])
+        est.net_ = est._build()
+        state = {k[4:]: torch.from_numpy(np.array(v)) for k, v in arrays.items() if k.startswith("net.")}
+        try:
+            est.net_.load_state_dict(state)
+        except RuntimeError as err:
+            raise InputError(f"model weights do not fit the {cls.kind} network: {str(err).splitlines()[0]}") from None
+        est.net_.eval()
+        return est
+
+
+class AttnLstmClassifier(NetEstimator):
+    """The paper's attention-enhanced LSTM (``attn_lstm``); see :class:`NetEstimator` for the
+    training parameters. ``n_heads``: attention heads; ``attention``/``bilstm``: the ablation
+    switches."""
+
+    kind = "attn_lstm"
+
+    def __init__(self, *, hidden_size: int = 32, n_heads: int = 4, mlp_hidden: int = 64, attention: bool = True,
+                 bilstm: bool = True, epochs: int = 30, batch_size: int = 32, lr: float = 2e-3,
+                 milestones: tuple[float, ...] = (0.6, 0.85), gamma: float = 0.1, weight_decay: float = 0.0,
+                 error_weight: float = 0.2, error_scale_m: float = 10.0, azimuth_augment: bool = True,
+                 seed: int = 0, n_threads: int = 2):
+        super().__init__(hidden_size=hidden_size, mlp_hidden=mlp_hidden, epochs=epochs, batch_size=batch_size, lr=lr,
+                         milestones=milestones, gamma=gamma, weight_decay=weight_decay, error_weight=error_weight,
+                         error_scale_m=error_scale_m, azimuth_augment=azimuth_augment, seed=seed,
+                         n_threads=n_threads)
+        self.n_heads = n_heads
+        self.attention = attention
+        self.bilstm = bilstm
+
+    def _build(self) -> nn.Module:
+        return AttnLstmNet(N_FEATURES, int(self.hidden_size), int(self.n_heads), int(self.mlp_hidden),
+                           bool(self.attention), bool(self.bilstm))
+
+
+class LstmClassifier(NetEstimator):
+    """The LSTM baseline (``lstm``); see :class:`NetEstimator` for the parameters."""
+
+    kind = "lstm"
+
+    def _build(self) -> nn.Module:
+        return LstmNet(N_FEATURES, int(self.hidden_size), int(self.mlp_hidden))
+
+
+# --------------------------------------------------------------------------- batching
+
+class _Batch:
+    __slots__ = ("x", "g", "s", "y", "e", "n_groups", "n_slots")
+
+    def __init__(self, x, g, s, y, e, n_groups, n_slots):
+        self.x, self.g, self.s, self.y, self.e, self.n_groups, self.n_slots = x, g, s, y, e, n_groups, n_slots
+
+
+class _Packed:
+    """Training rows sorted by epoch, so a batch of epochs is a few contiguous slices."""
+
+    def __init__(self, x, y, e, g, s, starts, counts):
+        self.x, self.y, self.e, self.g, self.s = x, y, e, g, s
+        self.starts, self.counts = starts, counts
+        self.n_groups = int(starts.size)
+
+    @staticmethod
+    def build(Z: NDArray, y: NDArray, groups: NDArray, error_m: NDArray | None, scale_m: float) -> "_Packed":
+        g, s, _, _ = pack_groups(np.asarray(groups))
+        order = np.lexsort((s, g))
+        counts = np.bincount(g, minlength=int(g.max()) + 1 if g.size else 0)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        e = np.full(len(y), np.nan) if error_m is None else np.asarray(error_m, np.float64) / scale_m
+        return _Packed(torch.from_numpy(np.ascontiguousarray(Z[order])),
+                       torch.from_numpy(np.asarray(y, np.float32)[order]),
+                       torch.from_numpy(e[order].astype(np.float32)),
+                       g[order], s[order], starts, counts)
+
+    def batch(self, groups: NDArray) -> _Batch:
+        counts = self.counts[groups]
+        rows = np.repeat(self.starts[groups] - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) + \
+            np.arange(int(counts.sum()))
+        rows_t = torch.from_numpy(rows)
+        g_local = np.repeat(np.arange(groups.size), counts)
+        return _Batch(self.x[rows_t], torch.from_numpy(g_local), torch.from_numpy(self.s[rows]), self.y[rows_t],
+                      self.e[rows_t], int(groups.size), int(counts.max()) if counts.size else 0)
