@@ -1,0 +1,241 @@
+"""``fgo-compare`` and ``fgo-report``: parse arguments, call :mod:`evaluation.compare` / :mod:`evaluation.report`.
+
+Console scripts (pyproject): ``fgo-compare = "evaluation.cli:compare_main"``,
+``fgo-report = "evaluation.cli:report_main"``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from argparse import Namespace
+from pathlib import Path
+
+from gnss_io.cli_support import prepare_output_dir, run_cli
+from gnss_io.errors import InputError
+
+__all__ = ["compare_main", "report_main", "build_compare_parser", "build_report_parser", "compare_config"]
+
+logger = logging.getLogger(__name__)
+
+_COMPARE_EXAMPLES = """examples:
+  fgo-sim --preset deep_urban --duration 300 --rate 1 --systems GE --seed 501 -o deep.mcap
+  fgo-compare deep.mcap --out cmp_deep --save cmp_deep/comparison.rrd
+  fgo-compare deep.mcap --gates passthrough,raim,oracle --out cmp_rules --jobs 1
+  fgo-compare deep.mcap --gates passthrough,attn_lstm --model attn_lstm=my_attn.npz --out cmp_mine
+  fgo-compare berlin_labels.mcap --gates passthrough,raim,oracle --gate-arg raim:p_false_alarm=1e-4 --out cmp_b
+
+gates: without --gates the default list (passthrough,raim,svm,xgboost,lstm,attn_lstm) runs, and
+default gates that cannot run here (a learned gate without its model file) are skipped with a
+warning; gates named with --gates must all run, otherwise nothing runs and the error names them.
+
+outputs (in --out):
+  comparison.json   gate -> the fgo-run summary (h_rmse_m, h_p95_m, h_max_m, diverged, ...) plus
+                    t_first_divergence_s, excluded_fraction, exclusion_precision/recall (labelled logs)
+  comparison.md     the same as one table
+  error_over_time.png, error_cdf.png   horizontal error per gate over time, and its CDF
+  <gate>/           the fgo-run outputs of each gate (trajectory.csv, excluded.csv, summary.json)
+  --save FILE.rrd   one Rerun recording: map and ENU views with every trajectory and the reference,
+                    the errors of all gates in one plot, a sky plot per gate (excluded satellites red)
+"""
+
+_REPORT_EXAMPLES = """examples:
+  fgo-report --out report_full              # the paper's experiments (≈ 20–30 min on 2 cores)
+  fgo-report --out /tmp/report_quick --quick   # small variant for CI (about half a minute)
+  fgo-report --out docs --force --work /tmp/fgo_report_work --keep-work
+
+outputs (in --out): report.md (tables next to the paper's numbers), report.json (every number),
+figures/report_*.png. --work holds the simulated logs, feature cache and trained models.
+"""
+
+
+def _add_smoother_options(p: argparse.ArgumentParser) -> None:
+    # Same names and defaults as fgo-run, so fgo-compare builds the identical FgoConfig
+    # (fgo.cli.RunConfig.from_args does the conversion for both).
+    g = p.add_argument_group("smoother (as fgo-run)")
+    g.add_argument("--lag", type=float, default=5.0, metavar="S", help="fixed-lag window, s (default %(default)s)")
+    g.add_argument("--solver", choices=("incremental", "ifl", "batch"), default="incremental")
+    g.add_argument("--update-every", type=float, default=0.5, metavar="S",
+                   help="smoother update interval, s (default %(default)s)")
+    g.add_argument("--robust", choices=("none", "huber", "cauchy"), default="none")
+    g.add_argument("--robust-k", type=float, default=None, metavar="K")
+    g.add_argument("--weighting", choices=("model", "predicted"), default="model")
+    g.add_argument("--pr-sigma", type=float, default=3.0, metavar="M",
+                   help="zenith pseudorange sigma of the noise model, m (default %(default)s)")
+    g.add_argument("--elevation-mask-deg", type=float, default=10.0)
+    g.add_argument("--no-imu", action="store_true")
+    g.add_argument("--no-odometry", action="store_true")
+    g.add_argument("--no-doppler", action="store_true")
+
+
+def build_compare_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fgo-compare", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run several observation gates on the same log and compare the trajectories: accuracy, "
+                    "divergence, exclusions (and their precision/recall against labels), side by side in "
+                    "tables, plots and one Rerun recording.", epilog=_COMPARE_EXAMPLES)
+    p.add_argument("log", type=Path, help="fgo MCAP log (fgo-convert / fgo-sim output)")
+    p.add_argument("--gates", metavar="A,B,...", help="comma-separated gate names (default: "
+                   "passthrough,raim,svm,xgboost,lstm,attn_lstm)")
+    p.add_argument("--model", action="append", default=[], metavar="GATE=PATH",
+                   help="model file of a learned gate (repeatable)")
+    p.add_argument("--gate-arg", action="append", default=[], metavar="GATE:KEY=VALUE",
+                   help="gate parameter, e.g. raim:p_false_alarm=1e-4 (repeatable)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the side-by-side Rerun recording here")
+    p.add_argument("--jobs", type=int, default=2, metavar="N",
+                   help="worker processes (at most 2; 1 runs in this process, and so do comparisons of fewer "
+                        "than 2000 epochs x gates, where starting workers costs more than it saves; "
+                        "default %(default)s)")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    _add_smoother_options(p)
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    return p
+
+
+def _parse_value(text: str) -> object:
+    """``"3"`` -> 3, ``"1e-4"`` -> 0.0001, ``"true"`` -> True, anything else the text."""
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text.lower() == "true" if text.lower() in ("true", "false") else text
+
+
+def _gate_params(args: Namespace) -> dict[str, dict[str, object]]:
+    params: dict[str, dict[str, object]] = {}
+    for item in args.model:
+        gate, sep, path = item.partition("=")
+        if not sep or not gate.strip() or not path.strip():
+            raise InputError(f"--model: expected GATE=PATH, got {item!r}")
+        if not Path(path).is_file():
+            raise InputError(f"{path}: model file not found (--model {gate}=...)")
+        params.setdefault(gate.strip(), {})["model"] = Path(path)
+    for item in args.gate_arg:
+        gate, sep, kv = item.partition(":")
+        if not sep or "=" not in kv or not gate.strip():
+            raise InputError(f"--gate-arg: expected GATE:KEY=VALUE, got {item!r}")
+        k, v = kv.split("=", 1)
+        params.setdefault(gate.strip(), {})[k.strip()] = _parse_value(v.strip())
+    return params
+
+
+_SMOOTHER_DESTS = ("lag", "solver", "update_every", "robust", "robust_k", "weighting", "pr_sigma",
+                   "elevation_mask_deg", "no_imu", "no_odometry", "no_doppler")
+
+
+def compare_config(args: Namespace):
+    """(FgoConfig, settings dict) from the smoother options, exactly as ``fgo-run`` builds them.
+
+    Starts from ``fgo-run``'s own defaults (its parser), so options fgo-compare does not
+    expose keep fgo-run's defaults, then applies ours; :meth:`fgo.cli.RunConfig.from_args`
+    does the conversion.
+    """
+    from fgo.cli import RunConfig, build_parser
+
+    ns = build_parser().parse_args([str(args.log), "--gate", "passthrough", "--no-viewer", "--no-progress"])
+    for dest in _SMOOTHER_DESTS:
+        if hasattr(args, dest) and hasattr(ns, dest):
+            setattr(ns, dest, getattr(args, dest))
+    rc = RunConfig.from_args(ns)
+    settings = {k: v for k, v in rc.settings.items() if k != "gate_params"}
+    return rc.fgo, settings
+
+
+def _compare(args: Namespace) -> None:
+    from evaluation.compare import (DEFAULT_GATES, compare_gates, comparison_products, comparison_table_md,
+                                    parse_gate_list, resolve_gates, write_comparison)
+    from gnss_io.log import read_log
+
+    if args.jobs < 1:
+        raise InputError(f"--jobs must be >= 1, got {args.jobs}")
+    if not args.log.is_file():
+        raise InputError(f"{args.log}: no such log file")
+    explicit = args.gates is not None
+    names = parse_gate_list(args.gates) if explicit else DEFAULT_GATES
+    params = _gate_params(args)
+    config, settings = compare_config(args)
+    if args.save is not None:
+        if args.save.exists() and not args.force:
+            raise InputError(f"{args.save}: exists (use --force to overwrite)")
+    log = read_log(args.log)
+    specs, skipped = resolve_gates(names, explicit=explicit, params=params, log=log)
+    out = prepare_output_dir(args.out, comparison_products(s.key for s in specs), force=args.force)
+    if args.save is not None and not args.save.parent.is_dir():
+        raise InputError(f"{args.save.parent}: folder for --save does not exist")
+    t0 = time.perf_counter()
+
+    def done(run) -> None:
+        s = run.summary
+        err = f"h_rmse {s['h_rmse_m']:.2f} m" if s.get("h_rmse_m") is not None else "no reference"
+        print(f"fgo-compare: {run.key}: {err}, {100 * s['excluded_fraction']:.1f} % excluded "
+              f"({s['wall_s']:.1f} s)", file=sys.stderr)
+
+    comp = compare_gates(log, specs, config, jobs=args.jobs, log_path=str(args.log), settings=settings,
+                         skipped=skipped, on_done=done)
+    write_comparison(out, comp, log)
+    if args.save is not None:
+        from evaluation.compare_view import log_comparison
+
+        log_comparison(comp, log, save=args.save)
+    print(comparison_table_md(comp), end="")
+    for n, why in skipped:
+        print(f"skipped {n}: {why}")
+    print(f"fgo-compare: wrote {out}/comparison.json, comparison.md, error_over_time.png, error_cdf.png"
+          + (f" and {args.save}" if args.save is not None else "") + f" ({time.perf_counter() - t0:.1f} s)",
+          file=sys.stderr)
+
+
+def build_report_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fgo-report", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Reproduce the paper's experiments (Tables I-VII, Fig. 5-6, Sec. IV-E) on simulated "
+                    "deep_urban (Hong-Kong-like) and urban (Aachen-like) drives and the real Berlin smartLoc "
+                    "labels, as one Markdown report with figures, next to the paper's numbers.",
+        epilog=_REPORT_EXAMPLES)
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--quick", action="store_true", help="small variant: short drives, few training epochs")
+    p.add_argument("--work", type=Path, metavar="DIR",
+                   help="folder for simulated logs, features and models (default: a temporary folder)")
+    p.add_argument("--keep-work", action="store_true", help="keep the default temporary work folder")
+    p.add_argument("--shared-data", type=Path, metavar="DIR",
+                   help="real data folder (default $FGO_SHARED_DATA or ../shared/data next to the repository)")
+    p.add_argument("--jobs", type=int, default=2, metavar="N", help="worker processes (at most 2)")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    return p
+
+
+def _report(args: Namespace, argv: list[str] | None) -> None:
+    from evaluation.report import REPORT_PRODUCTS, ReportConfig, run_report
+
+    if args.jobs < 1:
+        raise InputError(f"--jobs must be >= 1, got {args.jobs}")
+    out = prepare_output_dir(args.out, REPORT_PRODUCTS, force=args.force)
+    cfg = ReportConfig.quick_config() if args.quick else ReportConfig.full_config()
+    words = ["fgo-report"] + list(sys.argv[1:] if argv is None else argv)
+    path = run_report(cfg, out, work_dir=args.work, keep_work=args.keep_work, shared_data=args.shared_data,
+                      jobs=args.jobs, command=" ".join(words), progress=lambda msg: print(f"fgo-report: {msg}",
+                                                                                        file=sys.stderr))
+    print(f"fgo-report: wrote {path}", file=sys.stderr)
+
+
+def compare_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``fgo-compare``."""
+    args = build_compare_parser().parse_args(argv)
+    return run_cli("fgo-compare", lambda: _compare(args), debug=args.debug, verbose=args.verbose)
+
+
+def report_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``fgo-report``."""
+    args = build_report_parser().parse_args(argv)
+    return run_cli("fgo-report", lambda: _report(args, argv), debug=args.debug, verbose=args.verbose)
+
+
+if __name__ == "__main__":
+    sys.exit(compare_main())

@@ -1,0 +1,598 @@
+"""Several observation gates on the same log, side by side (what ``fgo-compare`` does).
+
+:func:`compare_gates` runs :func:`fgo.run.run_fgo` once per gate (in worker processes when
+``jobs > 1``: each run is independent and single-threaded, so two gates on two cores take
+the time of one) and scores every run the same way:
+
+- the ``fgo-run`` summary (:func:`fgo.summary.summarize`: h_rmse_m, h_p95_m, h_max_m,
+  diverged, ...);
+- ``t_first_divergence_s``: seconds from the log's first epoch to the start of the first
+  excursion that makes the run diverge (fgo's definition, :mod:`fgo.summary`: horizontal
+  error above 30 m for longer than 3 s), None when it never diverges;
+- ``excluded_fraction``: share of the candidate observations the gate excluded;
+- where the log has NLOS labels, ``exclusion_precision`` / ``exclusion_recall``: the
+  exclusions scored as NLOS predictions against the labels (:func:`gate.evaluate.
+  classification_metrics`, labelled observations only).
+
+:func:`resolve_gates` turns gate names into :class:`GateSpec` s and decides what happens to
+gates that cannot run here (a learned gate without its model file, the oracle on a log
+without labels): named explicitly by the user they are an error naming all of them; taken
+from the default list they are skipped with a warning (and listed in ``comparison.md``).
+
+Workers (:class:`WorkerPool`, :func:`parallel_map`) are spawned processes, at most
+:data:`MAX_JOBS`; the log is pickled to them with each job and the
+:class:`~fgo.run.RunResult` comes back. A worker that dies (a crash in native code) costs
+only its own job: the unfinished jobs run again one per fresh process, and a gate whose run
+kills that one too is listed as skipped with the reason.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import multiprocessing
+import os
+import re
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fgo.run import RunResult, align_labels, run_fgo
+from fgo.smoother import FgoConfig
+from fgo.summary import (DIVERGENCE_MIN_DURATION_S, DIVERGENCE_THRESHOLD_M, OUTPUT_FILES, run_errors_m, summarize,
+                         write_outputs)
+from gate.base import available_gates, make_gate
+from gate.evaluate import classification_metrics
+from gnss_io.errors import FgoError, InputError
+from gnss_io.products import write_json
+from gnss_io.types import GnssLog
+
+__all__ = [
+    "DEFAULT_GATES",
+    "MAX_JOBS",
+    "MIN_PARALLEL_EPOCHS",
+    "GateSpec",
+    "GateRun",
+    "Comparison",
+    "parse_gate_list",
+    "resolve_gates",
+    "run_gate",
+    "compare_gates",
+    "compare_many",
+    "worker_pool",
+    "WorkerPool",
+    "WorkerCrash",
+    "first_divergence_s",
+    "exclusion_scores",
+    "comparison_table_md",
+    "comparison_products",
+    "write_comparison",
+    "parallel_map",
+    "entity_name",
+    "with_label",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Gates ``fgo-compare`` runs without ``--gates`` (the paper's models and the two baselines).
+DEFAULT_GATES = ("passthrough", "raim", "svm", "xgboost", "lstm", "attn_lstm")
+#: Most worker processes (the target machine has two cores; more only adds contention).
+MAX_JOBS = 2
+
+
+@dataclass(frozen=True)
+class GateSpec:
+    """One gate to run: registry ``name``, its keyword ``params`` and a display ``label``.
+
+    The label names the run in tables, plots and the Rerun recording (default: the name);
+    two specs of the same gate with different parameters need different labels.
+    """
+
+    name: str
+    params: tuple[tuple[str, object], ...] = ()
+    label: str = ""
+
+    @property
+    def key(self) -> str:
+        return self.label or self.name
+
+    def build(self):
+        """The gate object (:func:`gate.base.make_gate`); FgoError if it cannot be built."""
+        return make_gate(self.name, **dict(self.params))
+
+
+@dataclass(frozen=True)
+class GateRun:
+    """One gate's run and its scores.
+
+    ``summary``: the ``fgo-run`` summary plus ``label``, ``t_first_divergence_s``,
+    ``excluded_fraction``, ``exclusion_precision``, ``exclusion_recall``, ``n_labelled``
+    (the last three None without labels). ``h_err_m`` (E,): horizontal error of the final
+    trajectory per epoch (NaN without reference). ``nlos_label`` (M,): label of every
+    candidate observation of ``result`` (−1 unknown; all −1 without labels).
+    """
+
+    spec: GateSpec
+    result: RunResult
+    summary: dict[str, Any]
+    h_err_m: NDArray[np.float64]
+    nlos_label: NDArray[np.int8]
+
+    @property
+    def key(self) -> str:
+        return self.spec.key
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """All runs of one :func:`compare_gates` call, in the order of the specs."""
+
+    log_path: str
+    runs: tuple[GateRun, ...]
+    skipped: tuple[tuple[str, str], ...] = ()
+    wall_s: float = 0.0
+    jobs: int = 1
+    settings: dict = field(default_factory=dict)
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        return tuple(r.key for r in self.runs)
+
+    def run(self, key: str) -> GateRun:
+        for r in self.runs:
+            if r.key == key:
+                return r
+        raise KeyError(key)
+
+    def summaries(self) -> dict[str, dict[str, Any]]:
+        """``comparison.json`` content: gate label -> summary."""
+        return {r.key: r.summary for r in self.runs}
+
+
+# --------------------------------------------------------------------------- gate lists
+
+def parse_gate_list(text: str) -> tuple[str, ...]:
+    """``"passthrough, raim"`` -> ``("passthrough", "raim")``; InputError for an empty list or repeats."""
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if not names:
+        raise InputError(f"--gates: no gate names in {text!r}")
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise InputError(f"--gates: {', '.join(dup)} given twice")
+    return names
+
+
+def resolve_gates(names: Sequence[str], *, explicit: bool, params: dict[str, dict[str, object]] | None = None,
+                  log: GnssLog | None = None) -> tuple[list[GateSpec], list[tuple[str, str]]]:
+    """Check that every gate in ``names`` exists and can run; returns (specs, skipped).
+
+    Parameters
+    ----------
+    names : registry names.
+    explicit : the user named these gates (``--gates``): any that cannot run is an error.
+        Otherwise (the default list) those are skipped and returned as ``(name, reason)``.
+    params : per gate name, keyword parameters (e.g. ``{"attn_lstm": {"model": path}}``).
+    log : when given, gates that need labels are unavailable on a log without them.
+
+    Raises
+    ------
+    InputError
+        for unknown names (listing the known gates), for gates named in ``params`` but not
+        in ``names``, and (``explicit``) for gates that cannot be built here.
+    """
+    params = dict(params or {})
+    known = available_gates()
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise InputError(f"unknown gate{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; "
+                         f"known gates: {', '.join(known)}")
+    stray = sorted(set(params) - set(names))
+    if stray:
+        raise InputError(f"parameters given for {', '.join(stray)}, which {'is' if len(stray) == 1 else 'are'} "
+                         f"not among the gates to run ({', '.join(names)})")
+    has_labels = log is not None and log.labels is not None and len(log.labels) > 0
+    specs: list[GateSpec] = []
+    bad: list[tuple[str, str]] = []
+    for n in names:
+        spec = GateSpec(n, tuple(sorted(params.get(n, {}).items())))
+        try:
+            gate = spec.build()
+        except FgoError as err:
+            bad.append((n, str(err)))
+            continue
+        if log is not None and getattr(gate, "needs_labels", False) and not has_labels:
+            bad.append((n, "needs NLOS labels (/labels/nlos) and the log has none"))
+            continue
+        specs.append(spec)
+    if bad and explicit:
+        raise InputError("gate" + ("s " if len(bad) > 1 else " ") + ", ".join(n for n, _ in bad)
+                         + " cannot run: " + "; ".join(f"{n}: {why}" for n, why in bad))
+    for n, why in bad:
+        logger.warning("skipping gate %s: %s", n, why)
+    return specs, bad
+
+
+# --------------------------------------------------------------------------- scores
+
+def first_divergence_s(t_gps_s: NDArray, h_err_m: NDArray, *, threshold_m: float = DIVERGENCE_THRESHOLD_M,
+                       min_duration_s: float = DIVERGENCE_MIN_DURATION_S) -> float | None:
+    """Seconds from ``t_gps_s[0]`` to the start of the first excursion that counts as divergence.
+
+    Same excursions as :func:`fgo.summary.divergence` (consecutive epochs above
+    ``threshold_m``, lasting from the first such epoch to the first epoch after; NaN ends an
+    excursion); None when no excursion lasts longer than ``min_duration_s``.
+    """
+    t = np.asarray(t_gps_s, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        above = np.asarray(h_err_m, dtype=np.float64) > threshold_m
+    if t.size == 0 or not above.any():
+        return None
+    step = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    edges = np.diff(np.concatenate([[0], above.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    t_end = np.where(ends < t.size, t[np.minimum(ends, t.size - 1)], t[-1] + step)
+    long_ = np.flatnonzero(t_end - t[starts] > min_duration_s)
+    return None if long_.size == 0 else float(t[starts[long_[0]]] - t[0])
+
+
+def exclusion_scores(keep: NDArray, nlos_label: NDArray) -> tuple[float | None, float | None, int]:
+    """Precision and recall of the exclusions (``~keep``) as NLOS detections, and the number
+    of labelled observations they are scored on; (None, None, 0) without labels, precision
+    None when no labelled observation was excluded."""
+    lab = np.asarray(nlos_label)
+    n_lab = int(np.sum(lab >= 0))
+    if n_lab == 0:
+        return None, None, 0
+    excluded = ~np.asarray(keep, dtype=bool)
+    m = classification_metrics(lab, excluded.astype(np.float64), threshold=0.5)
+    # precision of no exclusions at all is undefined (not 0: nothing was wrongly excluded)
+    prec = float(m["nlos_precision"]) if np.any(excluded & (lab >= 0)) else None
+    return prec, float(m["nlos_recall"]), n_lab
+
+
+def _score(spec: GateSpec, result: RunResult, log: GnssLog, log_path: str, settings: dict | None) -> GateRun:
+    summary = summarize(result, log, log_path=log_path, settings=settings)
+    h_err, _ = run_errors_m(result, log)
+    if log.labels is not None and len(log.labels) > 0:
+        nlos_rows, _err = align_labels(log.obs, log.labels)
+        nlos = nlos_rows[result.obs_row]
+    else:
+        nlos = np.full(result.obs_row.shape, -1, dtype=np.int8)
+    prec, rec, n_lab = exclusion_scores(result.keep, nlos)
+    n_obs = int(result.keep.size)
+    has_truth = bool(np.any(np.isfinite(h_err)))
+    summary.update({
+        "label": spec.key,
+        "gate_params": {k: str(v) for k, v in spec.params},
+        "t_first_divergence_s": first_divergence_s(result.t_gps_s, h_err) if has_truth else None,
+        "excluded_fraction": (n_obs - int(result.keep.sum())) / n_obs if n_obs else float("nan"),
+        "exclusion_precision": prec,
+        "exclusion_recall": rec,
+        "n_labelled": n_lab,
+    })
+    return GateRun(spec, result, summary, h_err, nlos)
+
+
+# --------------------------------------------------------------------------- running
+
+def run_gate(log: GnssLog, spec: GateSpec, config: FgoConfig = FgoConfig(), *, log_path: str = "",
+             settings: dict | None = None) -> GateRun:
+    """One gate on ``log``: :func:`fgo.run.run_fgo`, then the scores (module docstring)."""
+    gate = spec.build()
+    result = run_fgo(log, gate, config, path=log_path or "log")
+    return _score(spec, result, log, log_path, settings)
+
+
+def _worker_init(n_threads: int) -> None:
+    # Each worker runs one single-threaded job at a time: torch's own pool would only
+    # contend with the other worker for the same two cores.
+    try:
+        import torch
+
+        torch.set_num_threads(n_threads)
+    except ImportError:  # the rule gates do not need torch
+        pass
+    logging.basicConfig(level=logging.WARNING, format="%(processName)s: %(levelname)s: %(message)s")
+
+
+def _n_workers(jobs: int, n_items: int | None = None) -> int:
+    n = min(max(int(jobs), 1), os.cpu_count() or 1, MAX_JOBS)
+    return n if n_items is None else min(n, max(n_items, 1))
+
+
+@dataclass(frozen=True)
+class WorkerCrash:
+    """Stands in for the result of a job whose worker process died (e.g. a segmentation
+    fault in a native library) twice: once in the shared pool, once alone."""
+
+    reason: str
+
+
+_CRASH = ("worker process died (a crash in native code, e.g. GTSAM, or out of memory); "
+          "run this job alone with --jobs 1 to see it")
+
+
+class WorkerPool:
+    """Up to ``jobs`` (≤ :data:`MAX_JOBS`) spawned worker processes shared by several
+    :func:`parallel_map` calls; a context manager.
+
+    Spawned, not forked: a fork of a process that already runs GTSAM or torch threads can
+    deadlock. Each worker limits torch to one thread (two workers on two cores). When a
+    worker dies, the executor is replaced for the next call.
+    """
+
+    def __init__(self, jobs: int = MAX_JOBS):
+        self.jobs = _n_workers(jobs)
+        self._executor: ProcessPoolExecutor | None = None
+
+    @property
+    def parallel(self) -> bool:
+        return self.jobs > 1
+
+    def executor(self) -> ProcessPoolExecutor:
+        if self._executor is None:
+            self._executor = _spawn_executor(self.jobs)
+        return self._executor
+
+    def reset(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = None
+
+    def __enter__(self) -> "WorkerPool":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+            self._executor = None
+
+
+def _spawn_executor(n: int) -> ProcessPoolExecutor:
+    ctx = multiprocessing.get_context("spawn")
+    return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init, initargs=(1,))
+
+
+def worker_pool(jobs: int = MAX_JOBS) -> WorkerPool:
+    """A :class:`WorkerPool` (use as ``with worker_pool(2) as pool: ...``)."""
+    return WorkerPool(jobs)
+
+
+def _run_isolated(fn: Callable, item: tuple) -> Any:
+    with _spawn_executor(1) as ex:
+        try:
+            return ex.submit(fn, *item).result()
+        except BrokenProcessPool:
+            return WorkerCrash(_CRASH)
+
+
+def parallel_map(fn: Callable, items: Sequence, *, jobs: int = MAX_JOBS, pool: WorkerPool | None = None,
+                 on_done: Callable[[int, Any], None] | None = None) -> list:
+    """``[fn(*item) for item in items]`` in worker processes; results in input order.
+
+    Uses ``pool`` when given (see :func:`worker_pool`), else a pool of up to ``jobs``
+    workers for this call; one job or one item runs in this process. ``on_done(i, result)``
+    is called as each item finishes. ``fn`` must be a module-level function and the items
+    must pickle. Exceptions raised by ``fn`` propagate; if a worker process dies, the
+    unfinished items run again one at a time, each in a fresh process, and an item that
+    kills that one too gets a :class:`WorkerCrash` as its result.
+    """
+    items = list(items)
+    if not items:
+        return []
+    if pool is None:
+        if _n_workers(jobs, len(items)) <= 1:
+            pool = WorkerPool(1)
+        else:
+            with WorkerPool(_n_workers(jobs, len(items))) as own:
+                return parallel_map(fn, items, pool=own, on_done=on_done)
+    if not pool.parallel:
+        out = []
+        for i, it in enumerate(items):
+            out.append(fn(*it))
+            if on_done is not None:
+                on_done(i, out[-1])
+        return out
+    pending = object()
+    results: list = [pending] * len(items)
+    try:
+        ex = pool.executor()
+        futures = {ex.submit(fn, *it): i for i, it in enumerate(items)}
+        for fut in as_completed(futures):
+            i = futures[fut]
+            results[i] = fut.result()
+            if on_done is not None:
+                on_done(i, results[i])
+    except BrokenProcessPool:
+        pool.reset()
+        missing = [i for i, r in enumerate(results) if r is pending]
+        logger.warning("a worker process died; running %d unfinished job(s) again, one process each", len(missing))
+        for i in missing:
+            results[i] = _run_isolated(fn, items[i])
+            if isinstance(results[i], WorkerCrash):
+                logger.error("job %d of %s: %s", i, getattr(fn, "__name__", "?"), results[i].reason)
+            if on_done is not None:
+                on_done(i, results[i])
+    return results
+
+
+def _check_specs(specs: Sequence[GateSpec]) -> None:
+    if not specs:
+        raise InputError("no gates to compare")
+    keys = [s.key for s in specs]
+    dup = sorted({k for k in keys if keys.count(k) > 1})
+    if dup:
+        raise InputError(f"gate labels must be unique, {', '.join(dup)} given twice")
+
+
+#: Below this many epochs × gates a comparison without a given pool runs in this process:
+#: starting a worker (importing GTSAM and torch) takes 2–3 s, about what 1000 epochs of a
+#: rule gate cost, so small comparisons would only get slower.
+MIN_PARALLEL_EPOCHS = 2000
+
+
+def compare_gates(log: GnssLog, specs: Sequence[GateSpec], config: FgoConfig = FgoConfig(), *,
+                  jobs: int = MAX_JOBS, log_path: str = "", settings: dict | None = None,
+                  skipped: Sequence[tuple[str, str]] = (), pool: WorkerPool | None = None,
+                  min_parallel_epochs: int = MIN_PARALLEL_EPOCHS,
+                  on_done: Callable[[GateRun], None] | None = None) -> Comparison:
+    """Run every gate of ``specs`` on ``log`` (in parallel processes when ``jobs > 1`` and the
+    work is large enough, see :data:`MIN_PARALLEL_EPOCHS`).
+
+    Raises InputError when ``specs`` is empty or two specs share a label.
+    """
+    comps = compare_many({"log": (log, list(specs), log_path)}, config, jobs=jobs, settings=settings, pool=pool,
+                         min_parallel_epochs=min_parallel_epochs,
+                         on_done=None if on_done is None else (lambda _name, run: on_done(run)))
+    return replace(comps["log"], skipped=tuple(skipped) + comps["log"].skipped)
+
+
+def compare_many(plan: dict[str, tuple[GnssLog, Sequence[GateSpec], str]], config: FgoConfig = FgoConfig(), *,
+                 jobs: int = MAX_JOBS, settings: dict | None = None, pool: WorkerPool | None = None,
+                 min_parallel_epochs: int = MIN_PARALLEL_EPOCHS,
+                 on_done: Callable[[str, GateRun], None] | None = None) -> dict[str, Comparison]:
+    """Several comparisons at once: ``plan`` maps a name to (log, specs, log path).
+
+    All (log, gate) runs share the workers, so a short log does not leave one idle. Without
+    a ``pool``, fewer than ``min_parallel_epochs`` epochs × gates run in this process.
+    Returns name -> :class:`Comparison` (``wall_s``: elapsed time of the whole call).
+    """
+    for _log, specs, _p in plan.values():
+        _check_specs(list(specs))
+    work = sum(log.obs.n_epochs * len(specs) for log, specs, _p in plan.values())
+    if pool is None and work < min_parallel_epochs:
+        jobs = 1
+    t0 = time.perf_counter()
+    items, where = [], []
+    for name, (log, specs, path) in plan.items():
+        for s in specs:
+            items.append((log, s, config, path, settings))
+            where.append(name)
+    runs = parallel_map(_run_gate_item, items, jobs=jobs, pool=pool,
+                        on_done=None if on_done is None else
+                    (lambda i, r: on_done(where[i], r) if isinstance(r, GateRun) else None))
+    wall = time.perf_counter() - t0
+    n_jobs = pool.jobs if pool is not None else _n_workers(jobs, len(items))
+    out = {}
+    for name, (_log, _specs, path) in plan.items():
+        mine = [(it[1], r) for it, r, w in zip(items, runs, where) if w == name]
+        out[name] = Comparison(path, tuple(r for _s, r in mine if isinstance(r, GateRun)),
+                               tuple((s.key, r.reason) for s, r in mine if isinstance(r, WorkerCrash)), wall, n_jobs,
+                               dict(settings or {}))
+        if not out[name].runs:
+            raise FgoError(f"{path or name}: every gate run failed ({out[name].skipped[0][1]})")
+    return out
+
+
+def _run_gate_item(log: GnssLog, spec: GateSpec, config: FgoConfig, log_path: str, settings: dict | None) -> GateRun:
+    return run_gate(log, spec, config, log_path=log_path, settings=settings)
+
+
+# --------------------------------------------------------------------------- outputs
+
+def entity_name(label: str) -> str:
+    """A label as one Rerun entity-path part / file name: letters, digits, ``_``, ``-``, ``.``."""
+    s = re.sub(r"[^A-Za-z0-9_.-]+", "_", label).strip("_")
+    return s or "gate"
+
+
+def _fmt(v: Any, digits: int = 2, *, pct: bool = False) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if pct:
+        return f"{100.0 * float(v):.1f}"
+    return f"{float(v):.{digits}f}"
+
+
+def comparison_table_md(comp: Comparison) -> str:
+    """The comparison as one Markdown table (columns depend on reference and labels)."""
+    runs = comp.runs
+    has_truth = any(r.summary.get("h_rmse_m") is not None for r in runs)
+    has_labels = any(r.summary.get("n_labelled") for r in runs)
+    head = ["gate"]
+    if has_truth:
+        head += ["h_rmse m", "h_p95 m", "h_max m", "diverged", "first divergence s"]
+    head += ["excluded %"]
+    if has_labels:
+        head += ["excl. precision", "excl. recall"]
+    head += ["wall s"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
+    for r in runs:
+        s = r.summary
+        row = [r.key]
+        if has_truth:
+            row += [_fmt(s.get("h_rmse_m")), _fmt(s.get("h_p95_m")), _fmt(s.get("h_max_m")),
+                    _fmt(s.get("diverged")), _fmt(s.get("t_first_divergence_s"), 1)]
+        row += [_fmt(s.get("excluded_fraction"), pct=True)]
+        if has_labels:
+            row += [_fmt(s.get("exclusion_precision")), _fmt(s.get("exclusion_recall"))]
+        row += [_fmt(s.get("wall_s"), 1)]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _comparison_md(comp: Comparison, log: GnssLog) -> str:
+    first = comp.runs[0]
+    n_ep = first.result.n_epochs
+    lines = [f"# fgo-compare: {Path(comp.log_path).name or 'log'}", "",
+             f"{n_ep} epochs over {first.result.duration_s:.0f} s; {len(comp.runs)} gates in {comp.wall_s:.1f} s "
+             f"({comp.jobs} worker process{'es' if comp.jobs > 1 else ''}).", ""]
+    lines.append(comparison_table_md(comp))
+    notes = []
+    if any(r.summary.get("h_rmse_m") is not None for r in comp.runs):
+        notes.append(f"Horizontal error of the final trajectory against the log's reference; diverged: above "
+                     f"{DIVERGENCE_THRESHOLD_M:g} m for more than {DIVERGENCE_MIN_DURATION_S:g} s; first divergence: "
+                     "seconds from the first epoch to the start of that excursion.")
+    else:
+        notes.append("The log has no reference trajectory: no accuracy or divergence figures.")
+    if any(r.summary.get("n_labelled") for r in comp.runs):
+        notes.append(f"Exclusions scored as NLOS detections against the log's labels "
+                     f"({first.summary['n_labelled']} labelled candidate observations).")
+    if comp.skipped:
+        notes.append("Skipped (not available here): " + "; ".join(f"{n}: {why}" for n, why in comp.skipped) + ".")
+    lines += [f"- {n}" for n in notes]
+    return "\n".join(lines) + "\n"
+
+
+def comparison_products(keys: Iterable[str]) -> list[str]:
+    """Files :func:`write_comparison` writes (relative to the output folder)."""
+    files = ["comparison.json", "comparison.md", "error_over_time.png", "error_cdf.png"]
+    for k in keys:
+        files += [f"{entity_name(k)}/{f}" for f in OUTPUT_FILES]
+    return files
+
+
+def write_comparison(out_dir: Path, comp: Comparison, log: GnssLog) -> list[Path]:
+    """``comparison.json``, ``comparison.md``, the two plots and per gate the ``fgo-run``
+    outputs (``<gate>/trajectory.csv``, ``excluded.csv``, ``summary.json``) in ``out_dir``
+    (which must exist). Returns the written paths."""
+    from evaluation.plots import plot_error_cdf, plot_error_over_time
+
+    out_dir = Path(out_dir)
+    written = []
+    write_json(out_dir / "comparison.json", comp.summaries())
+    (out_dir / "comparison.md").write_text(_comparison_md(comp, log))
+    written += [out_dir / "comparison.json", out_dir / "comparison.md"]
+    series = [(r.key, r.result.t_gps_s - r.result.t_gps_s[0], r.h_err_m) for r in comp.runs]
+    title = Path(comp.log_path).name or "log"
+    written.append(plot_error_over_time(series, out_dir / "error_over_time.png", title=title))
+    written.append(plot_error_cdf(series, out_dir / "error_cdf.png", title=title))
+    for r in comp.runs:
+        d = out_dir / entity_name(r.key)
+        d.mkdir(exist_ok=True)
+        write_outputs(d, r.result, log, r.summary)
+        written += [d / f for f in OUTPUT_FILES]
+    return written
+
+
+def with_label(spec: GateSpec, label: str) -> GateSpec:
+    """``spec`` under another label."""
+    return replace(spec, label=label)
