@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 
 from evaluation.compare import Comparison, entity_name
 from evaluation.plots import gate_color
+from evaluation.rerun_view import enu_m, lat_lon_deg, time_column
 from gnss_io.errors import FgoError
 from gnss_io.types import GnssLog
 
@@ -125,18 +126,15 @@ def _log_all(rr, rec, comp: Comparison, log: GnssLog) -> None:
         logger.warning("no position in any run: nothing to log")
         return
     t0 = float(comp.runs[0].result.t_gps_s[0])
-    lat0, lon0, h0 = pymap3d.ecef2geodetic(*origin)
+    origin_lla = tuple(pymap3d.ecef2geodetic(*origin))
 
     def tcol(t):
-        return [rr.TimeColumn("gps_time", duration=np.asarray(t, dtype=np.float64))]
+        return time_column(rr, t)
 
-    def geo(p):
-        lat, lon, _ = pymap3d.ecef2geodetic(p[:, 0], p[:, 1], p[:, 2])
-        return np.column_stack([lat, lon])
+    geo = lat_lon_deg
 
     def enu(p):
-        e, n, u = pymap3d.ecef2enu(p[:, 0], p[:, 1], p[:, 2], lat0, lon0, h0)
-        return np.column_stack([e, n, u])
+        return enu_m(p, origin_lla)
 
     if log.truth is not None and len(log.truth) > 1:
         tr = log.truth

@@ -27,12 +27,29 @@ from numpy.typing import NDArray
 
 from gnss_io.errors import FgoError
 
-__all__ = ["log_run", "blueprint"]
+__all__ = ["log_run", "blueprint", "time_column", "lat_lon_deg", "enu_m"]
 
 logger = logging.getLogger(__name__)
 
 _GREEN = np.array([40, 200, 80], dtype=np.uint8)
 _RED = np.array([230, 50, 50], dtype=np.uint8)
+
+
+def time_column(rr, t_rel_s: NDArray) -> list:
+    """The ``gps_time`` timeline (seconds after the first epoch) as a Rerun index column."""
+    return [rr.TimeColumn("gps_time", duration=np.asarray(t_rel_s, dtype=np.float64))]
+
+
+def lat_lon_deg(p_ecef_m: NDArray) -> NDArray[np.float64]:
+    """(N, 3) ECEF metres -> (N, 2) latitude/longitude in degrees for ``rr.GeoPoints``."""
+    lat, lon, _ = pymap3d.ecef2geodetic(p_ecef_m[:, 0], p_ecef_m[:, 1], p_ecef_m[:, 2])
+    return np.column_stack([lat, lon])
+
+
+def enu_m(p_ecef_m: NDArray, origin_lla: tuple[float, float, float]) -> NDArray[np.float64]:
+    """(N, 3) ECEF metres -> (N, 3) east/north/up metres at ``origin_lla`` (deg, deg, m)."""
+    e, n, u = pymap3d.ecef2enu(p_ecef_m[:, 0], p_ecef_m[:, 1], p_ecef_m[:, 2], *origin_lla)
+    return np.column_stack([e, n, u])
 
 
 def blueprint():
@@ -92,18 +109,15 @@ def _log_all(rr, rec, result, log, h_err_m) -> None:
         result.p_ecef_m[ok][0] if ok.any() else None)
     if origin is None:
         return
-    lat0, lon0, h0 = pymap3d.ecef2geodetic(*origin)
+    origin_lla = tuple(pymap3d.ecef2geodetic(*origin))
 
     def tcol(t):
-        return [rr.TimeColumn("gps_time", duration=np.asarray(t, dtype=np.float64))]
+        return time_column(rr, t)
 
-    def geo(p):
-        lat, lon, _ = pymap3d.ecef2geodetic(p[:, 0], p[:, 1], p[:, 2])
-        return np.column_stack([lat, lon])
+    geo = lat_lon_deg
 
     def enu(p):
-        e, n, u = pymap3d.ecef2enu(p[:, 0], p[:, 1], p[:, 2], lat0, lon0, h0)
-        return np.column_stack([e, n, u])
+        return enu_m(p, origin_lla)
 
     p = result.p_ecef_m[ok]
     rec.log("map/fgo/path", rr.GeoLineStrings(lat_lon=[geo(p)], colors=[[60, 120, 255]], radii=rr.Radius.ui_points(2.0)),
