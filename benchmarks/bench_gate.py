@@ -2,15 +2,16 @@
 
 Run from the repository root::
 
-    python -m benchmarks.bench_gate                      # inference, 20 satellites, 2 threads
+    python -m benchmarks.bench_gate                      # inference of the shipped gates, 20 satellites
     python -m benchmarks.bench_gate --train-logs D/deep_urban_s1*.mcap --val-logs D/deep_urban_s15*.mcap
 
 Inference: a simulated 1 Hz ``urban`` drive (seed 7, 200 s) gives the
 :class:`~gate.base.GateEpoch` s exactly as the smoother builds them; every epoch with at
 least ``--n-sats`` candidates is cut to that many satellites, and each gate's ``decide``
 is timed on it with its window of past epochs (``time.perf_counter``, after a warm-up),
-split into feature building (:func:`gate.features.epoch_features`) and the model. The
-target of the paper's network is ≤ 1 ms per epoch with 20 satellites on 2 cores.
+split into feature building (:class:`gate.features.EpochFeatureBuilder`) and the model (the
+rest). The gates run their per-epoch inference on one thread (their default). The target
+of the paper's network is ≤ 1 ms per epoch with 20 satellites on 2 cores.
 
 Training (``--train-logs``): wall time of ``train_model`` for ``attn_lstm`` with the
 shipped model's hyper-parameters on the given logs (feature extraction is reported
@@ -30,7 +31,7 @@ import numpy as np
 import torch
 
 from gate.base import PredictedState, make_gate
-from gate.features import FeatureConfig, epoch_features, gate_epochs
+from gate.features import EpochFeatureBuilder, FeatureConfig, gate_epochs
 from gnss_io.sim.scenario import SimConfig, simulate
 
 
@@ -51,8 +52,9 @@ def _cut(ge, n: int):
 
 
 def bench_inference(models: list[str], n_sats: int, n_epochs: int, repeat: int,
-                    model_dir: Path | None = None) -> list[dict]:
-    log = simulate(SimConfig(preset="urban", duration_s=200.0, seed=7, rate_hz=1.0)).log
+                    model_dir: Path | None = None, rate_hz: float = 1.0) -> list[dict]:
+    log = simulate(SimConfig(preset="urban", duration_s=200.0 if rate_hz <= 1.0 else 40.0, seed=7,
+                             rate_hz=rate_hz)).log
     epochs = [_cut(ge, n_sats) for ge in gate_epochs(log, FeatureConfig()) if len(ge) >= n_sats]
     if len(epochs) < 10:
         raise SystemExit(f"only {len(epochs)} epochs with >= {n_sats} satellites")
@@ -62,7 +64,8 @@ def bench_inference(models: list[str], n_sats: int, n_epochs: int, repeat: int,
         cfg = gate.model_.features
         seq = []
         for i, ge in enumerate(epochs):
-            seq.append((ge, tuple(w for w in epochs[max(0, i - 10):i] if w.t_gps_s >= ge.t_gps_s - gate.window_s)))
+            past = epochs[max(0, i - int(10 * rate_hz)):i]
+            seq.append((ge, tuple(w for w in past if w.t_gps_s >= ge.t_gps_s - gate.window_s)))
         pred = PredictedState.unknown(epochs[0].t_gps_s)
         for ge, win in seq[:20]:  # warm-up (allocations, lazy init)
             gate.decide(ge, win, pred)
@@ -78,13 +81,14 @@ def bench_inference(models: list[str], n_sats: int, n_epochs: int, repeat: int,
                 times[k] = time.perf_counter() - t1
             total = (time.perf_counter() - t0) / len(calls)
             t0 = time.perf_counter()
+            builder = EpochFeatureBuilder(cfg)
             for ge, win in calls:
-                epoch_features(ge, win, cfg)
+                builder(ge, win)
             feat = (time.perf_counter() - t0) / len(calls)
             if total < best_total:
                 best_total, per_call = total, times
             best_feat = min(best_feat, feat)
-        rows.append({"model": name, "n_sats": n_sats, "ms_per_epoch_mean": 1e3 * best_total,
+        rows.append({"model": name, "n_sats": n_sats, "rate_hz": rate_hz, "ms_per_epoch_mean": 1e3 * best_total,
                      "ms_per_epoch_median": 1e3 * float(np.median(per_call)),
                      "ms_per_epoch_p95": 1e3 * float(np.percentile(per_call, 95)),
                      "ms_features": 1e3 * best_feat, "ms_model": 1e3 * (best_total - best_feat),
@@ -114,23 +118,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", nargs="+", default=["attn_lstm", "lstm", "svm", "xgboost"])
     ap.add_argument("--model-dir", type=Path, help="read MODEL.npz from here instead of the shipped models")
     ap.add_argument("--n-sats", type=int, default=20)
+    ap.add_argument("--rate", type=float, default=1.0, metavar="HZ",
+                    help="log rate: the window holds 4.5 s of epochs (5 at 1 Hz, 45 at 10 Hz)")
     ap.add_argument("--epochs", type=int, default=400, help="decide() calls per repeat")
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=2, help="torch threads for training")
     ap.add_argument("--train-logs", type=Path, nargs="*", default=[])
     ap.add_argument("--val-logs", type=Path, nargs="*", default=[])
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
     out: dict = {"machine": {"python": platform.python_version(), "torch": torch.__version__,
                              "threads": args.threads, "processor": platform.processor() or platform.machine()}}
-    out["inference"] = bench_inference(args.models, args.n_sats, args.epochs, args.repeat, args.model_dir)
-    print(f"gate inference, {args.n_sats} satellites per epoch, {args.threads} torch threads (best of {args.repeat}):")
+    out["inference"] = bench_inference(args.models, args.n_sats, args.epochs, args.repeat, args.model_dir,
+                                       args.rate)
+    print(f"gate inference, {args.n_sats} satellites per epoch, {args.rate:g} Hz log, gates' default of 1 thread "
+          f"(best of {args.repeat}; ms per decide() call):")
     print(f"{'model':<10} {'mean ms':>8} {'median':>8} {'p95':>8} {'features':>9} {'model':>8}")
     for r in out["inference"]:
         print(f"{r['model']:<10} {r['ms_per_epoch_mean']:8.3f} {r['ms_per_epoch_median']:8.3f} "
               f"{r['ms_per_epoch_p95']:8.3f} {r['ms_features']:9.3f} {r['ms_model']:8.3f}")
     if args.train_logs:
+        torch.set_num_threads(args.threads)
         tr = bench_training(args.train_logs, args.val_logs)
         out["training"] = tr
         print(f"attn_lstm training: {tr['train_hours']:.2f} h of logs, {tr['n_train_obs']} observations, "

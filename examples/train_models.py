@@ -1,6 +1,7 @@
 """Reproduce the shipped NLOS models (gate/models/*.npz) and every table of docs/gates.md.
 
-Run from the repository root (about 45 min on 2 cores, most of it training the networks)::
+Run from the repository root (20–60 min on 2 cores depending on the load, most of it training
+the networks)::
 
     python examples/train_models.py --data ../gate_data              # simulate, train, evaluate
     python examples/train_models.py --data ../gate_data --eval-only  # tables from the shipped models
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import shlex
 import sys
@@ -66,6 +68,9 @@ LABEL = {"attn_lstm": "DL (ours): attn_lstm", "lstm": "DL [Zhang 2021]: lstm", "
 
 
 def run(prog: str, fn, argv: list[str]) -> None:
+    # each entry point configures logging with its own name; in one process only the first
+    # basicConfig would apply
+    logging.root.handlers.clear()
     print(f"$ {prog} {' '.join(shlex.quote(a) for a in argv)}", flush=True)
     t0 = time.perf_counter()
     rc = fn(argv)

@@ -77,6 +77,7 @@ __all__ = [
     "log_features",
     "load_feature_sets",
     "epoch_features",
+    "EpochFeatureBuilder",
     "gate_epochs",
     "pack_groups",
     "file_sha256",
@@ -434,30 +435,64 @@ def epoch_features(epoch, window: Sequence, config: FeatureConfig) -> tuple[NDAr
     """Sequences ``(n, T, 5)`` and step validity ``(n, T)`` of one :class:`~gate.base.GateEpoch`.
 
     ``window`` holds the past GateEpochs (oldest first; entries at or after the epoch's
-    time are ignored). Same kernel as the whole-log extraction, so a gate sees exactly the
-    features its model was trained on.
+    time, or older than the window, are ignored). Same kernel as the whole-log extraction,
+    so a gate sees exactly the features its model was trained on. Stateless; a gate that is
+    called epoch after epoch uses an :class:`EpochFeatureBuilder` (same result, cached).
     """
-    t_now = epoch.t_gps_s
-    past = [w for w in window if w.t_gps_s < t_now - 1e-6 and w.t_gps_s >= t_now - config.window_s - 1e-6]
-    eps = past + [epoch]
-    n = len(epoch)
-    if n == 0:
-        return np.zeros((0, config.n_steps, N_FEATURES), np.float32), np.zeros((0, config.n_steps), bool)
-    if len(eps) == 1:
-        sat = epoch.sat_id
-        t = np.full(n, t_now)
-        el, az, cn0, res = epoch.el_rad, epoch.az_rad, epoch.cn0_dbhz, epoch.ls_residual_m
-    else:
-        sat = np.concatenate([e.sat_id for e in eps])
-        t = np.concatenate([np.full(len(e), e.t_gps_s) for e in eps])
-        el = np.concatenate([e.el_rad for e in eps])
-        az = np.concatenate([e.az_rad for e in eps])
-        cn0 = np.concatenate([e.cn0_dbhz for e in eps])
-        res = np.concatenate([e.ls_residual_m for e in eps])
-    _, key = np.unique(sat, return_inverse=True)
-    m = t.shape[0]
-    return build_sequences(t, key, el, az, cn0, res, np.arange(m - n, m), n_steps=config.n_steps,
-                           step_s=config.step_s)
+    return EpochFeatureBuilder(config)(epoch, window)
+
+
+class EpochFeatureBuilder:
+    """Per-epoch feature sequences for a stream of GateEpochs, with a cache per epoch.
+
+    Each GateEpoch's columns (time, satellite code, el, az, C/N0, residual) are stacked
+    once into an (n, 6) array and kept (keyed by the epoch object) while the epoch can
+    still be in a window; satellite ids map to integer codes through one dictionary, so a
+    10 Hz window of ~45 epochs costs one concatenation and one kernel call.
+    """
+
+    def __init__(self, config: FeatureConfig, *, max_cached: int = 1024):
+        self.config = config
+        self.max_cached = max_cached
+        self._codes: dict[str, int] = {}
+        self._stacks: dict[int, tuple[object, NDArray[np.float64]]] = {}
+
+    def _stack(self, e) -> NDArray[np.float64]:
+        hit = self._stacks.get(id(e))
+        if hit is not None and hit[0] is e:
+            return hit[1]
+        codes = self._codes
+        sats = e.sat_id.tolist()
+        for sat in sats:
+            if sat not in codes:
+                codes[sat] = len(codes)
+        n = len(sats)
+        arr = np.empty((n, 6))
+        arr[:, 0] = e.t_gps_s
+        arr[:, 1] = [codes[sat] for sat in sats]
+        arr[:, 2] = e.el_rad
+        arr[:, 3] = e.az_rad
+        arr[:, 4] = e.cn0_dbhz
+        arr[:, 5] = e.ls_residual_m
+        if len(self._stacks) >= self.max_cached:  # dicts keep insertion order: drop the oldest half
+            for k in list(self._stacks)[: self.max_cached // 2]:
+                del self._stacks[k]
+        self._stacks[id(e)] = (e, arr)
+        return arr
+
+    def __call__(self, epoch, window: Sequence) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+        cfg = self.config
+        n = len(epoch)
+        if n == 0:
+            return np.zeros((0, cfg.n_steps, N_FEATURES), np.float32), np.zeros((0, cfg.n_steps), bool)
+        t_now = epoch.t_gps_s
+        t_old = t_now - cfg.window_s - 1e-6
+        parts = [self._stack(w) for w in window if t_old <= w.t_gps_s < t_now - 1e-6 and len(w)]
+        parts.append(self._stack(epoch))
+        a = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        m = a.shape[0]
+        return build_sequences(a[:, 0], a[:, 1].astype(np.int64), a[:, 2], a[:, 3], a[:, 4], a[:, 5],
+                               np.arange(m - n, m), n_steps=cfg.n_steps, step_s=cfg.step_s)
 
 
 def gate_epochs(log: GnssLog, config: FeatureConfig = FeatureConfig()) -> list:

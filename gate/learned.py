@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 
 from gate.base import GateEpoch, PredictedState, register_gate
 from gate.classical import SvmClassifier, XgbClassifier
-from gate.features import FEATURE_NAMES, FEATURE_VERSION, FeatureConfig, FeatureSet, epoch_features
+from gate.features import FEATURE_NAMES, FEATURE_VERSION, EpochFeatureBuilder, FeatureConfig, FeatureSet
 from gate.nets import AttnLstmClassifier, LstmClassifier
 from gnss_io import __version__ as TOOLKIT_VERSION
 from gnss_io.errors import FgoError, InputError, OutputExistsError
@@ -282,13 +282,15 @@ class LearnedGate:
             raise FgoError(f"{self.kind}: threshold must be in [0, 1], got {threshold}")
         self.model_ = load_model(self.kind if model is None else model)
         if self.model_.kind != self.kind:
-            raise FgoError(f"{model}: holds a {self.model_.kind!r} model, not {self.kind!r} "
+            raise FgoError(f"{model}: holds a model of kind {self.model_.kind!r}, not {self.kind!r} "
                            f"(use --gate {self.model_.kind})")
         self.window_s = self.model_.features.window_s
+        self._features = EpochFeatureBuilder(self.model_.features)
         if self.kind in ("attn_lstm", "lstm"):
             import torch
 
             torch.set_num_threads(max(1, int(threads)))
+            self.model_.estimator.trace_epoch_path()
         elif self.kind == "xgboost":
             self.model_.estimator.booster_.set_param({"nthread": max(1, int(threads))})
 
@@ -298,7 +300,7 @@ class LearnedGate:
             empty = np.zeros(0)
             return GateDecision(keep=np.zeros(0, dtype=bool), p_nlos=empty,
                                 sigma_m=empty.copy() if self.model_.predicts_error else None)
-        X, _ = epoch_features(epoch, window, self.model_.features)
+        X, _ = self._features(epoch, window)
         p, err = self.model_.predict_epoch(X)
         keep = ~(p > float(self.threshold))
         sigma = None if err is None else np.maximum(np.abs(err), float(self.min_sigma_m))

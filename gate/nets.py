@@ -177,6 +177,29 @@ class LstmNet(nn.Module):
         return self.cls_head(f).squeeze(1), self.err_head(f).squeeze(1)
 
 
+class _native_rnn:
+    """Run LSTMs on torch's native CPU kernels instead of oneDNN's for a moment.
+
+    oneDNN re-lays out the LSTM weights on every call, which for one epoch's ~20 sequences of
+    5 steps costs more than the arithmetic (measured: ~0.1 ms of ~1 ms per epoch). The switch
+    is torch's process-wide flag, restored on exit; it is what ``torch.backends.mkldnn.flags``
+    sets, without that context manager's 5 µs of bookkeeping.
+    """
+
+    _get = getattr(torch._C, "_get_mkldnn_enabled", None)
+    _set = getattr(torch._C, "_set_mkldnn_enabled", None)
+
+    def __enter__(self):
+        self.prev = self._get() if self._get is not None else None
+        if self.prev is not None:
+            self._set(False)
+
+    def __exit__(self, *exc):
+        if self.prev is not None:
+            self._set(self.prev)
+        return False
+
+
 # --------------------------------------------------------------------------- estimators
 
 class NetEstimator:
@@ -394,11 +417,45 @@ class NetEstimator:
         return e
 
     def predict_epoch(self, Z: torch.Tensor) -> tuple[NDArray, NDArray]:
-        """Fast path for one receiver epoch: normalised ``Z`` (n, T, 5) tensor -> (p, error_m)."""
-        with torch.inference_mode():
-            logit, err = self.net_.forward_epoch(Z)
+        """Fast path for one receiver epoch: normalised ``Z`` (n, T, 5) tensor -> (p, error_m).
+
+        Uses the traced network of :meth:`trace_epoch_path` when it was built.
+        """
+        fn = self._epoch_fn if self._epoch_fn is not None else self.net_.forward_epoch
+        with torch.inference_mode(), _native_rnn():
+            logit, err = fn(Z)
             p = torch.sigmoid(logit)
         return p.numpy().astype(np.float64), err.numpy().astype(np.float64) * float(self.error_scale_m)
+
+    _epoch_fn = None
+
+    def trace_epoch_path(self) -> bool:
+        """Trace :meth:`forward_epoch` with TorchScript (saves ~30 % of the per-epoch time,
+        Python overhead); kept only if it reproduces the eager network on epochs of other
+        sizes (atol 1e-5). Returns whether the traced path is in use."""
+        import warnings
+
+        self._check_fitted()
+        T = int(self.n_steps_)
+        gen = torch.Generator().manual_seed(0)
+        try:
+            with warnings.catch_warnings(), _native_rnn():
+                warnings.simplefilter("ignore")  # tracer notes about shape arithmetic: checked below
+                with torch.no_grad():
+                    traced = torch.jit.trace_module(self.net_, {"forward_epoch": (torch.randn(20, T, N_FEATURES,
+                                                                                              generator=gen),)})
+            with torch.inference_mode(), _native_rnn():
+                for n in (1, 3, 29):
+                    z = torch.randn(n, T, N_FEATURES, generator=gen)
+                    a, b = self.net_.forward_epoch(z), traced.forward_epoch(z)
+                    if not all(torch.allclose(u, v, atol=1e-5) for u, v in zip(a, b)):
+                        raise RuntimeError(f"traced network differs at n = {n}")
+        except (RuntimeError, torch.jit.Error) as err:  # pragma: no cover - depends on the torch build
+            logger.warning("%s: keeping the eager network for per-epoch inference (%s)", self.kind, err)
+            self._epoch_fn = None
+            return False
+        self._epoch_fn = traced.forward_epoch
+        return True
 
     # -- persistence -----------------------------------------------------------------------
     def to_arrays(self) -> dict[str, NDArray]:

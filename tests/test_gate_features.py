@@ -125,11 +125,14 @@ def test_whole_log_features_carry_the_simulator_labels(sim_log):
     assert np.all(np.isfinite(fs.X))
 
 
-def test_per_epoch_features_equal_whole_log_features(sim_log):
+@pytest.mark.parametrize("rate_hz", [1.0, 5.0])
+def test_per_epoch_features_equal_whole_log_features(sim_log, rate_hz):
     cfg = FeatureConfig()
-    fs = features_from_log(sim_log, cfg)
-    epochs = gate_epochs(sim_log, cfg)
-    for i in (0, 3, 17, len(epochs) - 1):
+    log = sim_log if rate_hz == 1.0 else simulate(SimConfig(preset="deep_urban", duration_s=12.0, seed=6,
+                                                            rate_hz=rate_hz)).log
+    fs = features_from_log(log, cfg)
+    epochs = gate_epochs(log, cfg)
+    for i in (0, 3, 17, 31, len(epochs) - 1):
         window = [e for e in epochs[:i] if e.t_gps_s >= epochs[i].t_gps_s - cfg.window_s]
         X, valid = epoch_features(epochs[i], window, cfg)
         rows = np.flatnonzero(fs.group == i)

@@ -14,7 +14,7 @@ from sklearn.svm import SVC
 from gate.base import GateEpoch, PredictedState, available_gates, make_gate
 from gate.classical import SvmClassifier, XgbClassifier, rbf_decision_function
 from gate.evaluate import classification_metrics, metrics_table
-from gate.features import FeatureConfig, features_from_log
+from gate.features import FeatureConfig, features_from_log, gate_epochs
 from gate.learned import (
     MODEL_KINDS,
     SHIPPED_MODEL_DIR,
@@ -32,11 +32,15 @@ torch.set_num_threads(2)
 
 
 @pytest.fixture(scope="module")
-def drives():
+def drive_logs():
     """Two simulated high-rise drives (different seeds: different cities), 1 Hz."""
-    a = features_from_log(simulate(SimConfig(preset="deep_urban", duration_s=150.0, seed=31, rate_hz=1.0)).log)
-    b = features_from_log(simulate(SimConfig(preset="deep_urban", duration_s=60.0, seed=32, rate_hz=1.0)).log)
-    return a, b
+    return (simulate(SimConfig(preset="deep_urban", duration_s=150.0, seed=31, rate_hz=1.0)).log,
+            simulate(SimConfig(preset="deep_urban", duration_s=60.0, seed=32, rate_hz=1.0)).log)
+
+
+@pytest.fixture(scope="module")
+def drives(drive_logs):
+    return features_from_log(drive_logs[0]), features_from_log(drive_logs[1])
 
 
 def _random_net(**kw) -> AttnLstmNet:
@@ -257,6 +261,22 @@ def test_learned_gate_decides_from_its_model(tmp_path, drives, kind):
         assert d.sigma_m is None
     empty = gate.decide(_gate_epoch(0, np.random.default_rng(0)), (), PredictedState.unknown(1.4e9))
     assert empty.keep.shape == (0,)
+
+
+@pytest.mark.parametrize("kind", ["attn_lstm", "svm"])
+def test_gate_run_over_a_drive_equals_whole_log_predictions(tmp_path, drives, drive_logs, kind):
+    """The per-epoch path (window of GateEpochs, cached stacking, traced network) gives the
+    predictions of the batched whole-log path, epoch by epoch."""
+    fs = drives[1]
+    model = _fitted(kind, fs)
+    gate = make_gate(kind, model=str(save_model(model, tmp_path / f"{kind}.npz")))
+    p_all, _ = model.predict(fs)
+    window = []
+    for ge in gate_epochs(drive_logs[1]):
+        d = gate.decide(ge, tuple(window), PredictedState.unknown(ge.t_gps_s))
+        rows = np.flatnonzero(fs.group == ge.index)
+        np.testing.assert_allclose(d.p_nlos, p_all[rows], atol=2e-5)
+        window = [w for w in window + [ge] if w.t_gps_s >= ge.t_gps_s - gate.window_s]
 
 
 def test_gate_refuses_a_model_of_another_kind(tmp_path, drives):
