@@ -45,8 +45,8 @@ from numpy.typing import NDArray
 
 from fgo.run import RunResult, align_labels, run_fgo
 from fgo.smoother import FgoConfig
-from fgo.summary import (DIVERGENCE_MIN_DURATION_S, DIVERGENCE_THRESHOLD_M, OUTPUT_FILES, run_errors_m, summarize,
-                         write_outputs)
+from fgo.summary import (DIVERGENCE_MIN_DURATION_S, DIVERGENCE_THRESHOLD_M, OUTPUT_FILES, divergence, run_errors_m,
+                         summarize, write_outputs)
 from gate.base import available_gates, make_gate
 from gate.evaluate import classification_metrics
 from gnss_io.errors import FgoError, InputError
@@ -68,7 +68,6 @@ __all__ = [
     "worker_pool",
     "WorkerPool",
     "WorkerCrash",
-    "first_divergence_s",
     "exclusion_scores",
     "comparison_table_md",
     "comparison_products",
@@ -220,27 +219,6 @@ def resolve_gates(names: Sequence[str], *, explicit: bool, params: dict[str, dic
 
 # --------------------------------------------------------------------------- scores
 
-def first_divergence_s(t_gps_s: NDArray, h_err_m: NDArray, *, threshold_m: float = DIVERGENCE_THRESHOLD_M,
-                       min_duration_s: float = DIVERGENCE_MIN_DURATION_S) -> float | None:
-    """Seconds from ``t_gps_s[0]`` to the start of the first excursion that counts as divergence.
-
-    Same excursions as :func:`fgo.summary.divergence` (consecutive epochs above
-    ``threshold_m``, lasting from the first such epoch to the first epoch after; NaN ends an
-    excursion); None when no excursion lasts longer than ``min_duration_s``.
-    """
-    t = np.asarray(t_gps_s, dtype=np.float64)
-    with np.errstate(invalid="ignore"):
-        above = np.asarray(h_err_m, dtype=np.float64) > threshold_m
-    if t.size == 0 or not above.any():
-        return None
-    step = float(np.median(np.diff(t))) if t.size > 1 else 0.0
-    edges = np.diff(np.concatenate([[0], above.astype(np.int8), [0]]))
-    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    t_end = np.where(ends < t.size, t[np.minimum(ends, t.size - 1)], t[-1] + step)
-    long_ = np.flatnonzero(t_end - t[starts] > min_duration_s)
-    return None if long_.size == 0 else float(t[starts[long_[0]]] - t[0])
-
-
 def exclusion_scores(keep: NDArray, nlos_label: NDArray) -> tuple[float | None, float | None, int]:
     """Precision and recall of the exclusions (``~keep``) as NLOS detections, and the number
     of labelled observations they are scored on; (None, None, 0) without labels, precision
@@ -270,7 +248,7 @@ def _score(spec: GateSpec, result: RunResult, log: GnssLog, log_path: str, setti
     summary.update({
         "label": spec.key,
         "gate_params": {k: str(v) for k, v in spec.params},
-        "t_first_divergence_s": first_divergence_s(result.t_gps_s, h_err) if has_truth else None,
+        "t_first_divergence_s": divergence(result.t_gps_s, h_err).first_s if has_truth else None,
         "excluded_fraction": (n_obs - int(result.keep.sum())) / n_obs if n_obs else float("nan"),
         "exclusion_precision": prec,
         "exclusion_recall": rec,

@@ -21,7 +21,7 @@ _EXAMPLES = """examples:
   fgo-run --gate raim berlin.mcap --out out/berlin_raim --no-viewer
   fgo-run --gate passthrough --robust cauchy berlin.mcap --out out/berlin_cauchy --no-viewer
   fgo-run --gate oracle deep_urban.mcap --out out/deep_oracle --solver batch --no-viewer
-  fgo-run --gate attn_lstm --model gate/models/attn_lstm.pt --weighting predicted deep.mcap --out out/deep_attn
+  fgo-run --gate attn_lstm --model my_models/attn_lstm.npz --weighting predicted deep.mcap --out out/deep_attn
 
 outputs (in --out):
   trajectory.csv  per epoch: time, antenna lat/lon/h and ECEF, body ECEF, velocity ENU, clocks,

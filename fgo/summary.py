@@ -44,13 +44,15 @@ OUTPUT_FILES = ["trajectory.csv", "excluded.csv", "summary.json"]
 class Divergence:
     """``diverged``: some excursion above the threshold lasted longer than the minimum duration.
     ``longest_s``: longest such excursion (0 if none); ``total_s``: summed duration of all
-    excursions above the threshold (of any length)."""
+    excursions above the threshold (of any length); ``first_s``: seconds from the first epoch
+    to the start of the first excursion that counts as divergence (None if none)."""
 
     diverged: bool
     longest_s: float
     total_s: float
     threshold_m: float
     min_duration_s: float
+    first_s: float | None = None
 
 
 def divergence(t_gps_s: NDArray, h_err_m: NDArray, *, threshold_m: float = DIVERGENCE_THRESHOLD_M,
@@ -62,7 +64,8 @@ def divergence(t_gps_s: NDArray, h_err_m: NDArray, *, threshold_m: float = DIVER
     Epochs without a reference (NaN) end an excursion.
     """
     t = np.asarray(t_gps_s, dtype=np.float64)
-    above = np.asarray(h_err_m, dtype=np.float64) > threshold_m  # NaN compares False
+    with np.errstate(invalid="ignore"):
+        above = np.asarray(h_err_m, dtype=np.float64) > threshold_m  # NaN compares False
     if t.size == 0 or not above.any():
         return Divergence(False, 0.0, 0.0, threshold_m, min_duration_s)
     step = np.median(np.diff(t)) if t.size > 1 else 0.0
@@ -71,7 +74,9 @@ def divergence(t_gps_s: NDArray, h_err_m: NDArray, *, threshold_m: float = DIVER
     t_end = np.where(ends < t.size, t[np.minimum(ends, t.size - 1)], t[-1] + step)
     durations = t_end - t[starts]
     longest = float(durations.max())
-    return Divergence(longest > min_duration_s, longest, float(durations.sum()), threshold_m, min_duration_s)
+    counted = np.flatnonzero(durations > min_duration_s)
+    first = float(t[starts[counted[0]]] - t[0]) if counted.size else None
+    return Divergence(longest > min_duration_s, longest, float(durations.sum()), threshold_m, min_duration_s, first)
 
 
 def truth_point(log: GnssLog) -> str:

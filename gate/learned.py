@@ -10,7 +10,7 @@ extraction or the model's backend library differs from the writer's.
 
 ``--model`` / ``model=`` takes a shipped model's name (``attn_lstm``, ``lstm``, ``svm``,
 ``xgboost``: ``gate/models/<name>.npz``, trained on simulated data only, see
-``examples/train_models.sh``) or a path.
+``examples/train_models.py``) or a path.
 
 Each model is an :class:`~gate.base.ObservationGate`: it excludes an observation when
 p(NLOS) > ``threshold``, reports ``p_nlos``, and for the networks ``sigma_m`` = |predicted
@@ -148,7 +148,7 @@ def resolve_model_path(name_or_path: str | Path) -> Path:
         path = SHIPPED_MODEL_DIR / f"{text}.npz"
         if not path.is_file():
             raise InputError(f"shipped model {text!r} is missing ({path}); "
-                             f"rebuild it with examples/train_models.sh")
+                             f"rebuild it with examples/train_models.py")
         return path
     path = Path(text)
     if not path.is_file():

@@ -52,6 +52,7 @@ __all__ = [
     "satellite_states",
     "transmit_states",
     "is_beidou_geo",
+    "glonass_rk4_step",
 ]
 
 logger = logging.getLogger(__name__)
@@ -558,8 +559,9 @@ def _glonass_derivative(state: FloatArray, acc: FloatArray) -> FloatArray:
     return out
 
 
-def _rk4_step(state: FloatArray, acc: FloatArray, h: FloatArray) -> FloatArray:
-    """One RK4 step of length ``h`` ((N,) or scalar seconds, may be negative)."""
+def glonass_rk4_step(state: FloatArray, acc: FloatArray, h: FloatArray) -> FloatArray:
+    """One RK4 step of length ``h`` ((N,) or scalar seconds, may be negative) of (N, 6) PZ-90
+    states (position m, velocity m/s in the rotating frame) under constant luni-solar ``acc`` (N, 3)."""
     h = np.asarray(h, dtype=np.float64).reshape(-1, 1) if np.ndim(h) else h
     k1 = _glonass_derivative(state, acc)
     k2 = _glonass_derivative(state + 0.5 * h * k1, acc)
@@ -586,13 +588,13 @@ def _glonass(g: GlonassColumns, r: NDArray[np.int64], t: FloatArray) -> tuple[Fl
     grid[-k_min] = start
     state = start
     for k in range(1, k_max + 1):
-        state = _rk4_step(state, acc, _GLO_STEP_S)
+        state = glonass_rk4_step(state, acc, _GLO_STEP_S)
         grid[k - k_min] = state
     state = start
     for k in range(1, -k_min + 1):
-        state = _rk4_step(state, acc, -_GLO_STEP_S)
+        state = glonass_rk4_step(state, acc, -_GLO_STEP_S)
         grid[-k - k_min] = state
     node = grid[k_node - k_min, inv]
-    final = _rk4_step(node, acc[inv], dt - k_node * _GLO_STEP_S)
+    final = glonass_rk4_step(node, acc[inv], dt - k_node * _GLO_STEP_S)
     clk = g.clk_bias_s[r] + g.clk_rel_freq[r] * dt
     return final[:, :3], final[:, 3:], clk, g.clk_rel_freq[r].copy()

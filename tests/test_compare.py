@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from evaluation.cli import compare_main
-from evaluation.compare import (GateSpec, WorkerCrash, compare_gates, exclusion_scores, first_divergence_s,
+from evaluation.compare import (GateSpec, WorkerCrash, compare_gates, exclusion_scores,
                                 parallel_map, parse_gate_list, resolve_gates)
 from fgo.summary import divergence
 from gnss_io.errors import InputError
@@ -61,16 +61,17 @@ def cli_out(tmp_path_factory, deep_log_path):
 ])
 def test_first_divergence_edge_cases(err, expect):
     t = 1000.0 + np.arange(len(err), dtype=float)
-    assert first_divergence_s(t, np.asarray(err, dtype=float)) == expect
+    assert divergence(t, np.asarray(err, dtype=float)).first_s == expect
 
 
-def test_first_divergence_agrees_with_fgo_divergence():
+def test_first_divergence_exists_exactly_when_diverged():
     rng = np.random.default_rng(7)
     for _ in range(200):
         n = int(rng.integers(2, 60))
         t = np.cumsum(rng.uniform(0.1, 1.0, n))
         err = rng.choice([5.0, 35.0, np.nan], size=n, p=[0.4, 0.5, 0.1])
-        assert (first_divergence_s(t, err) is not None) == divergence(t, err).diverged
+        d = divergence(t, err)
+        assert (d.first_s is not None) == d.diverged
 
 
 @pytest.mark.parametrize("keep, label, expect", [

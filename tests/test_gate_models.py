@@ -287,8 +287,7 @@ def test_gate_refuses_a_model_of_another_kind(tmp_path, drives):
 
 def test_shipped_models_are_small_and_load():
     files = sorted(SHIPPED_MODEL_DIR.glob("*.npz"))
-    if not files:
-        pytest.skip("no shipped models yet (examples/train_models.sh)")
+    assert {f.stem for f in files} >= set(MODEL_KINDS), "shipped models missing (examples/train_models.py)"
     assert sum(f.stat().st_size for f in files) <= 10 * 1024 * 1024
     for f in files:
         m = load_model(f)

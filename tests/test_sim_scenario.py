@@ -202,3 +202,35 @@ def test_geojson_city_end_to_end(tmp_path):
     lab = res.log.labels
     assert 0.05 < float(np.mean(lab.nlos == 1)) < 0.8
     assert res.log.info.source_files == (str(path),)
+
+
+def test_shadowed_share_follows_the_elevation_law():
+    """Near-receiver shadowing: the share of shadowed candidate signals at each elevation is
+    p(el) = p_h + (p_z − p_h)·sin(el). 600 s × 30 satellites with a 3 s correlation time give
+    ~3 000 independent samples, ~750 per 20° band: each band's share is known to ±0.05 (3σ)."""
+    from gnss_io.sim.signal import SignalParams, shadowing_loss_db
+
+    p = SignalParams(shadow_share_horizon=0.6, shadow_share_zenith=0.1, shadow_depth_db=9.0)
+    n_sat, n_ep = 30, 600
+    sat, ep = (a.ravel() for a in np.meshgrid(np.arange(n_sat), np.arange(n_ep), indexing="ij"))
+    el = np.radians(np.linspace(5.0, 85.0, n_sat))[sat]
+    loss = shadowing_loss_db(sat, ep, el, n_sat, n_ep, 1.0, p, np.random.default_rng(4))
+    assert loss.min() == 0.0 and np.all(loss[loss > 0] >= 1.0)
+    for lo in (0.0, 20.0, 40.0, 60.0):
+        band = (el >= np.radians(lo)) & (el < np.radians(lo + 20.0))
+        expect = np.mean(p.shadow_share_horizon + (p.shadow_share_zenith - p.shadow_share_horizon) * np.sin(el[band]))
+        assert np.mean(loss[band] > 0) == pytest.approx(expect, abs=0.05)
+    assert np.median(loss[loss > 0]) == pytest.approx(p.shadow_depth_db, abs=0.5)
+
+
+def test_shadowing_lowers_los_cn0_and_is_absent_in_open_sky(urban):
+    det, obs, lab = urban.details, urban.log.obs, urban.log.labels
+    shadowed = det.shadow_loss_db > 0
+    assert 0.1 < shadowed.mean() < 0.6
+    los = lab.nlos == 0
+    # same elevations, shadowed vs free line of sight: weaker by about the median depth
+    mid = los & (det.el_rad > np.radians(30)) & (det.el_rad < np.radians(50))
+    gap = np.median(obs.cn0_dbhz[mid & ~shadowed]) - np.median(obs.cn0_dbhz[mid & shadowed])
+    assert 4.0 < gap < 12.0
+    sky = simulate(SimConfig(preset="open_sky", duration_s=10.0, seed=1))
+    assert np.all(sky.details.shadow_loss_db == 0.0)

@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gnss_io.errors import InputError
+from gnss_io.orbits import glonass_rk4_step
 from gnss_io.types import SECONDS_PER_WEEK, Ephemeris, GlonassEphemeris, KeplerEphemeris, KlobucharParams
 
 __all__ = [
@@ -58,8 +59,6 @@ _OMEGA_E = {"G": 7.2921151467e-5, "E": 7.2921151467e-5, "C": 7.292115e-5}
 _RECORD_SPACING_S = {"G": 7200.0, "E": 7200.0, "C": 3600.0}
 _BDT_OFFSET_S = 14.0
 _MU_GLO = 3.9860044e14
-_AE_GLO_M = 6378136.0
-_J2_GLO = 1.0826257e-3
 _OMEGA_GLO = 7.292115e-5
 #: Real GLONASS frequency channels of slots R01..R24 (antipodal satellites share a channel).
 _GLO_CHANNEL = (1, -4, 5, 6, 1, -4, 5, 6, -2, -7, 0, -1, -2, -7, 0, -1, 4, -3, 3, 2, 4, -3, 3, 2)
@@ -191,23 +190,6 @@ def _kepler_to_state(orb: _Orbit, mu: float) -> tuple[NDArray, NDArray]:
     return rot @ pos_pf, rot @ vel_pf
 
 
-def _glo_accel(s: NDArray) -> NDArray:
-    """PZ-90 equations of motion in the rotating frame (GLONASS ICD 5.1 §A.3.1.2), (N, 6)."""
-    x, y, z, vx, vy = s[:, 0], s[:, 1], s[:, 2], s[:, 3], s[:, 4]
-    r2 = x * x + y * y + z * z
-    r = np.sqrt(r2)
-    mu_r3 = _MU_GLO / (r2 * r)
-    j2 = 1.5 * _J2_GLO * _MU_GLO * _AE_GLO_M ** 2 / (r2 * r2 * r)
-    z2r = 5.0 * z * z / r2
-    w2 = _OMEGA_GLO ** 2
-    d = np.empty_like(s)
-    d[:, :3] = s[:, 3:]
-    d[:, 3] = -mu_r3 * x - j2 * x * (1 - z2r) + w2 * x + 2 * _OMEGA_GLO * vy
-    d[:, 4] = -mu_r3 * y - j2 * y * (1 - z2r) + w2 * y - 2 * _OMEGA_GLO * vx
-    d[:, 5] = -mu_r3 * z - j2 * z * (3 - z2r)
-    return d
-
-
 def _glonass_records(orbits: list[_Orbit], t_ref: float, toes: NDArray, rng: np.random.Generator,
                      step_s: float = 10.0) -> list[GlonassEphemeris]:
     """Integrate all GLONASS satellites together from t_ref and sample at the toes."""
@@ -219,6 +201,7 @@ def _glonass_records(orbits: list[_Orbit], t_ref: float, toes: NDArray, rng: np.
         r, v = _kepler_to_state(orb, _MU_GLO)
         state[k, :3] = r
         state[k, 3:] = v - np.cross(w, r)  # velocity relative to the rotating frame
+    no_acc = np.zeros((len(orbits), 3))
     clk0 = rng.uniform(-2e-4, 2e-4, len(orbits))
     gamma = rng.normal(0.0, 2e-12, len(orbits))
     out: list[GlonassEphemeris] = []
@@ -226,12 +209,8 @@ def _glonass_records(orbits: list[_Orbit], t_ref: float, toes: NDArray, rng: np.
     for toe in toes.tolist():  # one RK4 sweep over the whole window, all satellites at once
         n_steps = int(math.ceil((toe - t) / step_s - 1e-9))
         h = (toe - t) / n_steps if n_steps > 0 else 0.0
-        for _ in range(n_steps):
-            k1 = _glo_accel(state)
-            k2 = _glo_accel(state + 0.5 * h * k1)
-            k3 = _glo_accel(state + 0.5 * h * k2)
-            k4 = _glo_accel(state + h * k3)
-            state = state + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        for _ in range(n_steps):  # the receiver's own propagator, without luni-solar terms
+            state = glonass_rk4_step(state, no_acc, h)
         t = toe
         for k, orb in enumerate(orbits):
             slot = int(orb.sat_id[1:])

@@ -68,6 +68,7 @@ from gnss_io.sim.signal import (
     interference_gain_db,
     noise_scale,
     saastamoinen_met_m,
+    shadowing_loss_db,
     simulate_clock,
 )
 from gnss_io.sim.trajectory import DriveParams, Trajectory, drive
@@ -187,7 +188,7 @@ class SimDetails:
     ``sat_vel_ecef_mps``, ``sat_clk_s``, ``sat_clk_drift_sps`` (transmit-time state),
     ``range_m`` (geometric incl. Sagnac), ``iono_true_m``, ``tropo_true_m``, ``iono_model_m``,
     ``tropo_model_m``, ``path_error_m`` (multipath or NLOS code error), ``code_noise_m``,
-    ``wavelength_m``. Per epoch ``(E,)``: ``clock_bias_s``, ``clock_drift_sps``.
+    ``wavelength_m``, ``shadow_loss_db`` (near-receiver shadowing, 0 when unobstructed). Per epoch ``(E,)``: ``clock_bias_s``, ``clock_drift_sps``.
     """
 
     epoch: NDArray[np.int64]
@@ -214,6 +215,7 @@ class SimDetails:
     path_error_m: FloatArray
     code_noise_m: FloatArray
     wavelength_m: FloatArray
+    shadow_loss_db: FloatArray
     clock_bias_s: FloatArray
     clock_drift_sps: FloatArray
     n_candidates: int
@@ -237,7 +239,7 @@ class SimResult:
 
 def _streams(seed: int) -> dict[str, np.random.Generator]:
     """Independent random streams: changing one model's draws leaves the others alone."""
-    names = ("city", "drive", "sky", "imu", "clock", "atmosphere", "signal")
+    names = ("city", "drive", "sky", "imu", "clock", "atmosphere", "signal", "shadowing")
     seqs = np.random.SeedSequence(seed).spawn(len(names))
     return {n: np.random.default_rng(s) for n, s in zip(names, seqs)}
 
@@ -492,7 +494,8 @@ def _receive(g: _Geometry, *, cfg: SimConfig, sp: SignalParams, rngs, sat_ids, g
     # 2π·δ̇·T/λ in that time (fast when driving towards a facade, ~0 along a street)
     sweep = 2 * np.pi * np.abs(np.nan_to_num(g.delay_rate_mps)) * sp.dll_averaging_s / lam
     theta_k = theta[:, None] + sweep[:, None] * np.linspace(-0.5, 0.5, 9)[None, :]
-    cn0_base = cn0_los_dbhz(g.el, sp) + sp.system_offset(system) + sat_off[g.sat] + fluct[g.sat, g.epoch]
+    shadow = shadowing_loss_db(g.sat, g.epoch, g.el, n_sat, n_ep, dt, sp, rngs["shadowing"])
+    cn0_base = cn0_los_dbhz(g.el, sp) + sp.system_offset(system) + sat_off[g.sat] + fluct[g.sat, g.epoch] - shadow
     mp = has_refl & ~g.blocked & sp.multipath
     cn0 = np.where(g.blocked, cn0_base - np.where(has_refl, loss, 0.0) + nlos_fade,
                    cn0_base + np.where(mp, interference_gain_db(alpha[:, None], theta_k), 0.0))
@@ -580,7 +583,7 @@ def _receive(g: _Geometry, *, cfg: SimConfig, sp: SignalParams, rngs, sat_ids, g
         rx_enu_m=g.rx_enu[r], rx_ecef_m=g.rx_ecef[r], sat_enu_m=g.sat_enu[r], sat_ecef_m=g.p_sat[r],
         sat_vel_ecef_mps=g.v_sat[r], sat_clk_s=g.clk[r], sat_clk_drift_sps=g.clk_drift[r], range_m=rng_m,
         iono_true_m=iono_true, tropo_true_m=tropo_true, iono_model_m=iono_model, tropo_model_m=tropo_model,
-        path_error_m=path_err, code_noise_m=code_noise, wavelength_m=lam_r, clock_bias_s=bias, clock_drift_sps=drift,
+        path_error_m=path_err, code_noise_m=code_noise, wavelength_m=lam_r, shadow_loss_db=shadow[r], clock_bias_s=bias, clock_drift_sps=drift,
         n_candidates=n_cand, n_blocked_unreceived=n_blocked_lost,
     )
     return GnssLog(obs=obs, labels=labels), details

@@ -11,6 +11,18 @@ left-hand) reflected wave. With line of sight the two interfere: C/N0 gains
 ``20·log10|1 + α·e^{jθ}|`` with ``θ = 2π·δ/λ + π``. Without line of sight (NLOS) only the
 reflection arrives: C/N0 drops by ``L_wall + L_pol`` plus a random fading term.
 
+Shadowing near the receiver (street trees, buses and lorries in the next lane, lamp posts,
+bridges of signs): the land-mobile satellite channel alternates between an unobstructed and a
+shadowed state (Lutz et al., IEEE Trans. Veh. Technol. 40(2), 1991). Here the state of each
+satellite's signal is a thresholded Gauss–Markov process: shadowed while ``z(t) < Φ⁻¹(p(el))``
+with ``z`` a unit AR(1) series of correlation time ``τ`` and the shadowed share
+``p(el) = p_horizon + (p_zenith − p_horizon)·sin(el)`` (low satellites cross more
+obstacles); while shadowed the signal loses ``max(1 dB, D + σ_D·w(t))`` with ``w`` a second
+AR(1) series (the obstacle's depth). It applies to whatever arrives, direct or reflected, and
+is what gives line-of-sight signals in a city the weak tail that C/N0 alone cannot tell from
+NLOS (measured on the smartLoc drive: LOS C/N0 42.6 dB-Hz mean, docs/simulator.md). Off by
+default; the city presets switch it on.
+
 Code tracking. A coherent early-minus-late DLL with correlator spacing ``d`` chips tracks the
 composite signal; its error for one reflection of delay ``δ`` is the classical multipath
 error envelope (e.g. Braasch, in Parkinson & Spilker 1996, ch. 14)::
@@ -40,6 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.special import ndtri
 
 __all__ = [
     "SIGNAL_OF_SYSTEM",
@@ -47,6 +60,7 @@ __all__ = [
     "SignalParams",
     "ClockParams",
     "cn0_los_dbhz",
+    "shadowing_loss_db",
     "interference_gain_db",
     "code_multipath_m",
     "carrier_multipath_m",
@@ -80,6 +94,12 @@ class SignalParams:
     fluct_tau_s: float = 4.0
     polarization_loss_db: float = 3.0
     nlos_fading_sigma_db: float = 2.5
+    #: near-receiver shadowing (see module docstring): shadowed share at 0° and 90° elevation
+    shadow_share_horizon: float = 0.0
+    shadow_share_zenith: float = 0.0
+    shadow_tau_s: float = 3.0
+    shadow_depth_db: float = 8.0
+    shadow_depth_sigma_db: float = 3.0
     track_threshold_dbhz: float = 20.0
     code_sigma45_m: float = 0.4
     phase_sigma45_cyc: float = 0.004
@@ -124,6 +144,23 @@ class ClockParams:
 def cn0_los_dbhz(el_rad: FloatArray, p: SignalParams) -> FloatArray:
     """Line-of-sight C/N0 from elevation alone, dB-Hz, shape like ``el_rad``."""
     return p.cn0_horizon_dbhz + (p.cn0_zenith_dbhz - p.cn0_horizon_dbhz) * np.sqrt(np.clip(np.sin(el_rad), 0.0, 1.0))
+
+
+def shadowing_loss_db(sat: NDArray[np.int64], epoch: NDArray[np.int64], el_rad: FloatArray, n_sat: int, n_epochs: int,
+                      dt_s: float, p: SignalParams, rng: np.random.Generator) -> FloatArray:
+    """Near-receiver shadowing loss (≥ 0 dB) of each candidate signal, shape ``(N,)``.
+
+    ``sat``/``epoch`` index the candidates into ``n_sat`` satellites × ``n_epochs`` epochs
+    ``dt_s`` apart; ``el_rad`` is each candidate's elevation. All zero when both shadowed
+    shares are zero (no random numbers drawn then).
+    """
+    if p.shadow_share_horizon <= 0.0 and p.shadow_share_zenith <= 0.0:
+        return np.zeros(len(sat))
+    z = ar1_series(n_sat, n_epochs, dt_s, p.shadow_tau_s, 1.0, rng)[sat, epoch]
+    w = ar1_series(n_sat, n_epochs, dt_s, p.shadow_tau_s, 1.0, rng)[sat, epoch]
+    share = p.shadow_share_horizon + (p.shadow_share_zenith - p.shadow_share_horizon) * np.sin(np.clip(el_rad, 0.0, None))
+    shadowed = z < ndtri(np.clip(share, 1e-9, 1.0 - 1e-9))
+    return np.where(shadowed, np.maximum(1.0, p.shadow_depth_db + p.shadow_depth_sigma_db * w), 0.0)
 
 
 def interference_gain_db(alpha: FloatArray, theta_rad: FloatArray) -> FloatArray:
