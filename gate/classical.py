@@ -88,6 +88,10 @@ class _Classical:
     def learned_meta(self) -> dict:
         return dict(getattr(self, "fit_info_", {}))
 
+    def restore_learned_meta(self, learned: dict) -> None:
+        """Inverse of :meth:`learned_meta` (a loaded model keeps its training record)."""
+        self.fit_info_ = dict(learned)
+
 
 class SvmClassifier(_Classical):
     """RBF support-vector classifier (``svm``; ``balanced=True`` is the paper's SVM*).

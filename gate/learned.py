@@ -130,9 +130,7 @@ class NlosModel:
         """p(NLOS) and error (or None) of one receiver epoch's sequences ``X`` (n, T, 5)."""
         est = self.estimator
         if hasattr(est, "predict_epoch"):
-            import torch
-
-            return est.predict_epoch(torch.from_numpy(est.scaler_(X)))
+            return est.predict_epoch(est.scaler_(X))
         return est.predict_proba(X)[:, 1], None
 
 
@@ -215,6 +213,8 @@ def load_model(name_or_path: str | Path) -> NlosModel:
         raise InputError(f"{path}: model file lacks array {err}") from None
     except TypeError as err:
         raise InputError(f"{path}: model parameters do not fit {kind}: {err}") from None
+    if hasattr(est, "restore_learned_meta"):
+        est.restore_learned_meta(meta.get("learned", {}))
     return NlosModel(kind, est, FeatureConfig.from_dict(meta.get("features", {})), meta)
 
 
@@ -290,7 +290,7 @@ class LearnedGate:
             import torch
 
             torch.set_num_threads(max(1, int(threads)))
-            self.model_.estimator.trace_epoch_path()
+            self.inference_path = self.model_.estimator.compile_epoch_path()
         elif self.kind == "xgboost":
             self.model_.estimator.booster_.set_param({"nthread": max(1, int(threads))})
 

@@ -416,46 +416,124 @@ class NetEstimator:
         _, e = self._forward(X, groups)
         return e
 
-    def predict_epoch(self, Z: torch.Tensor) -> tuple[NDArray, NDArray]:
-        """Fast path for one receiver epoch: normalised ``Z`` (n, T, 5) tensor -> (p, error_m).
+    def predict_epoch(self, Z: NDArray[np.float32]) -> tuple[NDArray, NDArray]:
+        """Fast path for one receiver epoch: normalised ``Z`` (n, T, 5) -> (p, error_m).
 
-        Uses the traced network of :meth:`trace_epoch_path` when it was built.
+        Runs on the path :meth:`compile_epoch_path` chose (ONNX Runtime, TorchScript or the
+        eager network; the same numbers to 1e-5).
         """
+        Z = np.ascontiguousarray(Z, dtype=np.float32)
+        if self._ort is not None:
+            logit, err = self._ort.run(None, {"x": Z})
+            p = 1.0 / (1.0 + np.exp(-logit.astype(np.float64)))
+            return p, err.astype(np.float64) * float(self.error_scale_m)
         fn = self._epoch_fn if self._epoch_fn is not None else self.net_.forward_epoch
         with torch.inference_mode(), _native_rnn():
-            logit, err = fn(Z)
+            logit, err = fn(torch.from_numpy(Z))
             p = torch.sigmoid(logit)
         return p.numpy().astype(np.float64), err.numpy().astype(np.float64) * float(self.error_scale_m)
 
     _epoch_fn = None
+    _ort = None
+    onnx_epoch_: bytes | None = None
 
-    def trace_epoch_path(self) -> bool:
-        """Trace :meth:`forward_epoch` with TorchScript (saves ~30 % of the per-epoch time,
-        Python overhead); kept only if it reproduces the eager network on epochs of other
-        sizes (atol 1e-5). Returns whether the traced path is in use."""
+    def export_epoch_onnx(self) -> bytes | None:
+        """:meth:`forward_epoch` as an ONNX graph (any number of satellites), or None when
+        the exporter is unavailable (it needs the ``onnx`` package)."""
+        import io
         import warnings
 
         self._check_fitted()
-        T = int(self.n_steps_)
-        gen = torch.Generator().manual_seed(0)
+
+        class _Epoch(nn.Module):
+            def __init__(self, net):
+                super().__init__()
+                self.net = net
+
+            def forward(self, x):
+                return self.net.forward_epoch(x)
+
+        buf = io.BytesIO()
+        x = torch.zeros(20, int(self.n_steps_), N_FEATURES)
         try:
-            with warnings.catch_warnings(), _native_rnn():
+            with warnings.catch_warnings(), _native_rnn(), torch.no_grad():
+                warnings.simplefilter("ignore")  # exporter notes on shape arithmetic: checked at load
+                torch.onnx.export(_Epoch(self.net_).eval(), (x,), buf, input_names=["x"], output_names=["logit", "err"],
+                                  dynamic_axes={"x": {0: "n"}, "logit": {0: "n"}, "err": {0: "n"}}, opset_version=17,
+                                  dynamo=False)
+        except Exception as err:  # noqa: BLE001 - any exporter failure leaves the torch path
+            logger.info("%s: no ONNX export (%s: %s)", self.kind, type(err).__name__, err)
+            return None
+        return buf.getvalue()
+
+    def _matches_eager(self, fn: Callable[[NDArray], tuple[NDArray, NDArray]]) -> bool:
+        gen = torch.Generator().manual_seed(0)
+        with torch.inference_mode(), _native_rnn():
+            for n in (1, 3, 29):
+                z = torch.randn(n, int(self.n_steps_), N_FEATURES, generator=gen)
+                ref = self.net_.forward_epoch(z)
+                got = fn(z.numpy())
+                if not all(np.allclose(np.asarray(g), r.numpy(), atol=1e-5) for g, r in zip(got, ref)):
+                    return False
+        return True
+
+    def compile_epoch_path(self) -> str:
+        """Choose the fastest per-epoch inference path that reproduces the eager network.
+
+        1. ONNX Runtime (one thread) on the graph stored in the model file (or exported now):
+           the LSTMs and the attention as native kernels, ~2-3x faster than torch for one
+           epoch of ~20 sequences of 5 steps.
+        2. A TorchScript trace of :meth:`forward_epoch` (Python overhead removed).
+        3. The eager network.
+
+        Each candidate is kept only if it reproduces the eager network on epochs of 1, 3 and
+        29 satellites (atol 1e-5). Returns ``"onnxruntime"``, ``"torchscript"`` or ``"eager"``.
+        """
+        self._check_fitted()
+        self._ort, self._epoch_fn = None, None
+        try:
+            import onnxruntime as ort
+        except ImportError:  # pragma: no cover - onnxruntime is a dependency
+            ort = None
+        if ort is not None:
+            blob = self.onnx_epoch_ or self.export_epoch_onnx()
+            if blob is not None:
+                opts = ort.SessionOptions()
+                opts.intra_op_num_threads = 1
+                opts.inter_op_num_threads = 1
+                opts.log_severity_level = 3
+                try:
+                    sess = ort.InferenceSession(blob, opts, providers=["CPUExecutionProvider"])
+                    ok = self._matches_eager(lambda z: sess.run(None, {"x": z}))
+                except Exception as err:  # noqa: BLE001 - a graph ORT cannot run leaves the torch path
+                    logger.warning("%s: ONNX Runtime cannot run the model (%s)", self.kind, err)
+                    ok = False
+                if ok:
+                    self._ort = sess
+                    return "onnxruntime"
+                logger.warning("%s: the ONNX graph differs from the network; using torch", self.kind)
+        return "torchscript" if self.trace_epoch_path() else "eager"
+
+    def trace_epoch_path(self) -> bool:
+        """Trace :meth:`forward_epoch` with TorchScript (saves ~30 % of the eager per-epoch
+        time, Python overhead); kept only if it reproduces the eager network (see
+        :meth:`compile_epoch_path`). Returns whether the traced path is in use."""
+        import warnings
+
+        self._check_fitted()
+        self._epoch_fn = None
+        try:
+            with warnings.catch_warnings(), _native_rnn(), torch.no_grad():
                 warnings.simplefilter("ignore")  # tracer notes about shape arithmetic: checked below
-                with torch.no_grad():
-                    traced = torch.jit.trace_module(self.net_, {"forward_epoch": (torch.randn(20, T, N_FEATURES,
-                                                                                              generator=gen),)})
-            with torch.inference_mode(), _native_rnn():
-                for n in (1, 3, 29):
-                    z = torch.randn(n, T, N_FEATURES, generator=gen)
-                    a, b = self.net_.forward_epoch(z), traced.forward_epoch(z)
-                    if not all(torch.allclose(u, v, atol=1e-5) for u, v in zip(a, b)):
-                        raise RuntimeError(f"traced network differs at n = {n}")
+                traced = torch.jit.trace_module(self.net_, {"forward_epoch": (torch.zeros(20, int(self.n_steps_),
+                                                                                          N_FEATURES),)})
+            ok = self._matches_eager(lambda z: tuple(t.numpy() for t in traced.forward_epoch(torch.from_numpy(z))))
         except (RuntimeError, torch.jit.Error) as err:  # pragma: no cover - depends on the torch build
             logger.warning("%s: keeping the eager network for per-epoch inference (%s)", self.kind, err)
-            self._epoch_fn = None
             return False
-        self._epoch_fn = traced.forward_epoch
-        return True
+        if ok:
+            self._epoch_fn = traced.forward_epoch
+        return ok
 
     # -- persistence -----------------------------------------------------------------------
     def to_arrays(self) -> dict[str, NDArray]:
@@ -463,10 +541,18 @@ class NetEstimator:
         out = {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net_.state_dict().items()}
         out.update(self.scaler_.to_arrays())
         out["n_steps"] = np.array(self.n_steps_)
+        blob = self.export_epoch_onnx()
+        if blob is not None:  # the per-epoch inference graph, so loading a gate need not export it
+            out["onnx_epoch"] = np.frombuffer(blob, dtype=np.uint8)
         return out
 
     def learned_meta(self) -> dict:
         return {"best_epoch": int(getattr(self, "best_epoch_", -1)), "history": getattr(self, "history_", {})}
+
+    def restore_learned_meta(self, learned: dict) -> None:
+        """Inverse of :meth:`learned_meta` (a loaded model keeps its training record)."""
+        self.best_epoch_ = int(learned.get("best_epoch", -1))
+        self.history_ = dict(learned.get("history", {}))
 
     @classmethod
     def from_arrays(cls, params: dict, arrays: dict) -> "NetEstimator":
@@ -480,6 +566,8 @@ class NetEstimator:
         except RuntimeError as err:
             raise InputError(f"model weights do not fit the {cls.kind} network: {str(err).splitlines()[0]}") from None
         est.net_.eval()
+        if "onnx_epoch" in arrays:
+            est.onnx_epoch_ = np.asarray(arrays["onnx_epoch"], dtype=np.uint8).tobytes()
         return est
 
 

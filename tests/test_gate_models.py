@@ -293,3 +293,32 @@ def test_shipped_models_are_small_and_load():
         m = load_model(f)
         assert m.meta["training"]["sources"], f
         assert all(s.startswith("deep_urban") for s in m.meta["training"]["sources"])
+
+
+@pytest.mark.parametrize("kind", ["attn_lstm", "lstm"])
+def test_onnx_epoch_path_equals_the_torch_network(tmp_path, drives, kind):
+    """The model file carries the per-epoch ONNX graph; the gate runs it with ONNX Runtime,
+    and it gives the torch network's outputs on real simulated epochs (float32 round-off)."""
+    path = save_model(_fitted(kind, drives[1]), tmp_path / f"{kind}.npz")
+    model = load_model(path)
+    est = model.estimator
+    assert est.onnx_epoch_ is not None
+    assert est.compile_epoch_path() == "onnxruntime"
+    fs = drives[0]
+    for g in np.unique(fs.group)[::25]:
+        Z = est.scaler_(fs.X[fs.group == g])
+        p, e = est.predict_epoch(Z)
+        with torch.inference_mode():
+            logit, err = est.net_.forward_epoch(torch.from_numpy(Z))
+        np.testing.assert_allclose(p, torch.sigmoid(logit).numpy(), atol=1e-5)
+        np.testing.assert_allclose(e, err.numpy() * est.error_scale_m, atol=1e-4)
+
+
+def test_a_model_file_without_the_onnx_graph_still_gets_the_fast_path(tmp_path, drives):
+    path = save_model(_fitted("lstm", drives[1]), tmp_path / "lstm.npz")
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files if k != "onnx_epoch"}
+    np.savez(tmp_path / "old.npz", **arrays)
+    est = load_model(tmp_path / "old.npz").estimator
+    assert est.onnx_epoch_ is None
+    assert est.compile_epoch_path() == "onnxruntime"  # exported at load instead
