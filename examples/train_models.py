@@ -1,6 +1,6 @@
 """Reproduce the shipped NLOS models (gate/models/*.npz) and every table of docs/gates.md.
 
-Run from the repository root (20–60 min on 2 cores depending on the load, most of it training
+Run from the repository root (about 20 min on 2 cores, most of it training
 the networks)::
 
     python examples/train_models.py --data ../gate_data              # simulate, train, evaluate
