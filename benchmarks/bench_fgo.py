@@ -111,7 +111,10 @@ def accuracy(seeds: list[int], duration_s: float, work: Path) -> None:
         for args in (("--gate", "passthrough"), ("--gate", "raim"), ("--gate", "passthrough", "--robust", "cauchy"),
                      ("--gate", "raim", "--robust", "cauchy"),
                      ("--gate", "passthrough", "--robust", "cauchy", "--pr-sigma", "1.0"),
-                     ("--gate", "raim", "--robust", "cauchy", "--pr-sigma", "1.0")):
+                     ("--gate", "raim", "--robust", "cauchy", "--pr-sigma", "1.0"),
+                     # the shipped learned gates (trained on simulated drives only), alone and with Cauchy
+                     *(a for g in ("attn_lstm", "lstm", "svm", "xgboost")
+                       for a in (("--gate", g), ("--gate", g, "--robust", "cauchy")))):
             add("berlin", _fgo(log, work / "b", *args), " ".join(args[1:]))
     walk = SHARED / "walk_0827"
     if walk.is_dir():

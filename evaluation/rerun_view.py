@@ -8,6 +8,8 @@ Entity tree (timeline ``gps_time``, a duration since the log's first epoch):
 - ``sky/satellites`` — per epoch, satellites at (x, y) = (90° − el)·(sin az, cos az) (north
   up), green used, red excluded by the gate; ``sky/grid`` static elevation rings;
 - ``residuals/<sat>`` — post-fit pseudorange residual per satellite (m);
+- ``p_nlos/<sat>`` — the gate's p(NLOS) per satellite (learned gates and oracle; absent
+  where the gate gives none);
 - ``error/horizontal_m`` — horizontal error against the reference (m).
 
 Everything is sent column-wise (``rr.send_columns``), so a 10-minute 10 Hz run logs in well
@@ -60,7 +62,8 @@ def blueprint():
             rrb.Vertical(rrb.MapView(origin="map", name="map"), rrb.Spatial3DView(origin="enu", name="ENU")),
             rrb.Vertical(rrb.Spatial2DView(origin="sky", name="sky plot"),
                          rrb.TimeSeriesView(origin="error", name="horizontal error"),
-                         rrb.TimeSeriesView(origin="residuals", name="residuals")),
+                         rrb.TimeSeriesView(origin="residuals", name="residuals"),
+                         rrb.TimeSeriesView(origin="p_nlos", name="p(NLOS) per satellite")),
         ),
         collapse_panels=True,
     )
@@ -158,6 +161,11 @@ def _log_all(rr, rec, result, log, h_err_m) -> None:
         if m.any():
             rec.send_columns(f"residuals/{s}", indexes=tcol(t_rel[result.obs_epoch[m]]),
                              columns=rr.Scalars.columns(scalars=res[m]))
+    p_nlos = np.asarray(result.p_nlos, dtype=np.float64)
+    for s in np.unique(sat[np.isfinite(p_nlos)]):
+        m = (sat == s) & np.isfinite(p_nlos)
+        rec.send_columns(f"p_nlos/{s}", indexes=tcol(t_rel[result.obs_epoch[m]]),
+                         columns=rr.Scalars.columns(scalars=p_nlos[m]))
     if h_err_m is not None:
         m = np.isfinite(h_err_m)
         if m.any():
