@@ -13,7 +13,7 @@ import time
 from argparse import Namespace
 from pathlib import Path
 
-from gnss_io.cli_support import prepare_output_dir, run_cli
+from gnss_io.cli_support import parse_value, prepare_output_dir, run_cli
 from gnss_io.errors import InputError
 
 __all__ = ["compare_main", "report_main", "build_compare_parser", "build_report_parser", "compare_config"]
@@ -96,16 +96,6 @@ def build_compare_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _parse_value(text: str) -> object:
-    """``"3"`` -> 3, ``"1e-4"`` -> 0.0001, ``"true"`` -> True, anything else the text."""
-    for conv in (int, float):
-        try:
-            return conv(text)
-        except ValueError:
-            pass
-    return text.lower() == "true" if text.lower() in ("true", "false") else text
-
-
 def _gate_params(args: Namespace) -> dict[str, dict[str, object]]:
     params: dict[str, dict[str, object]] = {}
     for item in args.model:
@@ -120,7 +110,7 @@ def _gate_params(args: Namespace) -> dict[str, dict[str, object]]:
         if not sep or "=" not in kv or not gate.strip():
             raise InputError(f"--gate-arg: expected GATE:KEY=VALUE, got {item!r}")
         k, v = kv.split("=", 1)
-        params.setdefault(gate.strip(), {})[k.strip()] = _parse_value(v.strip())
+        params.setdefault(gate.strip(), {})[k.strip()] = parse_value(v.strip())
     return params
 
 

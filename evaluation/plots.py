@@ -55,6 +55,16 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, path: Path, *, suptitle: str = "") -> Path:
+    """Lay out, write and close ``fig``; returns ``path``."""
+    if suptitle:
+        fig.suptitle(suptitle, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return Path(path)
+
+
 def _style(label: str) -> str:
     return "--" if "shipped" in label or "oracle" in label else "-"
 
@@ -83,10 +93,7 @@ def plot_error_over_time(series: Sequence[Series], path: Path, *, title: str = "
     ax.grid(alpha=0.3, which="both")
     if any_data:
         ax.legend(fontsize=7, ncol=4, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    return _save(plt, fig, path)
 
 
 def plot_error_cdf(series: Sequence[Series], path: Path, *, title: str = "") -> Path:
@@ -111,10 +118,7 @@ def plot_error_cdf(series: Sequence[Series], path: Path, *, title: str = "") -> 
     ax.set_ylim(0, 1.0)
     ax.set_title(title or "CDF of horizontal error")
     ax.grid(alpha=0.3, which="both")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    return _save(plt, fig, path)
 
 
 def plot_importance_grouped(importance: Mapping[str, Mapping[str, Mapping[str, float]]], path: Path, *,
@@ -141,10 +145,7 @@ def plot_importance_grouped(importance: Mapping[str, Mapping[str, Mapping[str, f
     ax.set_title(title or "feature permutation importance")
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    return _save(plt, fig, path)
 
 
 def plot_error_prediction(series: Sequence[tuple[str, NDArray, NDArray]], path: Path, *, title: str = "",
@@ -175,12 +176,7 @@ def plot_error_prediction(series: Sequence[tuple[str, NDArray, NDArray]], path: 
         ax.set_xlabel("labelled pseudorange error (m)")
         ax.set_ylabel("predicted (m)")
         ax.grid(alpha=0.3)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    return _save(plt, fig, path, suptitle=title)
 
 
 def plot_paper_comparison(rows: Sequence[tuple[str, Mapping[str, float], Mapping[str, float] | None]], path: Path,
@@ -204,9 +200,4 @@ def plot_paper_comparison(rows: Sequence[tuple[str, Mapping[str, float], Mapping
         ax.set_ylim(0, 1.05)
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].legend(fontsize=7, loc="lower left")
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    return _save(plt, fig, path, suptitle=title)

@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from gnss_io.cli_support import prepare_output_dir, run_cli
+from gnss_io.cli_support import parse_value, prepare_output_dir, run_cli
 from gnss_io.errors import InputError
 
 __all__ = ["main", "build_parser", "RunConfig", "run_pipeline"]
@@ -65,7 +65,7 @@ class RunConfig:
             if "=" not in item:
                 raise InputError(f"--gate-arg: expected KEY=VALUE, got {item!r}")
             k, v = item.split("=", 1)
-            params.append((k.strip(), _parse_value(v.strip())))
+            params.append((k.strip(), parse_value(v.strip())))
         if args.pr_sigma <= 0:
             raise InputError(f"--pr-sigma: must be positive, got {args.pr_sigma}")
         noise = ObservationNoise(robust=RobustKernel(args.robust), robust_k=args.robust_k,
@@ -84,17 +84,6 @@ class RunConfig:
         return RunConfig(log_path=args.log, gate=args.gate, gate_params=tuple(params), out_dir=args.out,
                          save_rrd=args.save, viewer=not args.no_viewer, force=args.force,
                          progress=not args.no_progress, fgo=fgo, settings=settings)
-
-
-def _parse_value(text: str) -> object:
-    for conv in (int, float):
-        try:
-            return conv(text)
-        except ValueError:
-            pass
-    if text.lower() in ("true", "false"):
-        return text.lower() == "true"
-    return text
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -164,11 +164,7 @@ def pseudorange_sigma_m(el_rad: NDArray, cn0_dbhz: NDArray, noise: ObservationNo
     """Pseudorange sigma (m) per observation, shape of the inputs (see the module docstring)."""
     model = observation_sigma_m(el_rad, cn0_dbhz, sigma_zenith_m=noise.pr_sigma_zenith_m,
                                 cn0_ref_dbhz=noise.cn0_ref_dbhz)
-    if pr_std_m is None or not noise.use_receiver_std:
-        return model
-    sin_el = np.clip(np.sin(el_rad), 0.1, 1.0)
-    rx = np.hypot(pr_std_m, noise.pr_floor_m / sin_el)
-    return np.where(np.isfinite(pr_std_m) & (pr_std_m > 0), rx, model)
+    return _with_receiver_std(model, pr_std_m, noise.pr_floor_m, el_rad, noise)
 
 
 def doppler_sigma_mps(el_rad: NDArray, cn0_dbhz: NDArray, noise: ObservationNoise,
@@ -179,11 +175,18 @@ def doppler_sigma_mps(el_rad: NDArray, cn0_dbhz: NDArray, noise: ObservationNois
     """
     model = observation_sigma_m(el_rad, cn0_dbhz, sigma_zenith_m=noise.doppler_sigma_zenith_mps,
                                 cn0_ref_dbhz=noise.cn0_ref_dbhz)
-    if doppler_std_mps is None or not noise.use_receiver_std:
+    return _with_receiver_std(model, doppler_std_mps, noise.doppler_floor_mps, el_rad, noise)
+
+
+def _with_receiver_std(model: NDArray, rx_std: NDArray | None, floor: float, el_rad: NDArray,
+                       noise: ObservationNoise) -> NDArray[np.float64]:
+    """The receiver's own std (with an elevation-scaled floor added in quadrature) where it
+    reports a positive one and ``noise.use_receiver_std``; ``model`` elsewhere."""
+    if rx_std is None or not noise.use_receiver_std:
         return model
     sin_el = np.clip(np.sin(el_rad), 0.1, 1.0)
-    rx = np.hypot(doppler_std_mps, noise.doppler_floor_mps / sin_el)
-    return np.where(np.isfinite(doppler_std_mps) & (doppler_std_mps > 0), rx, model)
+    rx = np.hypot(rx_std, floor / sin_el)
+    return np.where(np.isfinite(rx_std) & (rx_std > 0), rx, model)
 
 
 _MODEL_CACHE: dict[tuple[int, RobustKernel, float], gtsam.noiseModel.Base] = {}

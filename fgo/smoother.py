@@ -171,6 +171,19 @@ class EpochState:
     drift_sps: float
 
 
+def _read_state(estimator, keys, t_gps_s: float, with_bias: bool, systems) -> EpochState:
+    """One epoch's estimate from a GTSAM smoother (ISAM2 or IncrementalFixedLagSmoother: both
+    have the ``calculateEstimate<Type>`` accessors)."""
+    return EpochState(
+        t_gps_s=t_gps_s,
+        pose=estimator.calculateEstimatePose3(keys.pose),
+        v_nav_mps=np.asarray(estimator.calculateEstimateVector(keys.velocity), dtype=np.float64),
+        bias=estimator.calculateEstimateConstantBias(keys.bias) if with_bias else None,
+        clk_s=np.array([estimator.calculateEstimateDouble(keys.clock(s)) for s in systems]),
+        drift_sps=float(estimator.calculateEstimateDouble(keys.drift)),
+    )
+
+
 @dataclass(frozen=True)
 class EpochObservations:
     """The observations an epoch adds to the graph (already gated).
@@ -341,16 +354,8 @@ class FixedLagEngine:
 
     # Estimates -------------------------------------------------------------------------
     def state(self, keys: EpochKeys, t_gps_s: float, with_bias: bool) -> EpochState:
-        isam = self._isam
         try:
-            return EpochState(
-                t_gps_s=t_gps_s,
-                pose=isam.calculateEstimatePose3(keys.pose),
-                v_nav_mps=np.asarray(isam.calculateEstimateVector(keys.velocity), dtype=np.float64),
-                bias=isam.calculateEstimateConstantBias(keys.bias) if with_bias else None,
-                clk_s=np.array([isam.calculateEstimateDouble(keys.clock(s)) for s in self.systems]),
-                drift_sps=float(isam.calculateEstimateDouble(keys.drift)),
-            )
+            return _read_state(self._isam, keys, t_gps_s, with_bias, self.systems)
         except (RuntimeError, IndexError, ValueError) as err:
             raise SmootherFailure(f"reading epoch {keys.k} from the smoother failed: {_gtsam_message(err)}") from None
 
@@ -402,15 +407,7 @@ class IflEngine(FixedLagEngine):
             self.batch_values.insert(values)
 
     def state(self, keys: EpochKeys, t_gps_s: float, with_bias: bool) -> EpochState:
-        ifl = self._ifl
-        return EpochState(
-            t_gps_s=t_gps_s,
-            pose=ifl.calculateEstimatePose3(keys.pose),
-            v_nav_mps=np.asarray(ifl.calculateEstimateVector(keys.velocity), dtype=np.float64),
-            bias=ifl.calculateEstimateConstantBias(keys.bias) if with_bias else None,
-            clk_s=np.array([ifl.calculateEstimateDouble(keys.clock(s)) for s in self.systems]),
-            drift_sps=float(ifl.calculateEstimateDouble(keys.drift)),
-        )
+        return _read_state(self._ifl, keys, t_gps_s, with_bias, self.systems)
 
 
 # --------------------------------------------------------------------------- estimator

@@ -15,7 +15,7 @@ from typing import Callable
 
 from gnss_io.errors import FgoError, InputError, OutputExistsError
 
-__all__ = ["run_cli", "prepare_output_dir", "parse_triplet"]
+__all__ = ["run_cli", "prepare_output_dir", "parse_triplet", "parse_value"]
 
 logger = logging.getLogger("fgo")
 
@@ -62,3 +62,16 @@ def parse_triplet(text: str, what: str) -> tuple[float, float, float]:
     if len(parts) != 3:
         raise InputError(f"{what}: expected three comma-separated numbers, got {text!r}")
     return parts  # type: ignore[return-value]
+
+
+def parse_value(text: str) -> object:
+    """A ``KEY=VALUE`` option's value: ``"3"`` -> 3, ``"1e-4"`` -> 0.0001, ``"true"`` -> True,
+    anything else the text itself."""
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    return text
