@@ -27,7 +27,10 @@ from gnss_io.sim.scenario import SimConfig, simulate  # noqa: E402
 
 
 def joined_rows(seeds: list[int], duration_s: float, models: dict) -> dict[str, np.ndarray]:
-    """Per labelled candidate: label, shadowing loss, C/N0, elevation, |residual|, |error|, predictions."""
+    """Per labelled candidate: label, shadowing loss, C/N0, elevation, |residual|, |error|, predictions.
+
+    The feature set carries labels and errors already; only the shadowing loss comes from the
+    simulator's per-observation details, joined by (time, satellite)."""
     parts: list[dict] = []
     for seed in seeds:
         res = simulate(SimConfig(preset="deep_urban", duration_s=duration_s, seed=seed, rate_hz=1.0))
@@ -37,7 +40,7 @@ def joined_rows(seeds: list[int], duration_s: float, models: dict) -> dict[str, 
         idx = np.array([row[(round(t, 3), s)] for t, s in zip(fs.t_gps_s.tolist(), fs.sat_id.tolist())])
         part = {"nlos": fs.nlos, "shadow_db": det.shadow_loss_db[idx], "cn0_dbhz": fs.X[:, -1, 2],
                 "el_deg": np.degrees(fs.X[:, -1, 0]), "abs_res_m": np.abs(fs.X[:, -1, 3]),
-                "abs_err_m": np.abs(log.labels.pr_error_m[idx])}
+                "abs_err_m": np.abs(fs.pr_error_m)}
         for name, model in models.items():
             part[name] = model.estimator.predict_proba(fs.X, groups=fs.group)[:, 1] > 0.5
         parts.append(part)

@@ -153,19 +153,15 @@ def _log_all(rr, rec, result, log, h_err_m) -> None:
              for a in [np.linspace(0, 2 * np.pi, 73)]]
     rec.log("sky/grid", rr.LineStrips2D(rings, colors=[[90, 90, 90]]), static=True)
 
-    # Residuals per satellite and horizontal error.
+    # Residuals and p(NLOS) per satellite, horizontal error.
     sat = log.obs.sat_id[result.obs_row]
-    res = result.residual_m
-    for s in np.unique(sat):
-        m = (sat == s) & np.isfinite(res)
-        if m.any():
-            rec.send_columns(f"residuals/{s}", indexes=tcol(t_rel[result.obs_epoch[m]]),
-                             columns=rr.Scalars.columns(scalars=res[m]))
-    p_nlos = np.asarray(result.p_nlos, dtype=np.float64)
-    for s in np.unique(sat[np.isfinite(p_nlos)]):
-        m = (sat == s) & np.isfinite(p_nlos)
-        rec.send_columns(f"p_nlos/{s}", indexes=tcol(t_rel[result.obs_epoch[m]]),
-                         columns=rr.Scalars.columns(scalars=p_nlos[m]))
+    t_obs = t_rel[result.obs_epoch]
+    for prefix, values in (("residuals", result.residual_m), ("p_nlos", result.p_nlos)):
+        values = np.asarray(values, dtype=np.float64)
+        finite = np.isfinite(values)
+        for s in np.unique(sat[finite]):  # one series per satellite with a value
+            m = finite & (sat == s)
+            rec.send_columns(f"{prefix}/{s}", indexes=tcol(t_obs[m]), columns=rr.Scalars.columns(scalars=values[m]))
     if h_err_m is not None:
         m = np.isfinite(h_err_m)
         if m.any():

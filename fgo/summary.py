@@ -76,7 +76,7 @@ def divergence(t_gps_s: NDArray, h_err_m: NDArray, *, threshold_m: float = DIVER
     longest = float(durations.max())
     counted = np.flatnonzero(durations > min_duration_s)
     first = float(t[starts[counted[0]]] - t[0]) if counted.size else None
-    return Divergence(longest > min_duration_s, longest, float(durations.sum()), threshold_m, min_duration_s, first)
+    return Divergence(first is not None, longest, float(durations.sum()), threshold_m, min_duration_s, first)
 
 
 def truth_point(log: GnssLog) -> str:

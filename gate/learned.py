@@ -290,7 +290,7 @@ class LearnedGate:
             import torch
 
             torch.set_num_threads(max(1, int(threads)))
-            self.inference_path = self.model_.estimator.compile_epoch_path()
+            logger.info("%s: per-epoch inference on %s", self.kind, self.model_.estimator.compile_epoch_path())
         elif self.kind == "xgboost":
             self.model_.estimator.booster_.set_param({"nthread": max(1, int(threads))})
 

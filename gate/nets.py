@@ -200,6 +200,17 @@ class _native_rnn:
         return False
 
 
+class _EpochForward(nn.Module):
+    """``net.forward_epoch`` as a module's ``forward`` (what the ONNX exporter traces)."""
+
+    def __init__(self, net: nn.Module):
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.net.forward_epoch(x)
+
+
 # --------------------------------------------------------------------------- estimators
 
 class NetEstimator:
@@ -278,6 +289,8 @@ class NetEstimator:
         self.scaler_ = FeatureScaler.fit(X)
         self.n_steps_ = int(X.shape[1])
         self.net_ = self._build()
+        # new weights: any earlier inference graph or compiled path is stale
+        self.onnx_epoch_, self._ort, self._epoch_fn = None, None, None
         train = _Packed.build(self.scaler_(X), y, groups, error_m, self.error_scale_m)
         val = None
         if X_val is not None and len(X_val):
@@ -444,21 +457,13 @@ class NetEstimator:
         import warnings
 
         self._check_fitted()
-
-        class _Epoch(nn.Module):
-            def __init__(self, net):
-                super().__init__()
-                self.net = net
-
-            def forward(self, x):
-                return self.net.forward_epoch(x)
-
         buf = io.BytesIO()
         x = torch.zeros(20, int(self.n_steps_), N_FEATURES)
         try:
             with warnings.catch_warnings(), _native_rnn(), torch.no_grad():
                 warnings.simplefilter("ignore")  # exporter notes on shape arithmetic: checked at load
-                torch.onnx.export(_Epoch(self.net_).eval(), (x,), buf, input_names=["x"], output_names=["logit", "err"],
+                torch.onnx.export(_EpochForward(self.net_).eval(), (x,), buf, input_names=["x"],
+                                  output_names=["logit", "err"],
                                   dynamic_axes={"x": {0: "n"}, "logit": {0: "n"}, "err": {0: "n"}}, opset_version=17,
                                   dynamo=False)
         except Exception as err:  # noqa: BLE001 - any exporter failure leaves the torch path
@@ -496,23 +501,31 @@ class NetEstimator:
         except ImportError:  # pragma: no cover - onnxruntime is a dependency
             ort = None
         if ort is not None:
-            blob = self.onnx_epoch_ or self.export_epoch_onnx()
-            if blob is not None:
-                opts = ort.SessionOptions()
-                opts.intra_op_num_threads = 1
-                opts.inter_op_num_threads = 1
-                opts.log_severity_level = 3
-                try:
-                    sess = ort.InferenceSession(blob, opts, providers=["CPUExecutionProvider"])
-                    ok = self._matches_eager(lambda z: sess.run(None, {"x": z}))
-                except Exception as err:  # noqa: BLE001 - a graph ORT cannot run leaves the torch path
-                    logger.warning("%s: ONNX Runtime cannot run the model (%s)", self.kind, err)
-                    ok = False
-                if ok:
-                    self._ort = sess
+            # the graph from the model file first; if it is missing or does not reproduce the
+            # network (another exporter or runtime version), a fresh export of these weights
+            for source in ("model file", "export"):
+                blob = self.onnx_epoch_ if source == "model file" else self.export_epoch_onnx()
+                if blob is None:
+                    continue
+                sess = self._onnx_session(ort, blob)
+                if sess is not None:
+                    self._ort, self.onnx_epoch_ = sess, blob
                     return "onnxruntime"
-                logger.warning("%s: the ONNX graph differs from the network; using torch", self.kind)
+            logger.warning("%s: no ONNX graph reproduces the network; using torch", self.kind)
         return "torchscript" if self.trace_epoch_path() else "eager"
+
+    def _onnx_session(self, ort, blob: bytes):
+        """An ONNX Runtime session (one thread) of ``blob`` if it reproduces the eager network, else None."""
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 1
+        opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3
+        try:
+            sess = ort.InferenceSession(blob, opts, providers=["CPUExecutionProvider"])
+            return sess if self._matches_eager(lambda z: sess.run(None, {"x": z})) else None
+        except Exception as err:  # noqa: BLE001 - a graph ORT cannot run leaves the torch path
+            logger.info("%s: ONNX Runtime cannot run the graph (%s)", self.kind, err)
+            return None
 
     def trace_epoch_path(self) -> bool:
         """Trace :meth:`forward_epoch` with TorchScript (saves ~30 % of the eager per-epoch
@@ -541,7 +554,7 @@ class NetEstimator:
         out = {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net_.state_dict().items()}
         out.update(self.scaler_.to_arrays())
         out["n_steps"] = np.array(self.n_steps_)
-        blob = self.export_epoch_onnx()
+        blob = self.onnx_epoch_ or self.export_epoch_onnx()  # fit() clears a graph of older weights
         if blob is not None:  # the per-epoch inference graph, so loading a gate need not export it
             out["onnx_epoch"] = np.frombuffer(blob, dtype=np.uint8)
         return out

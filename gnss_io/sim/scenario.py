@@ -188,7 +188,8 @@ class SimDetails:
     ``sat_vel_ecef_mps``, ``sat_clk_s``, ``sat_clk_drift_sps`` (transmit-time state),
     ``range_m`` (geometric incl. Sagnac), ``iono_true_m``, ``tropo_true_m``, ``iono_model_m``,
     ``tropo_model_m``, ``path_error_m`` (multipath or NLOS code error), ``code_noise_m``,
-    ``wavelength_m``, ``shadow_loss_db`` (near-receiver shadowing, 0 when unobstructed). Per epoch ``(E,)``: ``clock_bias_s``, ``clock_drift_sps``.
+    ``wavelength_m``, ``shadow_loss_db`` (near-receiver shadowing, 0 when unobstructed).
+    Per epoch ``(E,)``: ``clock_bias_s``, ``clock_drift_sps``.
     """
 
     epoch: NDArray[np.int64]
@@ -583,7 +584,8 @@ def _receive(g: _Geometry, *, cfg: SimConfig, sp: SignalParams, rngs, sat_ids, g
         rx_enu_m=g.rx_enu[r], rx_ecef_m=g.rx_ecef[r], sat_enu_m=g.sat_enu[r], sat_ecef_m=g.p_sat[r],
         sat_vel_ecef_mps=g.v_sat[r], sat_clk_s=g.clk[r], sat_clk_drift_sps=g.clk_drift[r], range_m=rng_m,
         iono_true_m=iono_true, tropo_true_m=tropo_true, iono_model_m=iono_model, tropo_model_m=tropo_model,
-        path_error_m=path_err, code_noise_m=code_noise, wavelength_m=lam_r, shadow_loss_db=shadow[r], clock_bias_s=bias, clock_drift_sps=drift,
+        path_error_m=path_err, code_noise_m=code_noise, wavelength_m=lam_r, shadow_loss_db=shadow[r],
+        clock_bias_s=bias, clock_drift_sps=drift,
         n_candidates=n_cand, n_blocked_unreceived=n_blocked_lost,
     )
     return GnssLog(obs=obs, labels=labels), details
