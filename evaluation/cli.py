@@ -14,6 +14,7 @@ from argparse import Namespace
 from pathlib import Path
 
 from gnss_io.cli_support import parse_value, prepare_output_dir, run_cli
+from gnss_io.cli_types import FgoArgumentParser, UsageError, check_gate_params, float_in, int_in, nonneg_float, positive_float
 from gnss_io.errors import InputError
 
 __all__ = ["compare_main", "report_main", "build_compare_parser", "build_report_parser", "compare_config"]
@@ -55,23 +56,23 @@ def _add_smoother_options(p: argparse.ArgumentParser) -> None:
     # Same names and defaults as fgo-run, so fgo-compare builds the identical FgoConfig
     # (fgo.cli.RunConfig.from_args does the conversion for both).
     g = p.add_argument_group("smoother (as fgo-run)")
-    g.add_argument("--lag", type=float, default=5.0, metavar="S", help="fixed-lag window, s (default %(default)s)")
+    g.add_argument("--lag", type=positive_float, default=5.0, metavar="S", help="fixed-lag window, s (default %(default)s)")
     g.add_argument("--solver", choices=("incremental", "ifl", "batch"), default="incremental")
-    g.add_argument("--update-every", type=float, default=0.5, metavar="S",
+    g.add_argument("--update-every", type=nonneg_float, default=0.5, metavar="S",
                    help="smoother update interval, s (default %(default)s)")
     g.add_argument("--robust", choices=("none", "huber", "cauchy"), default="none")
-    g.add_argument("--robust-k", type=float, default=None, metavar="K")
+    g.add_argument("--robust-k", type=positive_float, default=None, metavar="K")
     g.add_argument("--weighting", choices=("model", "predicted"), default="model")
-    g.add_argument("--pr-sigma", type=float, default=3.0, metavar="M",
+    g.add_argument("--pr-sigma", type=positive_float, default=3.0, metavar="M",
                    help="zenith pseudorange sigma of the noise model, m (default %(default)s)")
-    g.add_argument("--elevation-mask-deg", type=float, default=10.0)
+    g.add_argument("--elevation-mask-deg", type=float_in(-90.0, 90.0, hi_open=True), default=10.0)
     g.add_argument("--no-imu", action="store_true")
     g.add_argument("--no-odometry", action="store_true")
     g.add_argument("--no-doppler", action="store_true")
 
 
 def build_compare_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = FgoArgumentParser(
         prog="fgo-compare", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Run several observation gates on the same log and compare the trajectories: accuracy, "
                     "divergence, exclusions (and their precision/recall against labels), side by side in "
@@ -85,7 +86,7 @@ def build_compare_parser() -> argparse.ArgumentParser:
                    help="gate parameter, e.g. raim:p_false_alarm=1e-4 (repeatable)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the side-by-side Rerun recording here")
-    p.add_argument("--jobs", type=int, default=2, metavar="N",
+    p.add_argument("--jobs", type=int_in(1, 64), default=2, metavar="N",
                    help="worker processes (at most 2; 1 runs in this process, and so do comparisons of fewer "
                         "than 2000 epochs x gates, where starting workers costs more than it saves; "
                         "default %(default)s)")
@@ -111,7 +112,7 @@ def _gate_params(args: Namespace) -> dict[str, dict[str, object]]:
             raise InputError(f"--gate-arg: expected GATE:KEY=VALUE, got {item!r}")
         k, v = kv.split("=", 1)
         params.setdefault(gate.strip(), {})[k.strip()] = parse_value(v.strip())
-    return params
+    return {g: check_gate_params(g, kv) for g, kv in params.items()}
 
 
 _SMOOTHER_DESTS = ("lag", "solver", "update_every", "robust", "robust_k", "weighting", "pr_sigma",
@@ -181,7 +182,7 @@ def _compare(args: Namespace) -> None:
 
 
 def build_report_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = FgoArgumentParser(
         prog="fgo-report", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Reproduce the paper's experiments (Tables I-VII, Fig. 5-6, Sec. IV-E) on simulated "
                     "deep_urban (Hong-Kong-like) and urban (Aachen-like) drives and the real Berlin smartLoc "
@@ -194,7 +195,7 @@ def build_report_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-work", action="store_true", help="keep the default temporary work folder")
     p.add_argument("--shared-data", type=Path, metavar="DIR",
                    help="real data folder (default $FGO_SHARED_DATA or ../shared/data next to the repository)")
-    p.add_argument("--jobs", type=int, default=2, metavar="N", help="worker processes (at most 2)")
+    p.add_argument("--jobs", type=int_in(1, 2), default=2, metavar="N", help="worker processes (at most 2)")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.add_argument("-v", "--verbose", action="store_true")
     p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
@@ -217,13 +218,19 @@ def _report(args: Namespace, argv: list[str] | None) -> None:
 
 def compare_main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-compare``."""
-    args = build_compare_parser().parse_args(argv)
+    try:
+        args = build_compare_parser().parse_args(argv)
+    except UsageError:  # a bad option: its one error line is printed
+        return 1
     return run_cli("fgo-compare", lambda: _compare(args), debug=args.debug, verbose=args.verbose)
 
 
 def report_main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-report``."""
-    args = build_report_parser().parse_args(argv)
+    try:
+        args = build_report_parser().parse_args(argv)
+    except UsageError:  # a bad option: its one error line is printed
+        return 1
     return run_cli("fgo-report", lambda: _report(args, argv), debug=args.debug, verbose=args.verbose)
 
 

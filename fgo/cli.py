@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from gnss_io.cli_support import parse_value, prepare_output_dir, run_cli
+from gnss_io.cli_types import FgoArgumentParser, UsageError, check_gate_params, float_in, nonneg_float, positive_float
 from gnss_io.errors import InputError
 
 __all__ = ["main", "build_parser", "RunConfig", "run_pipeline"]
@@ -66,6 +67,7 @@ class RunConfig:
                 raise InputError(f"--gate-arg: expected KEY=VALUE, got {item!r}")
             k, v = item.split("=", 1)
             params.append((k.strip(), parse_value(v.strip())))
+        params = list(check_gate_params(args.gate, dict(params)).items())
         if args.pr_sigma <= 0:
             raise InputError(f"--pr-sigma: must be positive, got {args.pr_sigma}")
         noise = ObservationNoise(robust=RobustKernel(args.robust), robust_k=args.robust_k,
@@ -87,7 +89,7 @@ class RunConfig:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = FgoArgumentParser(
         prog="fgo-run", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Tightly coupled GNSS(/INS) factor-graph smoother with a pluggable observation gate "
                     "(docs/fgo.md).", epilog=_EXAMPLES)
@@ -100,22 +102,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, metavar="DIR", help="write trajectory.csv, excluded.csv, summary.json here")
     p.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the Rerun recording to this file")
     p.add_argument("--no-viewer", action="store_true", help="without --save: do not spawn a Rerun viewer")
-    p.add_argument("--lag", type=float, default=5.0, metavar="S", help="fixed-lag window, s (default %(default)s)")
+    p.add_argument("--lag", type=positive_float, default=5.0, metavar="S", help="fixed-lag window, s (default %(default)s)")
     p.add_argument("--solver", choices=("incremental", "ifl", "batch"), default="incremental",
                    help="incremental: fixed-lag on ISAM2 (default); ifl: gtsam.IncrementalFixedLagSmoother; "
                         "batch: the same pass, then Levenberg-Marquardt over the whole graph")
-    p.add_argument("--update-every", type=float, default=1.0, metavar="S",
+    p.add_argument("--update-every", type=nonneg_float, default=1.0, metavar="S",
                    help="smoother update interval, s (0: every epoch; default %(default)s)")
     p.add_argument("--robust", choices=("none", "huber", "cauchy"), default="none",
                    help="M-estimator on the GNSS factors (default %(default)s)")
-    p.add_argument("--robust-k", type=float, default=None, metavar="K",
+    p.add_argument("--robust-k", type=positive_float, default=None, metavar="K",
                    help="kernel width in sigmas (default 1.345 Huber, 1.0 Cauchy)")
     p.add_argument("--weighting", choices=("model", "predicted"), default="model",
                    help="pseudorange sigma from the elevation/C/N0 model, or the gate's predicted error")
-    p.add_argument("--pr-sigma", type=float, default=3.0, metavar="M",
+    p.add_argument("--pr-sigma", type=positive_float, default=3.0, metavar="M",
                    help="pseudorange sigma at zenith and high C/N0 when the receiver reports none, m "
                         "(default %(default)s; grows as 1/sin(el) and with low C/N0)")
-    p.add_argument("--elevation-mask-deg", type=float, default=10.0)
+    p.add_argument("--elevation-mask-deg", type=float_in(-90.0, 90.0, hi_open=True), default=10.0)
     p.add_argument("--no-imu", action="store_true", help="ignore /imu (constant-velocity model)")
     p.add_argument("--no-odometry", action="store_true", help="ignore /odometry")
     p.add_argument("--no-doppler", action="store_true", help="do not use Doppler")
@@ -184,7 +186,10 @@ def run_pipeline(cfg: RunConfig) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-run`` (console script ``fgo-run = "fgo.cli:main"``)."""
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except UsageError:  # a bad option: its one error line is printed
+        return 1
     return run_cli("fgo-run", lambda: run_pipeline(RunConfig.from_args(args)), debug=args.debug,
                    verbose=args.verbose)
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from gnss_io.cli_support import prepare_output_dir, run_cli
+from gnss_io.cli_types import FgoArgumentParser, UsageError, float_in, int_in, positive_float, probability
 from gnss_io.errors import InputError, OutputExistsError
 
 __all__ = ["train_main", "eval_main", "build_train_parser", "build_eval_parser"]
@@ -61,14 +62,14 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="feature cache folder (default $FGO_CACHE_DIR/features or ~/.cache/fgo/features)")
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the feature cache")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
-    p.add_argument("--threads", type=int, default=2, metavar="N", help="CPU threads (default %(default)s)")
+    p.add_argument("--threads", type=int_in(1, 256), default=2, metavar="N", help="CPU threads (default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true")
     p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
 
 
 def build_train_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = FgoArgumentParser(
         prog="fgo-train", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Train an NLOS detector on labelled fgo MCAP logs (features: elevation, azimuth, C/N0, "
                     "LS residual and its RSS over a window; see docs/gates.md). Writes one model file and, "
@@ -80,34 +81,34 @@ def build_train_parser() -> argparse.ArgumentParser:
                    help="validation log(s) (default: time blocks cut from the training logs)")
     p.add_argument("-o", "--out", type=Path, required=True, metavar="MODEL.npz", help="model file to write")
     g = p.add_argument_group("features")
-    g.add_argument("--steps", type=int, default=5, metavar="T", help="window length in steps (default %(default)s)")
-    g.add_argument("--step-s", type=float, default=1.0, metavar="S", help="step spacing, s (default %(default)s)")
-    g.add_argument("--elevation-mask", type=float, default=10.0, metavar="DEG",
+    g.add_argument("--steps", type=int_in(1, 600), default=5, metavar="T", help="window length in steps (default %(default)s)")
+    g.add_argument("--step-s", type=float_in(0.01, 600.0), default=1.0, metavar="S", help="step spacing, s (default %(default)s)")
+    g.add_argument("--elevation-mask", type=float_in(-90.0, 90.0, hi_open=True), default=10.0, metavar="DEG",
                    help="candidate elevation mask, as the smoother's (default %(default)s)")
     g = p.add_argument_group("validation")
-    g.add_argument("--val-fraction", type=float, default=0.15, help="share of time blocks (default %(default)s)")
-    g.add_argument("--val-block-s", type=float, default=60.0, metavar="S", help="block length (default %(default)s)")
-    g.add_argument("--seed", type=int, default=0, help="seed of the split, initialisation and shuffling")
+    g.add_argument("--val-fraction", type=float_in(0.0, 1.0, hi_open=True), default=0.15, help="share of time blocks (default %(default)s)")
+    g.add_argument("--val-block-s", type=positive_float, default=60.0, metavar="S", help="block length (default %(default)s)")
+    g.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0, help="seed of the split, initialisation and shuffling")
     g = p.add_argument_group("networks (attn_lstm, lstm)")
-    g.add_argument("--epochs", type=int, help="training epochs (default 30)")
-    g.add_argument("--batch-size", type=int, help="receiver epochs per step (default 32)")
-    g.add_argument("--lr", type=float, help="Adam learning rate (default 2e-3)")
-    g.add_argument("--hidden", type=int, help="LSTM width (default 32)")
-    g.add_argument("--heads", type=int, help="attention heads (attn_lstm, default 4)")
-    g.add_argument("--error-weight", type=float, help="weight of the L1 error loss (default 0.2)")
+    g.add_argument("--epochs", type=int_in(1, 100_000), help="training epochs (default 30)")
+    g.add_argument("--batch-size", type=int_in(1, 100_000), help="receiver epochs per step (default 32)")
+    g.add_argument("--lr", type=float_in(0.0, 10.0, lo_open=True), help="Adam learning rate (default 2e-3)")
+    g.add_argument("--hidden", type=int_in(1, 4096), help="LSTM width (default 32)")
+    g.add_argument("--heads", type=int_in(1, 64), help="attention heads (attn_lstm, default 4)")
+    g.add_argument("--error-weight", type=float_in(0.0, 1e6), help="weight of the L1 error loss (default 0.2)")
     g.add_argument("--no-attention", action="store_true", help="attn_lstm ablation: no cross-satellite attention")
     g.add_argument("--no-bilstm", action="store_true", help="attn_lstm ablation: unidirectional LSTM header")
     g.add_argument("--no-azimuth-augment", action="store_true",
                    help="do not turn each training epoch's azimuths by a random angle (see docs/gates.md)")
     g = p.add_argument_group("classical (svm, xgboost)")
     g.add_argument("--balanced", action="store_true", help="svm: undersample to equal classes (the paper's SVM*)")
-    g.add_argument("--max-train-samples", type=int, help="svm: training subsample size (default 20000)")
+    g.add_argument("--max-train-samples", type=int_in(2, 10_000_000), help="svm: training subsample size (default 20000)")
     _common(p)
     return p
 
 
 def build_eval_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = FgoArgumentParser(
         prog="fgo-eval", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Score an NLOS model on labelled fgo MCAP logs: precision, recall and F1 of LOS and NLOS, "
                     "accuracy, balanced accuracy and the error MAE, as JSON and as a table in the paper's format.",
@@ -116,10 +117,10 @@ def build_eval_parser() -> argparse.ArgumentParser:
                    help=f"shipped model ({', '.join(_KINDS)}) or a model file")
     p.add_argument("test", type=Path, nargs="+", metavar="TEST.mcap", help="labelled log(s)")
     p.add_argument("--out", type=Path, metavar="DIR", help="write metrics.json, metrics.md (and importance.png) here")
-    p.add_argument("--threshold", type=float, default=0.5, help="NLOS when p(NLOS) > this (default %(default)s)")
+    p.add_argument("--threshold", type=float_in(0.0, 1.0), default=0.5, help="NLOS when p(NLOS) > this (default %(default)s)")
     p.add_argument("--name", help="model name in the table (default: the --model argument)")
     p.add_argument("--importance", action="store_true", help="feature permutation importance (PNG with --out)")
-    p.add_argument("--importance-repeats", type=int, default=3, metavar="N", help="shuffles per feature")
+    p.add_argument("--importance-repeats", type=int_in(1, 1000), default=3, metavar="N", help="shuffles per feature")
     _common(p)
     return p
 
@@ -257,11 +258,17 @@ def _eval(args: argparse.Namespace) -> None:
 
 def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-train``."""
-    args = build_train_parser().parse_args(argv)
+    try:
+        args = build_train_parser().parse_args(argv)
+    except UsageError:  # a bad option: its one error line is printed
+        return 1
     return run_cli("fgo-train", lambda: _train(args), debug=args.debug, verbose=args.verbose)
 
 
 def eval_main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-eval``."""
-    args = build_eval_parser().parse_args(argv)
+    try:
+        args = build_eval_parser().parse_args(argv)
+    except UsageError:  # a bad option: its one error line is printed
+        return 1
     return run_cli("fgo-eval", lambda: _eval(args), debug=args.debug, verbose=args.verbose)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from gnss_io.cli_support import parse_triplet, prepare_output_dir, run_cli
+from gnss_io.cli_types import FgoArgumentParser, UsageError, finite_float, float_in
 from gnss_io.errors import InputError
 from gnss_io.readers.imu import ImuCsvFormat
 
@@ -41,12 +42,12 @@ def _add_side_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     p.add_argument("--truth", type=Path, help="reference trajectory: libRSF point3 lines, CSV week,tow,lat,lon,h, "
                                               "or RTKLIB .pos (GPST)")
-    p.add_argument("--truth-time-offset", type=float, default=0.0, metavar="S",
+    p.add_argument("--truth-time-offset", type=finite_float, default=0.0, metavar="S",
                    help="for libRSF files with relative time: GPS time of week = t + S")
-    p.add_argument("--truth-height-offset", type=float, default=0.0, metavar="M",
+    p.add_argument("--truth-height-offset", type=float_in(-1000.0, 1000.0), default=0.0, metavar="M",
                    help="add M to reference heights (the geoid undulation, when heights are above sea level)")
     p.add_argument("--odometry", type=Path, help="libRSF file with odom3 lines (speed, yaw rate)")
-    p.add_argument("--odometry-time-offset", type=float, default=None, metavar="S",
+    p.add_argument("--odometry-time-offset", type=finite_float, default=None, metavar="S",
                    help="like --truth-time-offset for the odometry file (default: the truth offset)")
     p.add_argument("--imu", type=Path, help="IMU CSV (default layout: GPST s since 1970, ax,ay,az [g], gx,gy,gz [rad/s])")
     p.add_argument("--imu-columns", default="0,1,2,3,4,5,6", metavar="T,AX,AY,AZ,GX,GY,GZ",
@@ -64,7 +65,7 @@ def _add_side_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_convert_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = FgoArgumentParser(
         prog="fgo-convert", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Convert receiver files into one fgo MCAP log (see docs/log_format.md).",
         epilog=_CONVERT_EXAMPLES)
@@ -107,7 +108,10 @@ def _side_inputs(args: argparse.Namespace):
 
 
 def convert_main(argv: list[str] | None = None) -> int:
-    args = build_convert_parser().parse_args(argv)
+    try:
+        args = build_convert_parser().parse_args(argv)
+    except UsageError:  # a bad option: its one error line is printed
+        return 1
 
     def work() -> None:
         from rich.console import Console
@@ -156,13 +160,13 @@ outputs (in --out):
 
 
 def build_spp_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fgo-spp", formatter_class=argparse.RawDescriptionHelpFormatter,
+    p = FgoArgumentParser(prog="fgo-spp", formatter_class=argparse.RawDescriptionHelpFormatter,
                                 description="Single-point positioning (iterative WLS) of every epoch of an fgo log.",
                                 epilog=_SPP_EXAMPLES)
     p.add_argument("log", type=Path, help="fgo MCAP log (fgo-convert / fgo-sim output)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--elevation-mask-deg", type=float, default=10.0)
-    p.add_argument("--cn0-mask-dbhz", type=float, default=0.0)
+    p.add_argument("--elevation-mask-deg", type=float_in(-90.0, 90.0, hi_open=True), default=10.0)
+    p.add_argument("--cn0-mask-dbhz", type=float_in(0.0, 100.0), default=0.0)
     p.add_argument("--systems", default="GREJC", help="constellation letters to use (default %(default)s)")
     p.add_argument("--no-iono", action="store_true", help="do not apply the Klobuchar ionosphere")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs in --out")
@@ -172,7 +176,10 @@ def build_spp_parser() -> argparse.ArgumentParser:
 
 
 def spp_main(argv: list[str] | None = None) -> int:
-    args = build_spp_parser().parse_args(argv)
+    try:
+        args = build_spp_parser().parse_args(argv)
+    except UsageError:  # a bad option: its one error line is printed
+        return 1
 
     def work() -> None:
         from rich.console import Console

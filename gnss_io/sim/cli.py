@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from gnss_io.cli_support import parse_triplet, run_cli
+from gnss_io.cli_types import FgoArgumentParser, UsageError, float_in, int_in
 from gnss_io.errors import InputError
 from gnss_io.log import check_output_path, write_log
 from gnss_io.sim.constellation import SYSTEMS
@@ -56,7 +57,7 @@ def _preset_help() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = FgoArgumentParser(
         prog="fgo-sim", formatter_class=argparse.RawDescriptionHelpFormatter,
         description=textwrap.fill(
             "Simulate a car drive through a 3D city: ray-traced NLOS and multipath GNSS observations "
@@ -64,11 +65,11 @@ def build_parser() -> argparse.ArgumentParser:
             "as one fgo MCAP log with NLOS labels (docs/simulator.md).", width=80),
         epilog=_preset_help() + "\n\n" + _EXAMPLES)
     parser.add_argument("--preset", choices=list(PRESETS), default="urban", help="scenario (see below; default %(default)s)")
-    parser.add_argument("--duration", type=float, default=60.0, metavar="S", help="seconds of driving (default %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, metavar="N",
+    parser.add_argument("--duration", type=float_in(0.0, 86400.0, lo_open=True), default=60.0, metavar="S", help="seconds of driving (default %(default)s)")
+    parser.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0, metavar="N",
                         help="random seed: city, route, sky and noise all follow from it (default %(default)s)")
     parser.add_argument("-o", "--out", type=Path, required=True, help="output MCAP log")
-    parser.add_argument("--rate", type=float, default=10.0, metavar="HZ",
+    parser.add_argument("--rate", type=float_in(0.0, 100.0, lo_open=True), default=10.0, metavar="HZ",
                         help="GNSS epoch rate; must divide the 100 Hz IMU rate (default %(default)s)")
     parser.add_argument("--buildings", type=Path, metavar="FILE.geojson",
                         help="GeoJSON with building polygons (height property) and LineString roads, "
@@ -153,7 +154,10 @@ def _run(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-sim``; returns the exit code (1 on bad input, one error line)."""
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except UsageError:  # a bad option: its one error line is printed
+        return 1
     return run_cli("fgo-sim", lambda: _run(args), debug=args.debug, verbose=args.verbose)
 
 
