@@ -173,24 +173,37 @@ def _truncate(src: Path, dst: Path, n_records: int, lines_per_record: int) -> Pa
     return dst
 
 
-@pytest.mark.parametrize("case", [
-    "truncated_rinex2_gps", "truncated_rinex2_glonass", "truncated_rinex3", "rinex3_bad_number",
-    "garbage_text", "empty_file", "observation_file", "missing_file",
+@pytest.mark.parametrize(("src", "lines_per_record"), [
+    ("brdc1580.16n", 8), ("brdc1580.16g", 4), (MIXED_NAV, 8),
 ])
+def test_truncated_file_keeps_the_whole_records_and_warns_about_the_cut_one(berlin_dir, tmp_path, caplog, src, lines_per_record):
+    path = _truncate(berlin_dir / src, tmp_path / f"t_{src}", 20, lines_per_record)
+    n_text = sum(_text_record_counts(path, src == MIXED_NAV, "X").values())  # the cut one included
+    with caplog.at_level("WARNING", logger="gnss_io.readers.rinex_nav"):
+        records, _ = read_rinex_nav([path])
+    full, _ = read_rinex_nav([berlin_dir / src])
+    assert len(records) == n_text - 1
+    assert set(records) <= set(full)  # the whole records read exactly as from the full file
+    assert [m for m in caplog.messages if "skipped (damaged)" in m] == [f"{path}: 1 of {n_text} records skipped (damaged)"]
+
+
+def test_a_number_that_is_not_one_skips_only_its_record(berlin_dir, tmp_path, caplog):
+    lines = (berlin_dir / MIXED_NAV).read_text().splitlines()
+    end = next(i for i, ln in enumerate(lines) if "END OF HEADER" in ln) + 1
+    lines[end + 2] = lines[end + 2][:4] + "   not-a-number!!!" + lines[end + 2][22:]
+    path = tmp_path / "bad.rnx"
+    path.write_text("\n".join(lines) + "\n")
+    with caplog.at_level("WARNING", logger="gnss_io.readers.rinex_nav"):
+        records, _ = read_rinex_nav([path])
+    full, _ = read_rinex_nav([berlin_dir / MIXED_NAV])
+    assert len(records) == len(full) - 1
+    n_text = sum(_text_record_counts(berlin_dir / MIXED_NAV, True).values())
+    assert caplog.messages == [f"{path}: 1 of {n_text} records skipped (damaged)"]
+
+
+@pytest.mark.parametrize("case", ["garbage_text", "empty_file", "observation_file", "missing_file", "header_only"])
 def test_bad_input_raises_input_error_with_one_line_naming_the_file(berlin_dir, tmp_path, case):
-    if case == "truncated_rinex2_gps":
-        path = _truncate(berlin_dir / "brdc1580.16n", tmp_path / "t.16n", 20, 8)
-    elif case == "truncated_rinex2_glonass":
-        path = _truncate(berlin_dir / "brdc1580.16g", tmp_path / "t.16g", 20, 4)
-    elif case == "truncated_rinex3":
-        path = _truncate(berlin_dir / MIXED_NAV, tmp_path / "t.rnx", 7, 8)  # cut inside a record
-    elif case == "rinex3_bad_number":
-        lines = (berlin_dir / MIXED_NAV).read_text().splitlines()
-        end = next(i for i, ln in enumerate(lines) if "END OF HEADER" in ln) + 1
-        lines[end + 2] = lines[end + 2][:4] + "   not-a-number!!!" + lines[end + 2][22:]
-        path = tmp_path / "bad.rnx"
-        path.write_text("\n".join(lines) + "\n")
-    elif case == "garbage_text":
+    if case == "garbage_text":
         path = tmp_path / "garbage.16n"
         path.write_text("this is not\na navigation file\n")
     elif case == "empty_file":
@@ -198,6 +211,11 @@ def test_bad_input_raises_input_error_with_one_line_naming_the_file(berlin_dir, 
         path.write_text("")
     elif case == "observation_file":
         path = berlin_dir / "Berlin_Potsdamer_Platz.obs"
+    elif case == "header_only":
+        lines = (berlin_dir / MIXED_NAV).read_text().splitlines()
+        end = next(i for i, ln in enumerate(lines) if "END OF HEADER" in ln) + 1
+        path = tmp_path / "header_only.rnx"
+        path.write_text("\n".join(lines[:end]) + "\n")
     else:
         path = tmp_path / "does_not_exist.16n"
     with pytest.raises(InputError) as info:
