@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from gnss_io.errors import InputError
 from gnss_io.readers.rinex_nav import read_rinex_nav
@@ -222,3 +223,115 @@ def test_bad_input_raises_input_error_with_one_line_naming_the_file(berlin_dir, 
         read_rinex_nav([path])
     msg = str(info.value)
     assert path.name in msg and "\n" not in msg
+
+
+# --------------------------------------------------------------------------- the old reader as reference
+
+def _georinex_reference(path: Path) -> list:
+    """Records as the georinex-based reader (before the own parser) gave them; test-only."""
+    import io
+    import warnings
+
+    import georinex
+
+    def sv_load(src):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # xarray FutureWarnings in georinex's merge
+            return georinex.load(src)
+
+    header = georinex.rinexheader(path)
+    ds = sv_load(path)
+    if float(header["version"]) < 3:  # georinex drops satellites with repeated epochs
+        lines = path.read_text().splitlines(keepends=True)
+        end = next(i for i, ln in enumerate(lines) if "END OF HEADER" in ln) + 1
+        out, seen, keep = lines[:end], set(), True
+        for ln in lines[end:]:
+            if ln[:2].strip().isdigit():
+                keep = ln[:22].replace(" ", "") not in seen
+                seen.add(ln[:22].replace(" ", ""))
+            if keep:
+                out.append(ln)
+        ds = sv_load(io.StringIO("".join(out)))
+    sv = np.asarray(ds["sv"].values).astype(str)
+    sat = np.array([s[:3] for s in sv.tolist()])
+    present = np.isfinite(np.asarray(ds["SVclockBias"].values, dtype=np.float64))
+    ti, si = np.nonzero(present)
+    times = np.asarray(ds["time"].values)[ti]
+    ns = (times.astype("datetime64[ns]") - np.datetime64("1980-01-06", "ns")).astype(np.int64)
+    t_s = (ns // 1_000_000_000).astype(np.float64) + (ns % 1_000_000_000) * 1e-9
+
+    def c(name):
+        return np.asarray(ds[name].values, dtype=np.float64)[ti, si] if name in ds else np.full(ti.size, np.nan)
+
+    out = []
+    leap = int(str(header["LEAP SECONDS"])[:6]) if header.get("LEAP SECONDS") else 17  # 2016: 17 s
+    kepler_vars = {"af0_s": "SVclockBias", "af1_sps": "SVclockDrift", "af2_sps2": "SVclockDriftRate",
+                   "sqrt_a_sqrtm": "sqrtA", "e": "Eccentricity", "i0_rad": "Io", "omega0_rad": "Omega0",
+                   "omega_rad": "omega", "m0_rad": "M0", "delta_n_radps": "DeltaN", "idot_radps": "IDOT",
+                   "omega_dot_radps": "OmegaDot", "cuc_rad": "Cuc", "cus_rad": "Cus", "crc_m": "Crc",
+                   "crs_m": "Crs", "cic_rad": "Cic", "cis_rad": "Cis"}
+    col = {f: c(v) for f, v in kepler_vars.items()}
+    sats = sat[si]
+    is_c, is_e = np.char.startswith(sats, "C"), np.char.startswith(sats, "E")
+    src = c("DataSrc")
+    fnav = is_e & np.isfinite(src) & ((np.nan_to_num(src).astype(np.int64) & 0x100) != 0)
+    tgd = np.select([is_c, fnav, is_e], [c("TGD1"), c("BGDe5a"), c("BGDe5b")], c("TGD"))
+    health = np.where(is_c, c("SatH1"), c("health"))
+    offset = np.where(is_c, 14.0, 0.0)
+    toc = t_s + offset
+    week = np.select([is_c, is_e], [c("BDTWeek") + 1356, c("GALWeek")], c("GPSWeek"))
+    toe = week * 604800.0 + c("Toe") + offset
+    toe = toe + np.rint((toc - toe) / 604800.0) * 604800.0
+    iode = np.select([is_c, is_e], [c("AODE"), c("IODnav")], c("IODE"))
+    ura = np.where(is_e, c("SISA"), c("SVacc"))
+    fit_raw = c("FitIntvl")
+    is_g, is_j = np.char.startswith(sats, "G"), np.char.startswith(sats, "J")
+    fit_h = np.select([is_g, is_j], [np.where(np.isfinite(fit_raw) & (fit_raw >= 4), fit_raw, 4.0),
+                                     np.where(fit_raw == 1, 4.0, 2.0)], 4.0)
+    gl = {n: c(n) for n in ("X", "Y", "Z", "dX", "dY", "dZ", "dX2", "dY2", "dZ2", "SVrelFreqBias", "FreqNum")}
+    for i, s in enumerate(sats.tolist()):
+        if s[0] in "GJEC":
+            out.append(KeplerEphemeris(
+                sat_id=s, toc_gps_s=toc[i], toe_gps_s=toe[i], tgd_s=tgd[i], iode=int(iode[i]),
+                health=int(health[i]), ura_m=ura[i], fit_interval_s=fit_h[i] * 3600.0,
+                **{f: col[f][i] for f in kepler_vars}))
+        elif s[0] == "R":
+            out.append(GlonassEphemeris(
+                sat_id=s, toe_gps_s=t_s[i] + leap, p_ecef_m=(gl["X"][i], gl["Y"][i], gl["Z"][i]),
+                v_ecef_mps=(gl["dX"][i], gl["dY"][i], gl["dZ"][i]),
+                a_ecef_mps2=(gl["dX2"][i], gl["dY2"][i], gl["dZ2"][i]), clk_bias_s=col["af0_s"][i],
+                clk_rel_freq=gl["SVrelFreqBias"][i], freq_slot=int(gl["FreqNum"][i]), health=int(health[i])))
+    return out
+
+
+def _as_numbers(rec) -> tuple[tuple, NDArray]:
+    """(identity fields, every float field flattened) of a record."""
+    import dataclasses
+
+    ident, nums = [], []
+    for f in dataclasses.fields(rec):
+        v = getattr(rec, f.name)
+        if isinstance(v, str) or isinstance(v, int) and not isinstance(v, bool) and f.name != "toe_gps_s":
+            ident.append(v)
+        else:
+            nums.extend(np.ravel(v).astype(np.float64).tolist())
+    return tuple(ident), np.array(nums)
+
+
+@pytest.mark.parametrize("name", ["brdc1580.16n", "brdc1580.16g", MIXED_NAV])
+def test_berlin_records_equal_what_the_georinex_reader_gave(berlin_dir, name):
+    from gnss_io.readers.rinex_nav import _dedup_key
+
+    ref_all = _georinex_reference(berlin_dir / name)
+    ref = {}
+    for r in ref_all:
+        ref.setdefault(_dedup_key(r), r)
+    ours, _ = read_rinex_nav([berlin_dir / name])
+    ref_sorted = sorted(ref.values(), key=lambda r: (r.sat_id, r.toe_gps_s))
+    assert len(ours) == len(ref_sorted)
+    for a, b in zip(ours, ref_sorted):
+        ia, na = _as_numbers(a)
+        ib, nb = _as_numbers(b)
+        assert ia == ib
+        # Both parse the same text: differences can only be float formatting noise.
+        np.testing.assert_allclose(na, nb, rtol=1e-12, atol=0.0, equal_nan=True)
