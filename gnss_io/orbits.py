@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Mapping, Protocol, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -48,6 +48,7 @@ __all__ = [
     "EphemerisTable",
     "EphemerisSelection",
     "SatelliteStates",
+    "SatelliteSource",
     "select_ephemeris",
     "satellite_states",
     "transmit_states",
@@ -175,6 +176,10 @@ class EphemerisTable:
 
     def __len__(self) -> int:
         return len(self.kepler) + len(self.glonass)
+
+    def transmit_states(self, sat_id: ArrayLike, t_rx_gps_s: ArrayLike, pr_m: ArrayLike) -> "SatelliteStates":
+        """:func:`transmit_states` on these records (the :class:`SatelliteSource` interface)."""
+        return transmit_states(self, sat_id, t_rx_gps_s, pr_m)
 
     @staticmethod
     def from_records(records: Sequence[Ephemeris]) -> "EphemerisTable":
@@ -332,6 +337,16 @@ class SatelliteStates:
 
     def __len__(self) -> int:
         return int(self.valid.shape[0])
+
+
+class SatelliteSource(Protocol):
+    """Where satellite states come from: broadcast records (:class:`EphemerisTable`) or precise
+    products (:class:`gnss_io.precise.PreciseSource`); :func:`gnss_io.precise.orbit_source`
+    picks the one a log carries. SPP and the smoother only call this method."""
+
+    def transmit_states(self, sat_id: ArrayLike, t_rx_gps_s: ArrayLike, pr_m: ArrayLike) -> SatelliteStates:
+        """States at the transmit time, same contract as :func:`transmit_states`."""
+        ...
 
 
 def satellite_states(

@@ -33,6 +33,8 @@ __all__ = [
     "GlonassEphemeris",
     "Ephemeris",
     "KlobucharParams",
+    "PreciseOrbits",
+    "PreciseClocks",
     "ImuSamples",
     "ImuMounting",
     "OdometrySamples",
@@ -281,6 +283,47 @@ class KlobucharParams:
     beta: tuple[float, float, float, float]
 
 
+@dataclass(frozen=True)
+class PreciseOrbits:
+    """Precise orbits and clocks (SP3) on their grid of epochs.
+
+    Attributes
+    ----------
+    t_gps_s : (T,) epochs, GPS seconds, increasing.
+    sat_id : (S,) satellite ids, sorted.
+    p_ecef_m : (T, S, 3) centre-of-mass positions, ECEF (ITRF/IGS frame), m; NaN where missing.
+    clk_s : (T, S) satellite clock offsets, s (IGS convention: ionosphere-free signal pair,
+        without the periodic relativistic term); NaN where missing.
+    """
+
+    t_gps_s: FloatArray
+    sat_id: StrArray
+    p_ecef_m: FloatArray
+    clk_s: FloatArray
+
+    def __len__(self) -> int:
+        return int(self.t_gps_s.shape[0])
+
+
+@dataclass(frozen=True)
+class PreciseClocks:
+    """Precise satellite clocks (RINEX clock ``AS`` records) on their grid of epochs.
+
+    Attributes
+    ----------
+    t_gps_s : (T,) epochs, GPS seconds, increasing.
+    sat_id : (S,) satellite ids, sorted.
+    clk_s : (T, S) clock offsets, s (same convention as :class:`PreciseOrbits`); NaN where missing.
+    """
+
+    t_gps_s: FloatArray
+    sat_id: StrArray
+    clk_s: FloatArray
+
+    def __len__(self) -> int:
+        return int(self.t_gps_s.shape[0])
+
+
 # --------------------------------------------------------------------------- other sensors
 
 @dataclass(frozen=True)
@@ -389,6 +432,9 @@ class GnssLog:
     truth: TruthSamples | None = None
     labels: NlosLabels | None = None
     info: LogInfo = field(default_factory=LogInfo)
+    #: precise orbits/clocks (``--sp3``) and clocks (``--clk``) covering the observations
+    precise_orbits: PreciseOrbits | None = None
+    precise_clocks: PreciseClocks | None = None
 
 
 # --------------------------------------------------------------------------- gate output
