@@ -10,10 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from gnss_io.cli_support import parse_triplet, prepare_output_dir, run_cli
+from gnss_io.cli_support import install_signal_handlers, parse_triplet, run_cli
 from gnss_io.cli_types import FgoArgumentParser, UsageError, finite_float, float_in
 from gnss_io.errors import InputError
 from gnss_io.readers.imu import ImuCsvFormat
+from gnss_io.readers.truth import TRUTH_FORMATS, parse_truth_columns
 
 __all__ = ["convert_main", "spp_main", "build_convert_parser", "build_spp_parser"]
 
@@ -32,6 +33,16 @@ _CONVERT_EXAMPLES = """examples:
   fgo-convert ubx $W/gnss_1730.ubx --truth $W/gnss_1730_sf.pos --truth-height-offset -21.387 \\
       --imu $W/imu_1730_sf.csv --imu-rpy-deg 180,0,-90 -o walk.mcap
 
+  # static u-blox F9P in Hong Kong (RINEX 3.02): the surveyed point is the reference for every epoch
+  H=../shared/data/hk_tst_static_2020
+  fgo-convert rinex $H/2020_06_03_TST_03.obs $H/hksc155d.20n $H/hksc155d.20g $H/hksc155d.20l \
+      --truth-static 22.299915404,114.177707462,4.89 -o hk.mcap
+  # (or --truth $H/groundTruth_TST.csv: headerless tow,tow,lat,lon,h, the week from the observations;
+  #  it covers only 157 s of the 986 s)
+
+  # any other delimited reference: name its columns
+  fgo-convert rinex ... --truth ref.txt --truth-columns tow=0,lat=1,lon=2,h=3 --truth-delimiter ';'
+
   # smartLoc RXM-RAWX table with NLOS labels
   fgo-convert smartloc $D/nlos_labels_rxm_rawx_first60s.csv --nav $D/brdc1580.16n --nav $D/brdc1580.16g -o labels.mcap
 """
@@ -40,8 +51,25 @@ _CONVERT_EXAMPLES = """examples:
 def _add_side_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--out", required=True, type=Path, help="output MCAP log")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
-    p.add_argument("--truth", type=Path, help="reference trajectory: libRSF point3 lines, CSV week,tow,lat,lon,h, "
-                                              "or RTKLIB .pos (GPST)")
+    p.add_argument("--truth", type=Path,
+                   help="reference trajectory, format detected: libRSF point3 lines, RTKLIB .pos (GPST), CSV with a "
+                        "header (week,tow,lat,lon,h or 'GPS TOW (s),GPS Week,Latitude (deg),...'), headerless "
+                        "week,tow,lat,lon,h or tow,tow,lat,lon,h, NovAtel Inertial Explorer export "
+                        "(Week GPSTime Lat(D M S) Lon(D M S) H-Ell); a missing week comes from the observations")
+    p.add_argument("--truth-format", choices=TRUTH_FORMATS, default="auto",
+                   help="force the --truth format instead of detecting it (default %(default)s)")
+    p.add_argument("--truth-columns", metavar="week=I,tow=J,lat=K,lon=L,h=M",
+                   help="0-based columns of a delimited --truth file of any other layout (week optional: then the "
+                        "week of the observations); implies --truth-format columns")
+    p.add_argument("--truth-angle-unit", choices=("deg", "dms"), default="deg",
+                   help="with --truth-columns: latitude/longitude in degrees or 'D M S.sss' (signed or N/S/E/W; "
+                        "three fields from the given column when whitespace-delimited) (default %(default)s)")
+    p.add_argument("--truth-delimiter", metavar="C",
+                   help="with --truth-columns: field delimiter, one character or tab/space (default: comma, "
+                        "semicolon or whitespace, from the first data line)")
+    p.add_argument("--truth-static", metavar="LAT,LON,H",
+                   help="a surveyed point (degrees, metres above the WGS-84 ellipsoid) as the reference at every "
+                        "observation epoch, for a static receiver; instead of --truth")
     p.add_argument("--truth-time-offset", type=finite_float, default=0.0, metavar="S",
                    help="for libRSF files with relative time: GPS time of week = t + S")
     p.add_argument("--truth-height-offset", type=float_in(-1000.0, 1000.0), default=0.0, metavar="M",
@@ -100,14 +128,29 @@ def _side_inputs(args: argparse.Namespace):
         raise InputError(f"--imu-columns: expected 7 integers, got {args.imu_columns!r}")
     fmt = ImuCsvFormat(time_col=cols[0], accel_cols=tuple(cols[1:4]), gyro_cols=tuple(cols[4:7]),
                        time_scale=args.imu_time, accel_unit=args.imu_accel_unit, gyro_unit=args.imu_gyro_unit)
+    if args.truth_static is not None and args.truth is not None:
+        raise InputError("--truth and --truth-static: give one reference, not both")
+    truth_columns = None
+    if args.truth_columns is not None:
+        truth_columns = parse_truth_columns(args.truth_columns, angle_unit=args.truth_angle_unit,
+                                            delimiter=args.truth_delimiter)
+    elif args.truth_angle_unit != "deg" or args.truth_delimiter is not None:
+        raise InputError("--truth-angle-unit and --truth-delimiter go with --truth-columns")
+    if truth_columns is not None and args.truth_format not in ("auto", "columns"):
+        raise InputError(f"--truth-columns cannot be used with --truth-format {args.truth_format}")
+    if args.truth is None and (truth_columns is not None or args.truth_format != "auto"):
+        raise InputError("--truth-format/--truth-columns describe a --truth file; none was given")
+    truth_static = parse_triplet(args.truth_static, "--truth-static") if args.truth_static is not None else None
     return SideInputs(truth=args.truth, truth_time_offset_s=args.truth_time_offset,
-                      truth_height_offset_m=args.truth_height_offset, imu=args.imu, imu_format=fmt,
+                      truth_height_offset_m=args.truth_height_offset, truth_format=args.truth_format,
+                      truth_columns=truth_columns, truth_static_llh=truth_static, imu=args.imu, imu_format=fmt,
                       imu_rpy_deg=parse_triplet(args.imu_rpy_deg, "--imu-rpy-deg"),
                       lever_body_m=parse_triplet(args.lever, "--lever"), odometry=args.odometry,
                       odometry_time_offset_s=args.odometry_time_offset)
 
 
 def convert_main(argv: list[str] | None = None) -> int:
+    install_signal_handlers("fgo-convert")  # first: a Ctrl-C during the imports below is one line too
     try:
         args = build_convert_parser().parse_args(argv)
     except UsageError:  # a bad option: its one error line is printed
@@ -176,6 +219,7 @@ def build_spp_parser() -> argparse.ArgumentParser:
 
 
 def spp_main(argv: list[str] | None = None) -> int:
+    install_signal_handlers("fgo-spp")  # first: a Ctrl-C during the imports below is one line too
     try:
         args = build_spp_parser().parse_args(argv)
     except UsageError:  # a bad option: its one error line is printed
@@ -188,14 +232,18 @@ def spp_main(argv: list[str] | None = None) -> int:
         from evaluation.metrics import error_stats_m, horizontal_errors_m
         from gnss_io.log import read_log
         from gnss_io.orbits import EphemerisTable
-        from gnss_io.products import write_columns_csv, write_json, write_trajectory_csv
+        import numpy as np
+
+        from gnss_io.products import OutputSet, write_columns_csv, write_json, write_trajectory_csv
         from gnss_io.spp import SppConfig, solve_spp
         from gnss_io.types import gps_week_tow
 
         systems = tuple(args.systems.upper())
         if not systems or set(systems) - set("GREJC"):
             raise InputError(f"--systems: letters from GREJC expected, got {args.systems!r}")
-        out = prepare_output_dir(args.out, ["trajectory.csv", "residuals.csv", "summary.json"], force=args.force)
+        # Checked now (nothing created), claimed and written as one set at the end (gnss_io.products).
+        outs = OutputSet(force=args.force)
+        out = outs.folder(args.out, ["trajectory.csv", "residuals.csv", "summary.json"])
         console = Console(stderr=True)
         t0 = time.perf_counter()
         log = read_log(args.log, topics=("obs", "ephemeris", "iono", "truth"))
@@ -211,12 +259,7 @@ def spp_main(argv: list[str] | None = None) -> int:
         extra = {f"clk_{s}_m": sol.clk_m[:, j] for j, s in enumerate(sol.systems)}
         extra.update({"n_used": sol.n_used, "pdop": sol.pdop, "vx_ecef_mps": sol.v_ecef_mps[:, 0],
                       "vy_ecef_mps": sol.v_ecef_mps[:, 1], "vz_ecef_mps": sol.v_ecef_mps[:, 2]})
-        write_trajectory_csv(out / "trajectory.csv", sol.t_gps_s, sol.p_ecef_m, extra=extra)
         week, tow = gps_week_tow(log.obs.t_gps_s)
-        write_columns_csv(out / "residuals.csv", {
-            "gps_week": week, "gps_tow_s": tow, "sat_id": log.obs.sat_id, "signal": log.obs.signal,
-            "el_deg": np.rad2deg(sol.el_rad), "az_deg": np.rad2deg(sol.az_rad), "cn0_dbhz": log.obs.cn0_dbhz,
-            "residual_m": sol.residual_m, "used": sol.used})
         summary = {"log": str(args.log), "epochs": log.obs.n_epochs, "epochs_solved": int(sol.solved.sum()),
                    "epochs_per_s": log.obs.n_epochs / solve_s if solve_s > 0 else float("inf"),
                    "solve_s": solve_s, "read_s": read_s, "n_obs": log.obs.n_obs, "n_used": int(sol.used.sum()),
@@ -224,7 +267,13 @@ def spp_main(argv: list[str] | None = None) -> int:
         if log.truth is not None:
             stats = error_stats_m(horizontal_errors_m(sol.t_gps_s, sol.p_ecef_m, log.truth))
             summary.update(asdict(stats))
-        write_json(out / "summary.json", summary)
+        with outs.writing():
+            write_trajectory_csv(outs.path(out / "trajectory.csv"), sol.t_gps_s, sol.p_ecef_m, extra=extra)
+            write_columns_csv(outs.path(out / "residuals.csv"), {
+                "gps_week": week, "gps_tow_s": tow, "sat_id": log.obs.sat_id, "signal": log.obs.signal,
+                "el_deg": np.rad2deg(sol.el_rad), "az_deg": np.rad2deg(sol.az_rad), "cn0_dbhz": log.obs.cn0_dbhz,
+                "residual_m": sol.residual_m, "used": sol.used})
+            write_json(outs.path(out / "summary.json"), summary)
         tab = Table(title=f"fgo-spp {args.log.name}")
         for k in ("epochs", "epochs_solved", "epochs_per_s", "h_rmse_m", "h_p50_m", "h_p95_m", "h_max_m"):
             if k in summary:

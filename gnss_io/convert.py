@@ -19,7 +19,7 @@ from gnss_io.readers.odometry import read_librsf_odometry
 from gnss_io.readers.rinex_nav import read_rinex_nav
 from gnss_io.readers.rinex_obs import read_rinex_obs
 from gnss_io.readers.smartloc import read_smartloc
-from gnss_io.readers.truth import read_truth
+from gnss_io.readers.truth import TruthColumns, read_truth, static_truth
 from gnss_io.types import GlonassEphemeris, GnssLog, ImuMounting, LogInfo, gps_week_tow
 
 __all__ = ["SideInputs", "from_rinex", "from_ubx", "from_smartloc", "glonass_slots"]
@@ -34,6 +34,10 @@ class SideInputs:
     truth_time_offset_s / odometry_time_offset_s: for libRSF files with relative time
     (GPS time of week = t + offset, in the week of the first observation epoch).
     truth_height_offset_m: added to reference heights given above sea level (geoid undulation).
+    truth_format / truth_columns: the reference file's format (``auto`` detects it) or its explicit
+    column layout (see :func:`gnss_io.readers.truth.read_truth`).
+    truth_static_llh: a surveyed point (lat deg, lon deg, h m above the ellipsoid) used as the
+    reference at every observation epoch (static receiver), instead of a ``truth`` file.
     imu_rpy_deg: IMU roll/pitch/yaw relative to a forward-right-down body; lever_body_m:
     antenna relative to the IMU in the (forward-left-up) body frame.
     """
@@ -41,6 +45,9 @@ class SideInputs:
     truth: Path | None = None
     truth_time_offset_s: float = 0.0
     truth_height_offset_m: float = 0.0
+    truth_format: str = "auto"
+    truth_columns: TruthColumns | None = None
+    truth_static_llh: tuple[float, float, float] | None = None
     imu: Path | None = None
     imu_format: ImuCsvFormat = ImuCsvFormat()
     imu_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -102,9 +109,14 @@ def _attach_side(log: GnssLog, side: SideInputs) -> GnssLog:
     week = int(gps_week_tow(float(log.obs.epoch_t_gps_s[0]))[0])
     truth = log.truth
     if side.truth is not None:
+        if side.truth_static_llh is not None:
+            raise InputError("--truth and --truth-static: give one reference, not both")
         truth = read_truth(side.truth, time_offset_s=side.truth_time_offset_s, gps_week=week,
-                           height_offset_m=side.truth_height_offset_m)
+                           height_offset_m=side.truth_height_offset_m, fmt=side.truth_format,
+                           columns=side.truth_columns)
         _check_overlap(log, truth.t_gps_s, side.truth, "reference")
+    elif side.truth_static_llh is not None:
+        truth = static_truth(*side.truth_static_llh, log.obs.epoch_t_gps_s)
     odometry = log.odometry
     if side.odometry is not None:
         offset = side.truth_time_offset_s if side.odometry_time_offset_s is None else side.odometry_time_offset_s
@@ -123,6 +135,9 @@ def _attach_side(log: GnssLog, side: SideInputs) -> GnssLog:
         # Receiver-side references (RTK of the same antenna, smartLoc's reference receiver,
         # libRSF's ground truth) describe an antenna, not the IMU; say so for evaluation.
         extra.setdefault("truth_point", "antenna")
+    if side.truth_static_llh is not None:
+        # The reference is a surveyed point, not a file: record it where the file name would be.
+        extra["truth_static_llh"] = ",".join(f"{v:.9f}" for v in side.truth_static_llh)
     return replace(log, truth=truth, odometry=odometry, imu=imu,
                    info=replace(log.info, mounting=mounting, source_files=files, extra=extra))
 
