@@ -107,6 +107,9 @@ def build_convert_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
     u.add_argument("ubx", type=Path, help="UBX file")
     u.add_argument("--nav", type=Path, action="append", default=[], help="extra RINEX navigation file (repeatable)")
+    u.add_argument("--accept-truncated", action="store_true",
+                   help="a stream cut inside a UBX frame: use the complete messages before the cut (one warning) "
+                        "instead of refusing the file")
     _add_side_options(u)
     s = sub.add_parser("smartloc", help="smartLoc RXM-RAWX CSV with NLOS labels and reference",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
@@ -170,7 +173,7 @@ def convert_main(argv: list[str] | None = None) -> int:
             if args.format == "rinex":
                 log = convert.from_rinex(args.obs, args.nav, side)
             elif args.format == "ubx":
-                log = convert.from_ubx(args.ubx, args.nav, side)
+                log = convert.from_ubx(args.ubx, args.nav, side, accept_truncated=args.accept_truncated)
             else:
                 log = convert.from_smartloc(args.table, args.nav, side)
         t_read = time.perf_counter() - t0

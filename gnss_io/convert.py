@@ -73,11 +73,15 @@ def from_rinex(obs_path: Path, nav_paths: Sequence[Path], side: SideInputs = Sid
     return _attach_side(log, side)
 
 
-def from_ubx(ubx_path: Path, nav_paths: Sequence[Path] = (), side: SideInputs = SideInputs()) -> GnssLog:
-    """u-blox UBX stream (observations and broadcast subframes) (+ extra nav files) -> log."""
+def from_ubx(ubx_path: Path, nav_paths: Sequence[Path] = (), side: SideInputs = SideInputs(), *,
+             accept_truncated: bool = False) -> GnssLog:
+    """u-blox UBX stream (observations and broadcast subframes) (+ extra nav files) -> log.
+
+    ``accept_truncated``: use the complete messages of a stream cut mid-frame (with a warning)
+    instead of refusing it (see :func:`gnss_io.readers.ubx.read_ubx`)."""
     from gnss_io.readers.ubx import read_ubx
 
-    ubx = read_ubx(ubx_path, progress=True)
+    ubx = read_ubx(ubx_path, progress=True, accept_truncated=accept_truncated)
     ephemerides = list(ubx.ephemerides)
     iono = ubx.iono
     if nav_paths:

@@ -571,8 +571,10 @@ def test_truncated_file_keeps_complete_frames(tmp_path: Path, ubx_path: Path, co
     cut = len(data) // 2 + 7  # in the middle of some frame
     p = tmp_path / "cut.ubx"
     p.write_bytes(data[:cut])
+    with pytest.raises(InputError, match="--accept-truncated"):  # a cut log is refused by default
+        read_ubx(p)
     with caplog.at_level(logging.WARNING, logger="gnss_io.readers.ubx"):
-        c = read_ubx(p)
+        c = read_ubx(p, accept_truncated=True)
     assert any("cut short" in r.getMessage() for r in caplog.records)
     n = c.obs.n_epochs
     assert 200 < n < 536

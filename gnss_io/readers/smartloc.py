@@ -53,6 +53,26 @@ _COLUMNS = {
 _SYSTEM_LETTER = {"GPS": "G", "Glonass": "R", "GLONASS": "R", "SBAS": "S", "Galileo": "E", "BeiDou": "C", "QZSS": "J"}
 
 
+#: plausible ranges of the columns read (NaN: an empty or ``#`` cell, allowed where noted)
+_RANGES = {
+    "week": (1024, 4095), "rcv_week": (1024, 4095), "tow_ref_s": (0.0, 604800.0), "rcv_tow_s": (0.0, 604800.0),
+    "lat_deg": (-90.0, 90.0), "lon_deg": (-180.0, 360.0), "h_m": (-1000.0, 20000.0), "cn0_dbhz": (0.0, 100.0),
+    "heading_east_ccw_rad": (-10.0, 10.0), "speed_mps": (-100.0, 100.0),
+}
+
+
+def _check_values(path: Path, cols: dict[str, np.ndarray]) -> None:
+    """InputError for a value outside :data:`_RANGES` or a missing time/position."""
+    for name, v in cols.items():
+        lo, hi = _RANGES[name]
+        if name in ("week", "rcv_week", "tow_ref_s", "rcv_tow_s", "lat_deg", "lon_deg", "h_m") and \
+                not np.isfinite(v).all():
+            raise InputError(f"{path}: column {_COLUMNS[name]!r} has empty, NaN or infinite values")
+        finite = v[np.isfinite(v)]
+        if np.isinf(v).any() or (finite.size and (finite.min() < lo or finite.max() > hi)):
+            raise InputError(f"{path}: column {_COLUMNS[name]!r} has values outside [{lo:g}, {hi:g}]")
+
+
 @dataclass(frozen=True)
 class SmartLocContents:
     obs: ObservationTable
@@ -62,7 +82,13 @@ class SmartLocContents:
 
 
 def read_smartloc(path: Path) -> SmartLocContents:
-    """Read a smartLoc RXM-RAWX CSV (e.g. ``nlos_labels_rxm_rawx_first60s.csv``)."""
+    """Read a smartLoc RXM-RAWX CSV (e.g. ``nlos_labels_rxm_rawx_first60s.csv``).
+
+    Validates the table (InputError naming the file and row): every row has the header's
+    fields and a label 0, 1 or ``#`` (the published files end without a newline, so a row cut
+    short shows as missing fields or an empty label), times, weeks (1024-4095), positions
+    and C/N0 are finite and in range, receiver times do not go backwards.
+    """
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file")
@@ -77,9 +103,18 @@ def read_smartloc(path: Path) -> SmartLocContents:
         if not hits:
             raise InputError(f"{path}: not a smartLoc RXM-RAWX table (column {prefix!r} missing)")
         idx[ours] = hits[0]
-    body = [r for r in rows[1:] if len(r) >= len(header) - 1 and any(c.strip() for c in r)]
-    if len(body) != len(rows) - 1:
-        raise InputError(f"{path}: {len(rows) - 1 - len(body)} truncated rows")
+    body = [r for r in rows[1:] if any(c.strip() for c in r)]
+    if not body:
+        raise InputError(f"{path}: no data rows")
+    # every row of the table has the header's fields; a shorter (last) row is a file cut short
+    short = [i for i, r in enumerate(body) if len(r) != len(header)]
+    if short:
+        raise InputError(f"{path}: {len(short)} rows without the header's {len(header)} fields (first: data row "
+                         f"{short[0] + 1}; file cut short?)")
+    bad_label = [i for i, r in enumerate(body) if r[idx["nlos"]].strip() not in ("0", "1", "#")]
+    if bad_label:
+        raise InputError(f"{path}: NLOS label not 0, 1 or # in {len(bad_label)} rows (first: data row "
+                         f"{bad_label[0] + 1}; file cut short?)")
 
     def num(name: str) -> np.ndarray:
         try:
@@ -97,7 +132,13 @@ def read_smartloc(path: Path) -> SmartLocContents:
     prn = np.where(letters == "S", sv - 100, sv)
     sat_id = np.char.add(letters, np.char.zfill(prn.astype(str), 2)).astype("<U3")
 
+    _check_values(path, {name: num(name) for name in ("week", "tow_ref_s", "rcv_week", "rcv_tow_s", "lat_deg",
+                                                      "lon_deg", "h_m", "cn0_dbhz", "heading_east_ccw_rad",
+                                                      "speed_mps")})
     t_obs = np.asarray(gps_seconds(num("rcv_week"), num("rcv_tow_s")))
+    if np.any(np.diff(t_obs) < 0):
+        i = int(np.flatnonzero(np.diff(t_obs) < 0)[0])
+        raise InputError(f"{path}: receiver times (rcvTow) go backwards at data row {i + 2}")
     # rcvTow carries the receiver's sub-microsecond offset from the nominal epoch; epochs are
     # grouped on it exactly, as the receiver reported them.
     order = np.lexsort((sat_id, t_obs))

@@ -131,8 +131,10 @@ def _read_frames(path: Path, progress: bool) -> _Frames:
     errors: list[Exception] = []
     frames = _Frames([], [], [], 0, 0, False)
     size = path.stat().st_size
-    with open(path, "rb") as stream, tqdm(total=size, unit="B", unit_scale=True, disable=not progress,
-                                          desc=path.name) as bar:
+    # the bar only on a terminal (disable=None), and erased when done: a failing run's stderr
+    # stays one error line
+    with open(path, "rb") as stream, tqdm(total=size, unit="B", unit_scale=True, disable=None if progress else True,
+                                          leave=False, desc=path.name) as bar:
         last_pos = 0
         while True:
             reader = UBXReader(stream, protfilter=UBX_PROTOCOL, parsing=0, quitonerror=ERR_LOG,
@@ -330,13 +332,20 @@ def _receiver_fix(navpvt: list[tuple[int, bytes]], t_ref: NDArray) -> TruthSampl
 
 # --------------------------------------------------------------------------- public API
 
-def read_ubx(path: Path, *, progress: bool = False) -> UbxContents:
+#: GPS weeks a recording can carry (1999-08-22 .. 2058); RAWX weeks outside are damage
+_WEEK_BOUNDS = (1024, 4096)
+
+
+def read_ubx(path: Path, *, progress: bool = False, accept_truncated: bool = False) -> UbxContents:
     """Read a u-blox UBX log (RXM-RAWX, RXM-SFRBX, NAV-PVT; other messages are skipped).
 
     Parameters
     ----------
     path : UBX binary file.
-    progress : show a tqdm progress bar over the file's bytes.
+    progress : show a tqdm progress bar over the file's bytes (on a terminal only).
+    accept_truncated : use the complete messages of a file that ends inside a UBX frame (a
+        log cut short: everything before the cut is intact, checksummed data) with a warning
+        saying how much was read; without it such a file is an InputError.
 
     Returns
     -------
@@ -346,9 +355,11 @@ def read_ubx(path: Path, *, progress: bool = False) -> UbxContents:
 
     Raises
     ------
-    InputError : the file is missing, holds no valid UBX frame, or no RXM-RAWX.
-    Damaged frames (bad checksum) are skipped with a warning; a partial frame at the end of
-    the file (a log cut short) is dropped with a warning.
+    InputError : the file is missing, holds no valid UBX frame, or no RXM-RAWX; it ends
+        inside a frame (unless ``accept_truncated``); RAWX epochs go backwards in time or
+        carry a week outside 1024-4095 or a time of week outside [0, 604800).
+    Damaged frames (bad checksum) are skipped with a warning (the checksum makes them
+    detectable, and the frames around them are intact).
     """
     path = Path(path)
     if not path.is_file():
@@ -356,20 +367,35 @@ def read_ubx(path: Path, *, progress: bool = False) -> UbxContents:
     frames = _read_frames(path, progress)
     if frames.n_ubx == 0:
         raise InputError(f"{path}: not a u-blox UBX file (no UBX frame found)")
+    head, meas = decode_rawx_payloads(frames.rawx)
     if frames.truncated:
-        logger.warning("%s: file ends inside a UBX frame (log cut short); the partial frame was dropped", path.name)
+        size = path.stat().st_size
+        if not accept_truncated:
+            raise InputError(f"{path}: file ends inside a UBX frame (log cut short after {size} bytes; "
+                             f"{head.shape[0]} complete RXM-RAWX epochs before the cut); "
+                             f"pass --accept-truncated to use them")
+        logger.warning("%s: file ends inside a UBX frame (cut short after %d bytes): using the %d complete "
+                       "RXM-RAWX epochs before it", path.name, size, head.shape[0])
     if frames.n_bad:
         logger.warning("%s: %d damaged UBX frames skipped (bad checksum or length)", path.name, frames.n_bad)
-    head, meas = decode_rawx_payloads(frames.rawx)
     if head.shape[0] == 0:
         raise InputError(f"{path}: no valid UBX-RXM-RAWX raw measurement messages")
+    bad_time = (head["week"] < _WEEK_BOUNDS[0]) | (head["week"] >= _WEEK_BOUNDS[1]) | \
+        ~np.isfinite(head["rcvTow"]) | (head["rcvTow"] < 0) | (head["rcvTow"] >= SECONDS_PER_WEEK)
+    if bad_time.any():
+        i = int(np.flatnonzero(bad_time)[0])
+        raise InputError(f"{path}: RXM-RAWX epoch {i + 1} has week {int(head['week'][i])}, time of week "
+                         f"{float(head['rcvTow'][i]):g} s: outside weeks {_WEEK_BOUNDS[0]}-{_WEEK_BOUNDS[1] - 1} "
+                         f"or [0, 604800) s")
 
     obs = _observation_table(head, meas, path)
     if obs.n_obs == 0:
         raise InputError(f"{path}: the RXM-RAWX messages hold no valid pseudorange")
     epoch_t = obs.epoch_t_gps_s
     if np.any(np.diff(epoch_t) <= 0):
-        logger.warning("%s: RAWX epochs are not in increasing time order", path.name)
+        i = int(np.flatnonzero(np.diff(epoch_t) <= 0)[0])
+        raise InputError(f"{path}: RXM-RAWX epochs do not increase in time (epoch {i + 2}: "
+                         f"{np.diff(epoch_t)[i]:+.3f} s)")
 
     sf_ref = _ref_times(epoch_t, np.array([n for n, _ in frames.sfrbx], dtype=np.int64))
     nav = decode_nav_frames(_nav_frames(frames.sfrbx, sf_ref))
