@@ -250,13 +250,24 @@ def test_librsf_far_from_the_earth_is_refused(tmp_path: Path) -> None:
 
 
 def test_real_librsf_cut_at_99_percent_is_refused(berlin_dir: Path, tmp_path: Path) -> None:
+    # Issue 15: cut at 99 % the file used to give z = 50 m on its last row and an h_rmse of 136 km.
     data = (berlin_dir / "ground_truth_librsf.txt").read_bytes()
-    # Cuts through the last line's numbers (99 % of the file lies in the last 1-2 lines' fields).
+    p = tmp_path / "gt.txt"
     for frac in (0.99, 0.995, 0.999):
-        p = tmp_path / f"gt_{frac}.txt"
         p.write_bytes(data[: int(len(data) * frac)])
-        with pytest.raises(InputError, match="cut off|truncated"):
+        with pytest.raises(InputError, match="cut off"):
             read_truth(p, time_offset_s=126641.7, gps_week=1900)
+    # Any cut inside the last record's 13 numbers is refused; one in its trailing blanks is a
+    # complete record and reads like the whole file.
+    start = data.rstrip().rindex(b"\n") + 1
+    end_of_numbers = len(data.rstrip())
+    for end in range(start + 1, end_of_numbers):
+        p.write_bytes(data[:end])
+        with pytest.raises(InputError, match="cut off"):
+            read_truth(p, time_offset_s=126641.7, gps_week=1900)
+    p.write_bytes(data[:end_of_numbers])
+    whole = read_truth(berlin_dir / "ground_truth_librsf.txt", time_offset_s=126641.7, gps_week=1900)
+    np.testing.assert_array_equal(read_truth(p, time_offset_s=126641.7, gps_week=1900).p_ecef_m, whole.p_ecef_m)
 
 
 def test_inertial_explorer_header_only(tmp_path: Path) -> None:
@@ -318,3 +329,19 @@ def test_truth_static_through_fgo_convert(hk_dir: Path, tmp_path: Path) -> None:
                          "--truth", str(hk_dir / "groundTruth_TST.csv"), "-o", str(tmp_path / "b.mcap")]) == 1
     assert convert_main(["rinex", str(obs), *navs, "--truth-static", "22.3,114.2,nan",
                          "-o", str(tmp_path / "c.mcap")]) == 1
+
+
+def test_real_hk_file_cut_anywhere_in_its_last_line_is_refused(hk_dir: Path, tmp_path: Path) -> None:
+    data = (hk_dir / "groundTruth_TST.csv").read_bytes()
+    start = data.rstrip(b"\n").rindex(b"\n") + 1  # first byte of the last row
+    p = tmp_path / "cut.csv"
+    # Every cut strictly inside the last row leaves a partial number or missing fields.
+    for end in range(start + 1, len(data) - 1):
+        p.write_bytes(data[:end])
+        with pytest.raises(InputError, match="cut off"):
+            read_truth(p, gps_week=2108)
+    # Cut at a line boundary, or only the final newline lost: complete rows, accepted.
+    p.write_bytes(data[:start])
+    assert len(read_truth(p, gps_week=2108)) == 156
+    p.write_bytes(data[:-1])
+    assert len(read_truth(p, gps_week=2108)) == 157

@@ -254,7 +254,8 @@ def _lines(path: Path) -> tuple[list[tuple[int, str]], bool]:
         text = path.read_text(errors="replace")
     except OSError as err:
         raise InputError(f"{path}: cannot read ({err.strerror})") from None
-    return list(enumerate(text.splitlines(), start=1)), text.endswith(("\n", "\r"))
+    # A byte-order mark (Windows exports) is not part of the first field.
+    return list(enumerate(text.lstrip("\ufeff").splitlines(), start=1)), text.endswith(("\n", "\r"))
 
 
 def _sniff_delimiter(line: str) -> str | None:
@@ -439,6 +440,10 @@ def read_librsf_rows(path: Path, kind: str) -> np.ndarray:
 
 def _librsf_rows(path: Path, kind: str) -> tuple[list[int], np.ndarray]:
     lines, last_complete = _lines(path)
+    if lines and not last_complete and (kind + " ").startswith(lines[-1][1]):
+        # "poi" at the end of the file: a record cut before its first number.
+        raise InputError(f"{path}:{lines[-1][0]}: the last line {lines[-1][1]!r} is a {kind} record cut off before its numbers; "
+                         f"the file looks truncated")
     picked = [(n, ln.split()[1:]) for n, ln in lines if ln.startswith(kind + " ")]
     if not picked:
         raise InputError(f"{path}: no '{kind}' lines")
@@ -582,8 +587,10 @@ def read_columns_truth(path: Path, columns: TruthColumns, *, gps_week: int | Non
     delim = columns.delimiter if columns.delimiter is not None else _sniff_delimiter(content[0][1])
     if columns.delimiter is None and delim is None:
         delim = _sniff_delimiter(content[-1][1])
-    # Leading non-numeric lines are a header; after the first data row every line is data.
-    first = next((i for i, (_, ln) in enumerate(content) if _first_is_number(_fields(ln, delim))), None)
+    # Leading lines whose time field is not a number are a header; after the first data row every
+    # line is data.
+    first = next((i for i, (_, ln) in enumerate(content)
+                  if _first_is_number(_fields(ln, delim)[columns.tow_col:columns.tow_col + 1])), None)
     if first is None:
         raise InputError(f"{path}: no numeric reference rows (only a header?)")
     body = content[first:]
