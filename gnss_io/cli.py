@@ -14,7 +14,7 @@ from gnss_io.cli_support import install_signal_handlers, parse_triplet, run_cli
 from gnss_io.cli_types import FgoArgumentParser, UsageError, finite_float, float_in
 from gnss_io.errors import InputError
 from gnss_io.readers.imu import ImuCsvFormat
-from gnss_io.readers.truth import TRUTH_FORMATS, parse_truth_columns
+from gnss_io.readers.truth import TRUTH_FORMATS, TruthFormat, parse_truth_columns
 
 __all__ = ["convert_main", "spp_main", "build_convert_parser", "build_spp_parser"]
 
@@ -145,7 +145,7 @@ def _side_inputs(args: argparse.Namespace):
         raise InputError("--truth-format/--truth-columns describe a --truth file; none was given")
     truth_static = parse_triplet(args.truth_static, "--truth-static") if args.truth_static is not None else None
     return SideInputs(truth=args.truth, truth_time_offset_s=args.truth_time_offset,
-                      truth_height_offset_m=args.truth_height_offset, truth_format=args.truth_format,
+                      truth_height_offset_m=args.truth_height_offset, truth_format=TruthFormat(args.truth_format),
                       truth_columns=truth_columns, truth_static_llh=truth_static, imu=args.imu, imu_format=fmt,
                       imu_rpy_deg=parse_triplet(args.imu_rpy_deg, "--imu-rpy-deg"),
                       lever_body_m=parse_triplet(args.lever, "--lever"), odometry=args.odometry,

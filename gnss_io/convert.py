@@ -19,7 +19,7 @@ from gnss_io.readers.odometry import read_librsf_odometry
 from gnss_io.readers.rinex_nav import read_rinex_nav
 from gnss_io.readers.rinex_obs import read_rinex_obs
 from gnss_io.readers.smartloc import read_smartloc
-from gnss_io.readers.truth import TruthColumns, read_truth, static_truth
+from gnss_io.readers.truth import TruthColumns, TruthFormat, read_truth, static_truth
 from gnss_io.types import GlonassEphemeris, GnssLog, ImuMounting, LogInfo, gps_week_tow
 
 __all__ = ["SideInputs", "from_rinex", "from_ubx", "from_smartloc", "glonass_slots"]
@@ -45,7 +45,7 @@ class SideInputs:
     truth: Path | None = None
     truth_time_offset_s: float = 0.0
     truth_height_offset_m: float = 0.0
-    truth_format: str = "auto"
+    truth_format: TruthFormat = TruthFormat.AUTO
     truth_columns: TruthColumns | None = None
     truth_static_llh: tuple[float, float, float] | None = None
     imu: Path | None = None

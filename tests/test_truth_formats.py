@@ -345,3 +345,15 @@ def test_real_hk_file_cut_anywhere_in_its_last_line_is_refused(hk_dir: Path, tmp
     assert len(read_truth(p, gps_week=2108)) == 156
     p.write_bytes(data[:-1])
     assert len(read_truth(p, gps_week=2108)) == 157
+
+
+@pytest.mark.parametrize("case, edit, match", [
+    ("nan cell", lambda rows: rows[:2] + [rows[2].replace("4.890000000", "nan")] + rows[3:], "height is nan"),
+    ("text cell", lambda rows: rows[:2] + [rows[2].replace("22.299915404", "x")] + rows[3:], "not a number"),
+    ("backwards", lambda rows: [rows[1], rows[0]] + rows[2:], "backwards"),
+])
+def test_bad_headerless_rows_are_named_not_called_ambiguous(tmp_path: Path, case: str, edit, match: str) -> None:
+    rows = [f"{t:.0f},{t:.0f},22.299915404,114.177707462,4.890000000\n" for t in range(270149, 270159)]
+    p = write(tmp_path, "gt.csv", "".join(edit(rows)))
+    with pytest.raises(InputError, match=match):
+        read_truth(p, gps_week=WEEK)

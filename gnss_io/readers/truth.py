@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 import re
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 from typing import Sequence
 
@@ -38,14 +39,27 @@ import pymap3d
 from gnss_io.errors import InputError
 from gnss_io.types import SECONDS_PER_WEEK, TruthSamples, gps_seconds
 
-__all__ = ["TRUTH_FORMATS", "TruthColumns", "parse_truth_columns", "read_truth", "static_truth",
+__all__ = ["TRUTH_FORMATS", "TruthFormat", "TruthColumns", "parse_truth_columns", "read_truth", "static_truth",
            "read_librsf_truth", "read_csv_truth", "read_rtklib_pos", "read_inertial_explorer",
            "read_columns_truth", "read_librsf_rows", "detect_truth_format"]
 
 logger = logging.getLogger(__name__)
 
-#: Format names accepted by :func:`read_truth` (``auto`` detects one of the others).
-TRUTH_FORMATS = ("auto", "librsf", "rtklib", "csv", "week-tow", "tow-tow", "inertial-explorer", "columns")
+class TruthFormat(str, Enum):
+    """Reference-file formats; ``AUTO`` detects one of the others from the content."""
+
+    AUTO = "auto"
+    LIBRSF = "librsf"
+    RTKLIB = "rtklib"
+    CSV = "csv"
+    WEEK_TOW = "week-tow"
+    TOW_TOW = "tow-tow"
+    INERTIAL_EXPLORER = "inertial-explorer"
+    COLUMNS = "columns"
+
+
+#: Format names accepted by :func:`read_truth` and ``--truth-format``.
+TRUTH_FORMATS = tuple(f.value for f in TruthFormat)
 
 #: Plausible heights of a reference point above the WGS-84 ellipsoid (Dead Sea shore to
 #: stratospheric balloons); outside it a number is a cut-off or wrong-column value, not a position.
@@ -124,7 +138,7 @@ def parse_truth_columns(text: str, *, angle_unit: str = "deg", delimiter: str | 
 # --------------------------------------------------------------------------- entry point
 
 def read_truth(path: Path, *, time_offset_s: float = 0.0, gps_week: int | None = None,
-               height_offset_m: float = 0.0, fmt: str = "auto",
+               height_offset_m: float = 0.0, fmt: TruthFormat | str = TruthFormat.AUTO,
                columns: TruthColumns | None = None) -> TruthSamples:
     """Read a reference trajectory.
 
@@ -134,40 +148,45 @@ def read_truth(path: Path, *, time_offset_s: float = 0.0, gps_week: int | None =
     time_offset_s : for libRSF (relative time): GPS time of week = t + ``time_offset_s``.
     gps_week : GPS week of the observations; used by formats without a week (libRSF,
         ``tow-tow``, a CSV/columns layout with only time of week, Inertial Explorer without ``Week``).
+        Rows are then in that one week (a file crossing a week boundary goes backwards in time and
+        is refused).
     height_offset_m : added to the heights of lat/lon/height formats: the geoid undulation N when a
         file gives heights above sea level (h_ellipsoid = H + N).
-    fmt : one of :data:`TRUTH_FORMATS`; ``auto`` detects the format from the content.
+    fmt : a :class:`TruthFormat` (or its value); ``auto`` detects the format from the content.
     columns : the layout for ``fmt="columns"`` (given ``columns``, ``auto`` means ``columns``).
 
     Returns
     -------
-    TruthSamples with ``t_gps_s`` (N,) strictly increasing and ``p_ecef_m`` (N, 3).
+    TruthSamples with ``t_gps_s`` (N,) strictly increasing (GPS seconds) and ``p_ecef_m`` (N, 3).
     """
     path = Path(path)
-    if fmt not in TRUTH_FORMATS:
-        raise InputError(f"--truth-format: one of {', '.join(TRUTH_FORMATS)} expected, got {fmt!r}")
-    if columns is not None and fmt not in ("auto", "columns"):
-        raise InputError(f"--truth-columns describes a column layout; it cannot be used with --truth-format {fmt}")
-    if fmt == "columns" and columns is None:
+    try:
+        fmt = TruthFormat(fmt)
+    except ValueError:
+        raise InputError(f"--truth-format: one of {', '.join(TRUTH_FORMATS)} expected, got {fmt!r}") from None
+    if columns is not None and fmt not in (TruthFormat.AUTO, TruthFormat.COLUMNS):
+        raise InputError(f"--truth-columns describes a column layout; it cannot be used with "
+                         f"--truth-format {fmt.value}")
+    if fmt is TruthFormat.COLUMNS and columns is None:
         raise InputError("--truth-format columns needs --truth-columns (e.g. week=0,tow=1,lat=2,lon=3,h=4)")
     if columns is not None:
-        fmt = "columns"
-    if fmt == "auto":
+        fmt = TruthFormat.COLUMNS
+    if fmt is TruthFormat.AUTO:
         fmt = detect_truth_format(path)
-        logger.info("%s: reference format %s", path, fmt)
-    if fmt == "librsf":
+        logger.info("%s: reference format %s", path, fmt.value)
+    if fmt is TruthFormat.LIBRSF:
         if gps_week is None:
             raise InputError(f"{path}: libRSF truth has relative time; the GPS week is unknown")
         return read_librsf_truth(path, time_offset_s=time_offset_s, gps_week=gps_week)
-    if fmt == "rtklib":
+    if fmt is TruthFormat.RTKLIB:
         return read_rtklib_pos(path, height_offset_m=height_offset_m)
-    if fmt == "inertial-explorer":
+    if fmt is TruthFormat.INERTIAL_EXPLORER:
         return read_inertial_explorer(path, gps_week=gps_week, height_offset_m=height_offset_m)
-    if fmt == "csv":
+    if fmt is TruthFormat.CSV:
         return read_csv_truth(path, height_offset_m=height_offset_m, gps_week=gps_week)
-    if fmt == "week-tow":
+    if fmt is TruthFormat.WEEK_TOW:
         columns = TruthColumns(week_col=0, tow_col=1, lat_col=2, lon_col=3, h_col=4)
-    elif fmt == "tow-tow":
+    elif fmt is TruthFormat.TOW_TOW:
         columns = TruthColumns(tow_col=0, lat_col=2, lon_col=3, h_col=4)
     assert columns is not None
     return read_columns_truth(path, columns, gps_week=gps_week, height_offset_m=height_offset_m)
@@ -192,52 +211,56 @@ def static_truth(lat_deg: float, lon_deg: float, h_m: float, t_gps_s: np.ndarray
 _IE_TIME = ("gpstime", "corrtime")
 
 
-def detect_truth_format(path: Path) -> str:
-    """Name of the format of ``path`` (see :data:`TRUTH_FORMATS`), or one InputError listing them."""
+def detect_truth_format(path: Path) -> TruthFormat:
+    """The format of ``path``, or one InputError that lists the accepted ones."""
     lines, _ = _lines(path)
     content = [(n, ln) for n, ln in lines if ln.strip()]
     if not content:
         raise InputError(f"{path}: empty reference file")
     first = content[0][1].lstrip()
     if first.startswith("point3") or any(ln.startswith("point3 ") for _, ln in content[:200]):
-        return "librsf"
+        return TruthFormat.LIBRSF
     if first.startswith("%") or any("GPST" in ln for _, ln in content[:50] if ln.startswith("%")):
-        return "rtklib"
+        return TruthFormat.RTKLIB
     for _, ln in content[:100]:
         toks = _ie_names(ln)
         if "h-ell" in toks and any(t in toks for t in _IE_TIME):
-            return "inertial-explorer"
+            return TruthFormat.INERTIAL_EXPLORER
     data = [ln for _, ln in content if not ln.lstrip().startswith(("#", "%"))]
     if not data:
         raise InputError(f"{path}: the reference file has only comments")
     if _fields(data[0], _sniff_delimiter(data[0])) and not _is_numeric_row(data[0]):
         if _csv_header_map(data[0]) is not None:
-            return "csv"
+            return TruthFormat.CSV
         raise InputError(f"{path}: unknown reference-trajectory format (first line {_show(data[0])}); "
                          f"accepted: {_ACCEPTED}; {_HOW}")
     return _detect_headerless(path, data)
 
 
-def _detect_headerless(path: Path, data: list[str]) -> str:
+def _detect_headerless(path: Path, data: list[str]) -> TruthFormat:
     """``week-tow`` or ``tow-tow`` for headerless numeric rows, decided on all rows."""
     delim = _sniff_delimiter(data[0])
     rows = [_fields(ln, delim) for ln in data]
     width = len(rows[0])
-    if width < 5 or not all(_is_numeric_row(ln) for ln in data[:2000]):
+    if width < 5:
         raise InputError(f"{path}: unknown reference-trajectory format (first line {_show(data[0])}); "
                          f"accepted: {_ACCEPTED}; {_HOW}")
-    # Detection looks at the leading columns of complete rows only; the reader validates all.
+    # Detection looks at the leading columns of complete, finite rows only; the reader then
+    # refuses the others with their line numbers.
     a = np.array([[_to_float(v) for v in r[:5]] for r in rows if len(r) == width], dtype=np.float64)
+    a = a[np.all(np.isfinite(a), axis=1)]
+    if len(a) == 0:
+        raise InputError(f"{path}: no complete numeric reference rows (first line {_show(data[0])})")
     c0, c1 = a[:, 0], a[:, 1]
     looks_llh = bool(np.all(np.abs(a[:, 2]) <= 90) and np.all(np.abs(a[:, 3]) <= 360))
     if looks_llh and np.array_equal(c0, c1) and np.all((c0 >= 0) & (c0 <= SECONDS_PER_WEEK)):
-        return "tow-tow"
+        return TruthFormat.TOW_TOW
     # A week column is integral, in range and (1 Hz or faster rows) changes at most once: a
     # time-of-week column in the same place would take one value per row.
     is_week = (np.all(c0 == np.round(c0)) and np.all((c0 >= 0) & (c0 < WEEK_MAX))
                and len(np.unique(c0)) <= 2 and np.all((c1 >= 0) & (c1 <= SECONDS_PER_WEEK)))
     if looks_llh and is_week and not np.array_equal(c0, c1):
-        return "week-tow"
+        return TruthFormat.WEEK_TOW
     raise InputError(f"{path}: headerless reference rows are ambiguous (first line {_show(data[0])}): neither "
                      f"week,tow,lat,lon,h nor tow,tow,lat,lon,h fits every row; {_HOW}")
 
