@@ -232,7 +232,7 @@ def _georinex_reference(path: Path) -> list:
     import io
     import warnings
 
-    import georinex
+    georinex = pytest.importorskip("georinex")  # the old reader's parser, kept only as this reference
 
     def sv_load(src):
         with warnings.catch_warnings():

@@ -268,6 +268,16 @@ def test_rinex2_gps_with_ion_alpha_beta_equals_the_rinex3_record(tmp_path):
     assert r2.toc_gps_s == gps_seconds(2108, 3 * 86400 + 4 * 3600.0)
 
 
+def test_compressed_file_reads_like_the_plain_one(tmp_path):
+    import gzip
+
+    lines = _header("3.02", "M", _ionosphere_v3()) + _record_v3(G01) + _record_v3(C01_D2)
+    plain = _write(tmp_path / "nav.rnx", lines)
+    packed = tmp_path / "nav.rnx.gz"
+    packed.write_bytes(gzip.compress(plain.read_bytes()))
+    assert read_rinex_nav([packed]) == read_rinex_nav([plain])
+
+
 # --------------------------------------------------------------------------- the Hong Kong files
 
 @pytest.fixture(scope="module")
