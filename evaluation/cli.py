@@ -13,7 +13,7 @@ import time
 from argparse import Namespace
 from pathlib import Path
 
-from gnss_io.cli_support import parse_value, prepare_output_dir, run_cli
+from gnss_io.cli_support import install_signal_handlers, parse_value, run_cli
 from gnss_io.cli_types import FgoArgumentParser, UsageError, check_gate_params, float_in, int_in, nonneg_float, positive_float
 from gnss_io.errors import InputError
 
@@ -141,6 +141,7 @@ def _compare(args: Namespace) -> None:
     from evaluation.compare import (DEFAULT_GATES, compare_gates, comparison_products, comparison_table_md,
                                     parse_gate_list, resolve_gates, write_comparison)
     from gnss_io.log import read_log
+    from gnss_io.products import OutputSet
 
     if args.jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {args.jobs}")
@@ -150,14 +151,13 @@ def _compare(args: Namespace) -> None:
     names = parse_gate_list(args.gates) if explicit else DEFAULT_GATES
     params = _gate_params(args)
     config, settings = compare_config(args)
-    if args.save is not None:
-        if args.save.exists() and not args.force:
-            raise InputError(f"{args.save}: exists (use --force to overwrite)")
+    outs = OutputSet(force=args.force)  # checked before the work, nothing created; one set at the end
+    outs.folder(args.out, [])
     log = read_log(args.log)
     specs, skipped = resolve_gates(names, explicit=explicit, params=params, log=log)
-    out = prepare_output_dir(args.out, comparison_products(s.key for s in specs), force=args.force)
-    if args.save is not None and not args.save.parent.is_dir():
-        raise InputError(f"{args.save.parent}: folder for --save does not exist")
+    out = outs.folder(args.out, comparison_products(s.key for s in specs))
+    if args.save is not None:
+        outs.file(args.save, what="Rerun recording (--save)")
     t0 = time.perf_counter()
 
     def done(run) -> None:
@@ -168,11 +168,12 @@ def _compare(args: Namespace) -> None:
 
     comp = compare_gates(log, specs, config, jobs=args.jobs, log_path=str(args.log), settings=settings,
                          skipped=skipped, on_done=done)
-    write_comparison(out, comp, log)
-    if args.save is not None:
-        from evaluation.compare_view import log_comparison
+    with outs.writing():
+        write_comparison(outs.staging(out), comp, log)
+        if args.save is not None:
+            from evaluation.compare_view import log_comparison
 
-        log_comparison(comp, log, save=args.save)
+            log_comparison(comp, log, save=outs.path(args.save))
     print(comparison_table_md(comp), end="")
     for n, why in skipped:
         print(f"skipped {n}: {why}")
@@ -207,17 +208,24 @@ def _report(args: Namespace, argv: list[str] | None) -> None:
 
     if args.jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {args.jobs}")
-    out = prepare_output_dir(args.out, REPORT_PRODUCTS, force=args.force)
+    from gnss_io.products import OutputSet
+
+    # The report is built in a staging folder inside --out and committed as one set at the end:
+    # a failed or killed report leaves the previous one whole (gnss_io.products).
+    outs = OutputSet(force=args.force)
+    out = outs.folder(args.out, REPORT_PRODUCTS, patterns=["figures/report_*.png"])
     cfg = ReportConfig.quick_config() if args.quick else ReportConfig.full_config()
     words = ["fgo-report"] + list(sys.argv[1:] if argv is None else argv)
-    path = run_report(cfg, out, work_dir=args.work, keep_work=args.keep_work, shared_data=args.shared_data,
-                      jobs=args.jobs, command=" ".join(words), progress=lambda msg: print(f"fgo-report: {msg}",
-                                                                                        file=sys.stderr))
-    print(f"fgo-report: wrote {path}", file=sys.stderr)
+    with outs.writing():
+        run_report(cfg, outs.staging(out), work_dir=args.work, keep_work=args.keep_work,
+                   shared_data=args.shared_data, jobs=args.jobs, command=" ".join(words),
+                   progress=lambda msg: print(f"fgo-report: {msg}", file=sys.stderr))
+    print(f"fgo-report: wrote {out / 'report.md'}", file=sys.stderr)
 
 
 def compare_main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-compare``."""
+    install_signal_handlers("fgo-compare")  # first: a Ctrl-C during the imports below is one line too
     try:
         args = build_compare_parser().parse_args(argv)
     except UsageError:  # a bad option: its one error line is printed
@@ -227,6 +235,7 @@ def compare_main(argv: list[str] | None = None) -> int:
 
 def report_main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-report``."""
+    install_signal_handlers("fgo-report")  # first: a Ctrl-C during the imports below is one line too
     try:
         args = build_report_parser().parse_args(argv)
     except UsageError:  # a bad option: its one error line is printed

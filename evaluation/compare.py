@@ -28,11 +28,13 @@ kills that one too is listed as skipped with the reason.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import multiprocessing
 import os
 import re
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -267,7 +269,47 @@ def run_gate(log: GnssLog, spec: GateSpec, config: FgoConfig = FgoConfig(), *, l
     return _score(spec, result, log, log_path, settings)
 
 
-def _worker_init(n_threads: int) -> None:
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Make this worker stop when the process that started it dies, even by SIGKILL.
+
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` (via ctypes; the kernel sends the signal when
+    the parent exits). The parent may already have died before this ran, so the parent pid
+    is checked afterwards. Elsewhere a daemon thread polls ``os.getppid()`` once a second.
+    """
+    import signal
+    import threading
+
+    # The parent handles Ctrl-C (the terminal sends SIGINT to the whole process group) and
+    # stops the workers itself; a worker printing its own KeyboardInterrupt traceback would
+    # only add noise.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    armed = False
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            armed = libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+        except (OSError, AttributeError):
+            armed = False
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    if not armed:
+        def watch() -> None:
+            while os.getppid() == parent_pid:
+                time.sleep(1.0)
+            os._exit(1)
+
+        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _worker_init(n_threads: int, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:
+        _die_with_parent(parent_pid)
     # Each worker runs one single-threaded job at a time: torch's own pool would only
     # contend with the other worker for the same two cores.
     try:
@@ -323,18 +365,52 @@ class WorkerPool:
             self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor = None
 
+    def terminate(self) -> None:
+        """Stop the workers now (running jobs are lost): on an error or a signal in the parent."""
+        if self._executor is not None:
+            _terminate(self._executor)
+            self._executor = None
+
     def __enter__(self) -> "WorkerPool":
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        if self._executor is not None:
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is not None:  # e.g. Interrupted (SIGTERM/SIGINT): do not wait minutes for the jobs
+            self.terminate()
+        elif self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
             self._executor = None
 
 
+def _terminate(ex: ProcessPoolExecutor) -> None:
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    ex.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.join(timeout=2.0)
+            if p.is_alive():
+                p.kill()
+
+
 def _spawn_executor(n: int) -> ProcessPoolExecutor:
     ctx = multiprocessing.get_context("spawn")
-    return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init, initargs=(1,))
+    return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init, initargs=(1, os.getpid()))
+
+
+def _submit(ex: ProcessPoolExecutor, fn: Callable, *args: Any):
+    """``ex.submit`` with SIGINT blocked while workers may be started: the mask is inherited,
+    so a Ctrl-C during a worker's start-up cannot print a traceback there (the worker then
+    ignores SIGINT and unblocks it; the parent's own SIGINT arrives right after)."""
+    import signal
+
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        return ex.submit(fn, *args)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def worker_pool(jobs: int = MAX_JOBS) -> WorkerPool:
@@ -343,11 +419,16 @@ def worker_pool(jobs: int = MAX_JOBS) -> WorkerPool:
 
 
 def _run_isolated(fn: Callable, item: tuple) -> Any:
-    with _spawn_executor(1) as ex:
-        try:
-            return ex.submit(fn, *item).result()
-        except BrokenProcessPool:
-            return WorkerCrash(_CRASH)
+    ex = _spawn_executor(1)
+    try:
+        return _submit(ex, fn, *item).result()
+    except BrokenProcessPool:
+        return WorkerCrash(_CRASH)
+    except BaseException:
+        _terminate(ex)
+        raise
+    finally:
+        ex.shutdown(wait=True)
 
 
 def parallel_map(fn: Callable, items: Sequence, *, jobs: int = MAX_JOBS, pool: WorkerPool | None = None,
@@ -381,7 +462,7 @@ def parallel_map(fn: Callable, items: Sequence, *, jobs: int = MAX_JOBS, pool: W
     results: list = [pending] * len(items)
     try:
         ex = pool.executor()
-        futures = {ex.submit(fn, *it): i for i, it in enumerate(items)}
+        futures = {_submit(ex, fn, *it): i for i, it in enumerate(items)}
         for fut in as_completed(futures):
             i = futures[fut]
             results[i] = fut.result()

@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from gnss_io.cli_support import parse_value, prepare_output_dir, run_cli
+from gnss_io.cli_support import install_signal_handlers, parse_value, run_cli
 from gnss_io.cli_types import FgoArgumentParser, UsageError, check_gate_params, float_in, nonneg_float, positive_float
 from gnss_io.errors import InputError
 
@@ -138,15 +138,15 @@ def run_pipeline(cfg: RunConfig) -> dict:
     from fgo.summary import OUTPUT_FILES, run_errors_m, summarize, write_outputs
     from gate.base import make_gate
     from gnss_io.log import read_log
+    from gnss_io.products import OutputSet
 
     console = Console(stderr=True)
-    gate = make_gate(cfg.gate, **dict(cfg.gate_params))
-    out = prepare_output_dir(cfg.out_dir, OUTPUT_FILES, force=cfg.force) if cfg.out_dir is not None else None
+    # Outputs checked now (nothing created), claimed and written as one set at the end.
+    outs = OutputSet(force=cfg.force)
+    out = outs.folder(cfg.out_dir, OUTPUT_FILES) if cfg.out_dir is not None else None
     if cfg.save_rrd is not None:
-        if cfg.save_rrd.exists() and not cfg.force:
-            raise InputError(f"{cfg.save_rrd}: exists (use --force to overwrite)")
-        if not cfg.save_rrd.parent.is_dir():
-            raise InputError(f"{cfg.save_rrd.parent}: folder for --save does not exist")
+        outs.file(cfg.save_rrd, what="Rerun recording (--save)")
+    gate = make_gate(cfg.gate, **dict(cfg.gate_params))
     t0 = time.perf_counter()
     log = read_log(cfg.log_path)
     read_s = time.perf_counter() - t0
@@ -160,13 +160,20 @@ def run_pipeline(cfg: RunConfig) -> dict:
                          progress=lambda done, total: bar.update(task, completed=done))
     summary = summarize(result, log, log_path=str(cfg.log_path), settings=cfg.settings)
     summary["read_s"] = read_s
-    if out is not None:
-        write_outputs(out, result, log, summary)
-    if cfg.save_rrd is not None or cfg.viewer:
+    if out is not None or cfg.save_rrd is not None:
+        with outs.writing():
+            if out is not None:
+                write_outputs(outs.staging(out), result, log, summary)
+            if cfg.save_rrd is not None:
+                from evaluation.rerun_view import log_run
+
+                err, _ = run_errors_m(result, log)
+                log_run(result, log, err, save=outs.path(cfg.save_rrd), spawn=False)
+    elif cfg.viewer:
         from evaluation.rerun_view import log_run
 
         err, _ = run_errors_m(result, log)
-        log_run(result, log, err, save=cfg.save_rrd, spawn=cfg.viewer)
+        log_run(result, log, err, save=None, spawn=True)
 
     tab = Table(title=f"fgo-run {cfg.log_path.name} --gate {gate.name}")
     tab.add_column("metric")
@@ -186,6 +193,7 @@ def run_pipeline(cfg: RunConfig) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-run`` (console script ``fgo-run = "fgo.cli:main"``)."""
+    install_signal_handlers("fgo-run")  # first: a Ctrl-C during the imports below is one line too
     try:
         args = build_parser().parse_args(argv)
     except UsageError:  # a bad option: its one error line is printed

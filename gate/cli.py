@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gnss_io.cli_support import prepare_output_dir, run_cli
+from gnss_io.cli_support import install_signal_handlers, run_cli
 from gnss_io.cli_types import FgoArgumentParser, UsageError, float_in, int_in, positive_float, probability
-from gnss_io.errors import InputError, OutputExistsError
+from gnss_io.errors import InputError
 
 __all__ = ["train_main", "eval_main", "build_train_parser", "build_eval_parser"]
 
@@ -191,9 +191,12 @@ def _train(args: argparse.Namespace) -> None:
     _check_inputs(args.train + args.val)
     out = args.out if args.out.suffix == ".npz" else args.out.with_name(args.out.name + ".npz")
     png = out.with_name(out.stem + "_loss.png")
-    for p in (out, png):
-        if p.exists() and not args.force:
-            raise OutputExistsError(f"{p}: exists (use --force to overwrite)")
+    from gnss_io.products import OutputSet
+
+    # Checked now, nothing created; model and loss plot are written as one set at the end.
+    outs = OutputSet(force=args.force)
+    outs.file(out, what="model", parents=True)
+    outs.file(png, what="loss plot", parents=True)
     t0 = time.perf_counter()
     cache = dict(cache_dir=args.cache_dir, use_cache=not args.no_cache, require_labels=True)
     train = load_feature_sets(args.train, cfg, **cache)
@@ -206,9 +209,10 @@ def _train(args: argparse.Namespace) -> None:
             bar.update(done - bar.n)
         model, report = train_model(args.model, train, val, params=params, val_fraction=args.val_fraction,
                                     val_block_s=args.val_block_s, seed=args.seed, progress=progress)
-    save_model(model, out, force=args.force)
-    if report.history.get("train_loss"):
-        plot_loss_curves(report.history, png, title=f"{args.model}: {out.name}")
+    with outs.writing():
+        save_model(model, outs.path(out), force=args.force)
+        if report.history.get("train_loss"):
+            plot_loss_curves(report.history, outs.path(png), title=f"{args.model}: {out.name}")
     vm = report.val_metrics
     val_txt = (f"validation NLOS F1 {vm['nlos_f1']:.3f}, balanced accuracy {vm['balanced_accuracy']:.3f} "
                f"({report.n_val_obs} obs)") if vm else "no validation observations"
@@ -230,7 +234,10 @@ def _eval(args: argparse.Namespace) -> None:
     model = load_model(args.model)
     _check_inputs(args.test)
     products = ["metrics.json", "metrics.md"] + (["importance.png"] if args.importance else [])
-    out_dir = prepare_output_dir(args.out, products, force=args.force) if args.out else None
+    from gnss_io.products import OutputSet
+
+    outs = OutputSet(force=args.force)  # checked now, nothing created; written as one set at the end
+    out_dir = outs.folder(args.out, products) if args.out else None
     fs = load_feature_sets(args.test, model.features, cache_dir=args.cache_dir, use_cache=not args.no_cache,
                            require_labels=True)
     if not np.any(fs.labelled):
@@ -241,8 +248,6 @@ def _eval(args: argparse.Namespace) -> None:
     if args.importance:
         imp = permutation_importance(model, fs, n_repeats=args.importance_repeats, threshold=args.threshold)
         metrics["permutation_importance"] = imp
-        if out_dir is not None:
-            plot_importance(imp, out_dir / "importance.png", title=f"{name}: feature permutation importance")
     table = metrics_table([(name, res.metrics)])
     print(table, end="")
     if res.metrics["error_mae_m"] is not None:
@@ -251,13 +256,18 @@ def _eval(args: argparse.Namespace) -> None:
         print("permutation importance (drop of balanced accuracy): " +
               ", ".join(f"{k} {v['mean']:.3f}" for k, v in metrics["permutation_importance"].items()))
     if out_dir is not None:
-        (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-        (out_dir / "metrics.md").write_text(table)
+        with outs.writing():
+            if args.importance:
+                plot_importance(metrics["permutation_importance"], outs.path(out_dir / "importance.png"),
+                                title=f"{name}: feature permutation importance")
+            outs.path(out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+            outs.path(out_dir / "metrics.md").write_text(table)
         print(f"fgo-eval: wrote {out_dir / 'metrics.json'}")
 
 
 def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-train``."""
+    install_signal_handlers("fgo-train")  # first: a Ctrl-C during the imports below is one line too
     try:
         args = build_train_parser().parse_args(argv)
     except UsageError:  # a bad option: its one error line is printed
@@ -267,6 +277,7 @@ def train_main(argv: list[str] | None = None) -> int:
 
 def eval_main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-eval``."""
+    install_signal_handlers("fgo-eval")  # first: a Ctrl-C during the imports below is one line too
     try:
         args = build_eval_parser().parse_args(argv)
     except UsageError:  # a bad option: its one error line is printed

@@ -53,6 +53,7 @@ import hashlib
 import json
 import logging
 import os
+import secrets
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -412,9 +413,15 @@ def log_features(path: Path, config: FeatureConfig = FeatureConfig(), *, cache_d
     if use_cache:
         try:
             cache_file.parent.mkdir(parents=True, exist_ok=True)
-            tmp = cache_file.with_suffix(".tmp.npz")
-            np.savez_compressed(tmp, has_labels=np.array(has_labels), **{k: getattr(fs, k) for k in _CACHE_FIELDS})
-            os.replace(tmp, cache_file)
+            # A name of this process's own (concurrent fgo-eval runs share the cache), with the
+            # .npz suffix numpy would otherwise append; renamed over the cache file when complete.
+            tmp = cache_file.with_name(f".{cache_file.name}.{os.getpid()}.{secrets.token_hex(6)}.tmp.npz")
+            try:
+                np.savez_compressed(tmp, has_labels=np.array(has_labels),
+                                    **{k: getattr(fs, k) for k in _CACHE_FIELDS})
+                os.replace(tmp, cache_file)
+            finally:
+                tmp.unlink(missing_ok=True)
         except OSError as err:  # a read-only cache must not stop the work
             logger.warning("could not write feature cache %s: %s", cache_file, err)
     return fs

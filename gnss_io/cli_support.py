@@ -1,56 +1,189 @@
-"""What every ``fgo-*`` entry point shares: logging setup and turning errors into one line.
+"""What every ``fgo-*`` entry point shares: signals, logging setup and turning errors into one line.
 
-Entry points call :func:`run_cli` with a function that does the work; a domain error
-(:class:`~gnss_io.errors.FgoError`) becomes ``fgo-xxx: error: <message>`` and exit code 1,
-anything unexpected becomes one line and exit code 2 (``--debug`` shows the traceback).
+Entry points call :func:`install_signal_handlers` as the first statement of ``main`` (before
+any heavy import, so a Ctrl-C while numpy or GTSAM load is handled too), then :func:`run_cli`
+with a function that does the work; a domain error (:class:`~gnss_io.errors.FgoError`)
+becomes ``fgo-xxx: error: <message>`` and exit code 1, SIGINT/SIGTERM become
+``fgo-xxx: interrupted`` and exit code 130/143 (temporaries removed on the way out by the
+product writers, :mod:`gnss_io.products`), anything unexpected becomes one line and exit
+code 2 (``--debug`` shows the traceback).
+
+This module imports only the standard library: it runs before everything else.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import signal
 import sys
-from pathlib import Path
-from typing import Callable
+import threading
+from typing import Callable, Iterator
 
-from gnss_io.errors import FgoError, InputError, OutputExistsError
+from gnss_io.errors import FgoError, InputError, Interrupted
 
-__all__ = ["run_cli", "prepare_output_dir", "parse_triplet", "parse_value"]
+__all__ = ["run_cli", "install_signal_handlers", "deferred_signals", "parse_triplet", "parse_value"]
 
 logger = logging.getLogger("fgo")
+
+_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class _SignalState:
+    """Process-wide: which command runs, whether ``run_cli`` is inside its ``try`` (then a
+    signal raises :class:`Interrupted` so cleanup runs), and whether the line was printed."""
+
+    prog: str = "fgo"
+    active: bool = False
+    raised: int | None = None
+    printed: bool = False
+
+
+def _print_interrupted() -> None:
+    if not _SignalState.printed:
+        _SignalState.printed = True
+        try:
+            print(f"{_SignalState.prog}: interrupted", file=sys.stderr, flush=True)
+        except (OSError, ValueError):  # stderr closed (a pipe whose reader went away)
+            pass
+
+
+def _on_signal(signum: int, _frame: object) -> None:
+    if _SignalState.active and _SignalState.raised is None:
+        # First signal inside the work: unwind, so `finally`/`with` blocks remove temporaries.
+        _SignalState.raised = signum
+        raise Interrupted(signum)
+    # Outside the work (argument parsing, interpreter shutdown) or a second signal while
+    # unwinding: there is nothing of ours to clean up that the next run would not, so leave
+    # at once rather than print a traceback from wherever Python happens to be.
+    _print_interrupted()
+    os._exit(128 + signum)
+
+
+def install_signal_handlers(prog: str) -> None:
+    """SIGINT/SIGTERM -> one ``prog: interrupted`` line, exit 130/143, never a traceback.
+
+    Call as the first statement of an entry point's ``main`` (only the standard library is
+    imported by then). Outside :func:`run_cli` the process exits at once; inside, the first
+    signal raises :class:`~gnss_io.errors.Interrupted` where the work is, so context
+    managers remove their temporaries before ``run_cli`` prints the line.
+    """
+    _SignalState.prog = prog
+    _SignalState.raised = None
+    _SignalState.printed = False
+    if threading.current_thread() is not threading.main_thread():
+        return  # signal.signal works only in the main thread (e.g. a test calling main())
+    for s in _SIGNALS:
+        signal.signal(s, _on_signal)
+
+
+@contextlib.contextmanager
+def deferred_signals() -> Iterator[None]:
+    """Hold SIGINT/SIGTERM back for the duration of a short critical section.
+
+    The product writers rename a finished set into place inside this block: a signal that
+    arrives meanwhile is delivered (to whatever handler was installed before) right after,
+    so a set is never left half renamed by a catchable signal. Only SIGKILL can cut the
+    section; the journal in :mod:`gnss_io.products` repairs that. A no-op outside the main
+    thread (Python runs signal handlers only there).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    previous = {s: signal.getsignal(s) for s in _SIGNALS}
+
+    def hold(signum: int, _frame: object) -> None:
+        pending.append(signum)
+
+    for s in _SIGNALS:
+        signal.signal(s, hold)
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        if pending:
+            signal.raise_signal(pending[0])
+
+
+def _launch(prog: str, module: str, func: str) -> int:
+    """Console-script entry: handlers first, then import the command (which may take seconds:
+    numpy, GTSAM, torch), then run it. A signal during that import ends with one line."""
+    install_signal_handlers(prog)
+    import importlib
+
+    return getattr(importlib.import_module(module), func)()
+
+
+# Console scripts (pyproject ``[project.scripts]``) point here rather than at the commands'
+# modules: the generated script imports its target before calling it, and the commands'
+# modules import numpy and more at the top, so only an entry point in this stdlib-only
+# module lets the handler be in place during those imports.
+def fgo_convert() -> int:
+    return _launch("fgo-convert", "gnss_io.cli", "convert_main")
+
+
+def fgo_spp() -> int:
+    return _launch("fgo-spp", "gnss_io.cli", "spp_main")
+
+
+def fgo_sim() -> int:
+    return _launch("fgo-sim", "gnss_io.sim.cli", "main")
+
+
+def fgo_run() -> int:
+    return _launch("fgo-run", "fgo.cli", "main")
+
+
+def fgo_train() -> int:
+    return _launch("fgo-train", "gate.cli", "train_main")
+
+
+def fgo_eval() -> int:
+    return _launch("fgo-eval", "gate.cli", "eval_main")
+
+
+def fgo_compare() -> int:
+    return _launch("fgo-compare", "evaluation.cli", "compare_main")
+
+
+def fgo_report() -> int:
+    return _launch("fgo-report", "evaluation.cli", "report_main")
 
 
 def run_cli(prog: str, work: Callable[[], None], *, debug: bool = False, verbose: bool = False) -> int:
     """Run ``work``; return the process exit code."""
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                         format=f"{prog}: %(levelname)s: %(message)s")
+    _SignalState.prog = prog
+    _SignalState.raised = None
+    _SignalState.printed = False
     try:
+        _SignalState.active = True
         work()
+    except Interrupted as sig:
+        _SignalState.active = False
+        _print_interrupted()
+        return 128 + sig.signum
+    except KeyboardInterrupt:  # SIGINT with Python's default handler (a caller that did not install ours)
+        _SignalState.active = False
+        _print_interrupted()
+        return 130
     except FgoError as err:
+        _SignalState.active = False
         print(f"{prog}: error: {err}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
-        return 130
     except Exception as err:  # a bug, not bad input: still one line unless asked
         if debug or os.environ.get("FGO_DEBUG") == "1":
             raise
         print(f"{prog}: internal error: {type(err).__name__}: {err} (rerun with --debug for details)",
               file=sys.stderr)
         return 2
+    finally:
+        _SignalState.active = False
     return 0
-
-
-def prepare_output_dir(out_dir: Path, products: list[str], *, force: bool) -> Path:
-    """Create ``out_dir`` if needed; refuse (unless ``force``) when any product file exists."""
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(f"{out_dir}: exists and is not a folder")
-    existing = [p for p in products if (out_dir / p).exists()]
-    if existing and not force:
-        raise OutputExistsError(f"{out_dir}: would overwrite {', '.join(existing)} (use --force)")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    return out_dir
 
 
 def parse_triplet(text: str, what: str) -> tuple[float, float, float]:

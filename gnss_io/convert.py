@@ -7,6 +7,7 @@ Each ``from_*`` function reads one family of receiver output plus the optional s
 from __future__ import annotations
 
 import logging
+import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
@@ -81,7 +82,8 @@ def from_ubx(ubx_path: Path, nav_paths: Sequence[Path] = (), side: SideInputs = 
     instead of refusing it (see :func:`gnss_io.readers.ubx.read_ubx`)."""
     from gnss_io.readers.ubx import read_ubx
 
-    ubx = read_ubx(ubx_path, progress=True, accept_truncated=accept_truncated)
+    # No bar into a pipe or a log file (a failing run would leave its remains in the error output).
+    ubx = read_ubx(ubx_path, progress=sys.stderr.isatty(), accept_truncated=accept_truncated)
     ephemerides = list(ubx.ephemerides)
     iono = ubx.iono
     if nav_paths:

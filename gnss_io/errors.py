@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["FgoError", "InputError", "OutputExistsError"]
+__all__ = ["FgoError", "InputError", "OutputExistsError", "OutputBusyError", "Interrupted"]
 
 
 class FgoError(Exception):
@@ -15,3 +15,21 @@ class InputError(FgoError):
 
 class OutputExistsError(FgoError):
     """An output path exists and the user did not allow overwriting it."""
+
+
+class OutputBusyError(OutputExistsError):
+    """Another process is writing the same output right now (and ``--force`` was not given)."""
+
+
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM arrived while a command ran.
+
+    A ``BaseException`` (like :class:`KeyboardInterrupt`), so ``except Exception`` blocks do
+    not swallow it while ``finally`` blocks and context managers still remove temporaries;
+    :func:`gnss_io.cli_support.run_cli` turns it into one ``interrupted`` line and exit code
+    ``128 + signum`` (130 for SIGINT, 143 for SIGTERM).
+    """
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = int(signum)

@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -37,7 +35,8 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.writer import Writer
 
-from gnss_io.errors import InputError, OutputExistsError
+from gnss_io.errors import InputError
+from gnss_io.products import OutputSet
 from gnss_io.log_schema import SCHEMA_VERSION, messages
 from gnss_io.types import (
     GPS_UNIX_OFFSET_S,
@@ -82,12 +81,9 @@ def log_time_ns(t_gps_s: float) -> int:
 
 
 def check_output_path(path: Path, *, force: bool) -> None:
-    """Refuse to overwrite an existing file unless ``force``; the folder must exist."""
-    path = Path(path)
-    if path.exists() and not force:
-        raise OutputExistsError(f"{path}: exists (use --force to overwrite)")
-    if not path.parent.is_dir():
-        raise InputError(f"{path.parent}: output folder does not exist")
+    """Refuse to overwrite an existing file unless ``force``; the folder must exist and be writable,
+    ``path`` must not be a folder (checked before the work, nothing is created)."""
+    OutputSet(force=force).file(Path(path), what="output log")
 
 
 # --------------------------------------------------------------------------- writing
@@ -98,22 +94,17 @@ def write_log(path: Path, log: GnssLog, *, force: bool = False) -> None:
     Raises :class:`OutputExistsError` when ``path`` exists and ``force`` is false.
     """
     path = Path(path)
-    check_output_path(path, force=force)
+    outs = OutputSet(force=force)
+    outs.file(path, what="output log")
     if log.obs.n_epochs == 0:
         raise InputError(f"{path}: refusing to write a log without observation epochs")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
+    # Claimed exclusively, written to .NAME.<pid>.<random>.tmp.mcap, fsync'd, renamed; a
+    # kill leaves the old file and a temporary that the next run into this path removes.
+    with outs.writing():
+        with open(outs.path(path), "xb") as f:
             writer = Writer(f)
             _write_contents(writer, log)
             writer.finish()
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a log is an ordinary file
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _write_contents(writer: Writer, log: GnssLog) -> None:

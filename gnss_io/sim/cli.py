@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gnss_io.cli_support import parse_triplet, run_cli
+from gnss_io.cli_support import install_signal_handlers, parse_triplet, run_cli
 from gnss_io.cli_types import FgoArgumentParser, UsageError, float_in, int_in
 from gnss_io.errors import InputError
 from gnss_io.log import check_output_path, write_log
@@ -154,6 +154,7 @@ def _run(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-sim``; returns the exit code (1 on bad input, one error line)."""
+    install_signal_handlers("fgo-sim")  # first: a Ctrl-C while the rest loads is one line too
     try:
         args = build_parser().parse_args(argv)
     except UsageError:  # a bad option: its one error line is printed
