@@ -124,7 +124,8 @@ def test_inertial_explorer_corrtime_date_layout(tmp_path: Path) -> None:
 
 
 def test_inertial_explorer_hemisphere_letters(tmp_path: Path) -> None:
-    head = "Week GPSTime Lat(D M S) Lon(D M S) H-Ell\n"
+    # (a blank line and a rule between the names and the rows, as some exports have)
+    head = "Week GPSTime Lat(D M S) Lon(D M S) H-Ell\n\n-----  --------  ----------  ---------- -----\n"
     lines = []
     for t, la, lo, h in zip(TOW_S, LAT_DEG, LON_DEG, H_M):
         la_t, lo_t = dms(abs(la)), dms(abs(lo))

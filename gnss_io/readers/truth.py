@@ -707,11 +707,11 @@ def read_inertial_explorer(path: Path, *, gps_week: int | None = None, height_of
     missing = [k for k in ("tow", "lat", "lon", "h") if k not in col]
     if missing:
         raise InputError(f"{path}:{lines[name_i][0]}: the column names lack {','.join(missing)}")
-    header_text = lines[name_i][1]
-    body_start = name_i + 1
-    if body_start < len(lines) and lines[body_start][1].lstrip().startswith("("):
-        header_text += " " + lines[body_start][1]
-        body_start += 1
+    # Between the names and the first row: the units line "(sec) ... (+/-D M S)", blank lines,
+    # "----" rules. From the first numeric row on, every non-blank line is a row.
+    body_start = next((i for i in range(name_i + 1, len(lines)) if _first_is_number(lines[i][1].split()[:1])),
+                      len(lines))
+    header_text = " ".join(ln for _, ln in lines[name_i:body_start])
     body = [(n, ln) for n, ln in lines[body_start:] if ln.strip()]
     if not body:
         raise InputError(f"{path}: the Inertial Explorer export has a header and no data rows")
