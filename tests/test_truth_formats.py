@@ -358,3 +358,15 @@ def test_bad_headerless_rows_are_named_not_called_ambiguous(tmp_path: Path, case
     p = write(tmp_path, "gt.csv", "".join(edit(rows)))
     with pytest.raises(InputError, match=match):
         read_truth(p, gps_week=WEEK)
+
+
+@pytest.mark.parametrize("frac", [0.1, 0.5, 0.99])
+def test_real_rtklib_pos_cut_is_refused(walk_dir: Path, tmp_path: Path, frac: float) -> None:
+    data = (walk_dir / "gnss_1730_sf.pos").read_bytes()
+    end = int(len(data) * frac)
+    if data[end - 1:end] == b"\n":  # a cut on a line boundary leaves complete rows: move it into a row
+        end += 10
+    p = tmp_path / "cut.pos"
+    p.write_bytes(data[:end])
+    with pytest.raises(InputError, match="cut off"):
+        read_truth(p)
