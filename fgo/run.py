@@ -17,6 +17,7 @@ Pipeline per log:
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -31,11 +32,11 @@ from fgo.smoother import EpochObservations, EpochState, FgoConfig, FgoEstimator
 from gate.base import GateEpoch, ObservationGate, PredictedState, PredictionSource, check_decision
 from gnss_io.corrections import elevation_azimuth_rad, geometric_range_m, klobuchar_delay_m, saastamoinen_delay_m
 from gnss_io.errors import InputError
-from gnss_io.orbits import EphemerisTable
+from gnss_io.precise import orbit_source
 from gnss_io.spp import SppConfig, SppSolution, solve_spp
 from gnss_io.types import SPEED_OF_LIGHT_MPS, GnssLog, NlosLabels, ObservationTable
 
-__all__ = ["RunResult", "run_fgo", "check_log", "align_labels", "EpochSource"]
+__all__ = ["RunResult", "run_fgo", "check_log", "align_labels", "EpochSource", "EPOCH_STATUS", "SKIP_REASONS"]
 
 logger = logging.getLogger(__name__)
 
@@ -43,6 +44,22 @@ C = SPEED_OF_LIGHT_MPS
 
 # Per-epoch source codes of the output trajectory.
 EpochSource = {"none": 0, "spp": 1, "fgo": 2}
+
+#: Per-epoch ``status`` of the output trajectory (docs/fgo.md, "Hard data"):
+#: fgo — smoother state of an epoch that added GNSS factors; predicted — smoother state of an
+#: epoch without any (no usable satellite, or all excluded): carried by the motion model
+#: (and smoothed by its neighbours); reset — the smoother restarted here from the prediction
+#: after a GTSAM failure; restart — restarted here from the single-point fix after an outage
+#: longer than ``FgoConfig.max_prediction_s``; spp — single-point fix (smoother not running);
+#: duplicate — same time as the previous epoch: a copy of that epoch's row; none — no estimate.
+EPOCH_STATUS = ("fgo", "predicted", "reset", "restart", "spp", "duplicate", "none")
+#: Why an epoch has no smoother state (``RunResult.skip_reason``; "" when it has one).
+SKIP_REASONS = ("duplicate_time", "time_not_increasing", "no_satellites", "no_fix", "waiting_for_motion")
+
+# A typical single-point horizontal error in towns, m: the noise of velocities from position
+# differences when the log has no Doppler (used only to start the smoother with an IMU).
+_SPP_POSITION_SIGMA_M = 5.0
+_FD_BASELINE_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -61,6 +78,10 @@ class RunResult:
     ``obs_epoch`` (epoch index), ``keep``, ``p_nlos``, ``sigma_pred_m`` (NaN where the gate
     gave none), ``el_rad``, ``az_rad``, ``pr_sigma_m`` (the sigma used), ``residual_m``
     (pseudorange residual w.r.t. the final trajectory, m).
+
+    ``status`` (E,): see :data:`EPOCH_STATUS`; ``skip_reason`` (E,): see :data:`SKIP_REASONS`
+    ("" for epochs with a smoother state); ``resets``: GTSAM failures recovered by a restart
+    from the prediction; ``restarts``: restarts from a fix after an outage; ``clock_jumps``.
 
     ``wall_s``: processing time (single-point solution + gating + smoothing, not reading or
     writing files); ``timings_s`` splits it (``spp_s``, ``gate_s``) and gives the process CPU
@@ -95,6 +116,9 @@ class RunResult:
     clock_jumps: int
     origin_ecef_m: NDArray[np.float64]
     timings_s: dict[str, float] = field(default_factory=dict)
+    status: NDArray[np.str_] | None = None
+    skip_reason: NDArray[np.str_] | None = None
+    restarts: int = 0
 
     @property
     def n_epochs(self) -> int:
@@ -109,8 +133,8 @@ def check_log(log: GnssLog, gate: ObservationGate, *, path: str = "log") -> None
     """Refuse logs the run cannot use, with one clear message (InputError)."""
     if log.obs.n_epochs == 0 or log.obs.n_obs == 0:
         raise InputError(f"{path}: no GNSS observations")
-    if not log.ephemerides:
-        raise InputError(f"{path}: no ephemerides (topic /gnss/ephemeris is empty)")
+    if not log.ephemerides and log.precise_orbits is None:
+        raise InputError(f"{path}: no satellite orbits (topics /gnss/ephemeris and /gnss/precise_orbit are empty)")
     if gate.needs_labels and (log.labels is None or len(log.labels) == 0):
         raise InputError(f"{path}: gate {gate.name!r} needs NLOS labels but the log has no /labels/nlos")
 
@@ -262,10 +286,7 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     cpu_start = time.process_time()
     obs = log.obs
     spp_cfg = spp_config or SppConfig(elevation_mask_deg=config.obs.elevation_mask_deg)
-    try:
-        table = EphemerisTable.from_records(log.ephemerides)
-    except (TypeError, ValueError) as err:
-        raise InputError(f"{path}: unusable ephemerides: {err}") from None
+    table = orbit_source(log, name=path)  # precise products if the log has them, else broadcast
     sol = solve_spp(obs, table, log.iono, spp_cfg)
     t_spp = time.perf_counter() - t_start
     cand = _candidates(obs, sol, config)
@@ -300,10 +321,30 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     static_since: float | None = None
     gate_s = 0.0
     progress_every = max(n_ep // 200, 1)
+    skip_reason = np.full(n_ep, "", dtype="<U20")
+    copy_of = np.full(n_ep, -1, dtype=np.int64)  # duplicated epoch -> the epoch it repeats
+    n_factors = np.zeros(n_ep, dtype=np.int64)   # GNSS factors each epoch added
+    v_fd, v_fd_sigma = _difference_velocity(sol)
+    t_prev, i_prev = -math.inf, -1
+    t_gnss = -math.inf  # last epoch that gave the smoother a GNSS factor
+    restart_yaw: float | None = None  # heading to restart with after an outage
+    restarts = 0
 
     for i in range(n_ep):
         t = float(obs.epoch_t_gps_s[i])
+        if t <= t_prev:
+            # Same time twice (or going back): the state at that time is already estimated.
+            skip_reason[i] = "duplicate_time" if t == t_prev else "time_not_increasing"
+            copy_of[i] = i_prev if t == t_prev else -1
+            if progress is not None and (i % progress_every == 0 or i == n_ep - 1):
+                progress(i + 1, n_ep)
+            continue
+        t_prev, i_prev = t, i
         ge, sl = _gate_epoch(sol, cand, i, labels)
+        if est.started and t - t_gnss > config.max_prediction_s:
+            logger.info("no GNSS factor for %.1f s at t = %.3f: the smoother restarts at the next fix", t - t_gnss, t)
+            restart_yaw = est.yaw_rad
+            est.stop()
         if est.started:
             pred_state = est.predict(t)
             predicted = est.predicted_state(pred_state)
@@ -317,6 +358,11 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
             sigma_used[sl] = ge.pr_sigma_m
         else:
             mask = np.ones(len(ge), dtype=bool)
+        if pred_state is not None:
+            # Before the gate: a receiver clock jump would make every satellite look wrong.
+            jumped = est.check_clock_jump(pred_state, ge.clock_system, ge.pr_corrected_m, ge.sat_p_ecef_m, sol.clk_m[i])
+            if jumped is not pred_state:
+                pred_state, predicted = jumped, est.predicted_state(jumped)
         tg = time.perf_counter()
         decision = check_decision(gate.decide(ge, tuple(window), predicted), len(ge), gate.name)
         gate_s += time.perf_counter() - tg
@@ -334,16 +380,33 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
             while window and window[0].t_gps_s < t - window_s:
                 window.popleft()
 
-        epoch_obs = _epoch_observations(ge, keep, mask, sigma_used[sl], cand, sl, sol, i, config)
+        epoch_obs = _epoch_observations(ge, keep, mask, sigma_used[sl], cand, sl, sol, i, config).finite()
+        n_factors[i] = epoch_obs.pr_corrected_m.shape[0] + (epoch_obs.doppler_hz.shape[0] if config.use_doppler else 0)
+        v_i, v_sigma = _start_velocity(sol, v_fd, v_fd_sigma, i)
         if est.started:
             est.step(pred_state, epoch_obs)
             k_of_epoch[i] = est.last_k
-        elif sol.solved[i] and _ready(est, sol, i, config, static_since):
-            est.start(t, sol.p_ecef_m[i], sol.v_ecef_mps[i], sol.clk_m[i], float(sol.clk_drift_mps[i]), epoch_obs)
+            if n_factors[i]:
+                t_gnss = t
+        elif sol.solved[i] and (restart_yaw is not None or _ready(est, v_i, v_sigma, t, config, static_since)):
+            moving = np.all(np.isfinite(v_i)) and float(np.linalg.norm(v_i)) >= max(config.align_speed_mps, 2 * v_sigma)
+            yaw = None if (moving or restart_yaw is None) else restart_yaw
+            est.start(t, sol.p_ecef_m[i], v_i, sol.clk_m[i], float(sol.clk_drift_mps[i]), epoch_obs, yaw_rad=yaw,
+                      velocity_sigma_mps=v_sigma if v_sigma > 0 else None,
+                      reason="start" if restart_yaw is None else "restart")
+            restarts += restart_yaw is not None
+            restart_yaw = None
             k_of_epoch[i] = est.last_k
+            t_gnss = t
+        elif len(ge) == 0:
+            skip_reason[i] = "no_satellites"
+        elif not sol.solved[i]:
+            skip_reason[i] = "no_fix"
+        else:
+            skip_reason[i] = "waiting_for_motion"
         if not est.started and sol.solved[i]:
-            speed = float(np.linalg.norm(sol.v_ecef_mps[i])) if np.all(np.isfinite(sol.v_ecef_mps[i])) else np.inf
-            if speed < config.align_speed_mps:
+            speed = float(np.linalg.norm(v_i)) if np.all(np.isfinite(v_i)) else np.inf
+            if speed < max(config.align_speed_mps, 2 * v_sigma):
                 static_since = t if static_since is None else static_since
             else:
                 static_since = None
@@ -353,20 +416,77 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     final = est.finish()
     wall_s = time.perf_counter() - t_start
     timings = {"spp_s": t_spp, "gate_s": gate_s, "cpu_s": time.process_time() - cpu_start}
-    return _assemble(gate, obs, sol, cand, est, final, k_of_epoch, keep_all, p_nlos, sigma_pred, sigma_used,
-                     el_all, az_all, pr_corr_all, wall_s, timings)
+    result = _assemble(gate, obs, sol, cand, est, final, k_of_epoch, keep_all, p_nlos, sigma_pred, sigma_used,
+                       el_all, az_all, pr_corr_all, wall_s, timings)
+    return _with_status(result, est, k_of_epoch, n_factors, skip_reason, copy_of, restarts)
 
 
-def _ready(est: FgoEstimator, sol: SppSolution, i: int, cfg: FgoConfig, static_since: float | None) -> bool:
+def _difference_velocity(sol: SppSolution) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Velocity (E, 3) ECEF m/s from single-point positions ~``_FD_BASELINE_S`` apart, and its
+    sigma (E,) m/s (√2·σ_p / Δt); NaN where no earlier fix lies 5-10 s back. Only for logs
+    without Doppler velocities: the smoother's start with an IMU needs a heading."""
+    n = sol.t_gps_s.shape[0]
+    v = np.full((n, 3), np.nan)
+    sig = np.full(n, np.nan)
+    solved = np.flatnonzero(sol.solved)
+    if solved.size < 2:
+        return v, sig
+    ts = sol.t_gps_s[solved]
+    j = np.searchsorted(ts, sol.t_gps_s - _FD_BASELINE_S, side="right") - 1
+    ok = sol.solved & (j >= 0)
+    jj = solved[np.clip(j, 0, None)]
+    dt = sol.t_gps_s - sol.t_gps_s[jj]
+    ok &= (dt >= _FD_BASELINE_S) & (dt <= 2 * _FD_BASELINE_S)
+    v[ok] = (sol.p_ecef_m[ok] - sol.p_ecef_m[jj[ok]]) / dt[ok, None]
+    sig[ok] = math.sqrt(2.0) * _SPP_POSITION_SIGMA_M / dt[ok]
+    return v, sig
+
+
+def _start_velocity(sol: SppSolution, v_fd: NDArray, v_fd_sigma: NDArray, i: int) -> tuple[NDArray, float]:
+    """The epoch's single-point velocity (sigma 0: the configured prior), else the
+    position-difference one with its sigma (NaN velocity if neither)."""
+    v = sol.v_ecef_mps[i]
+    if np.all(np.isfinite(v)):
+        return v, 0.0
+    if np.isfinite(v_fd_sigma[i]):
+        return v_fd[i], float(v_fd_sigma[i])
+    return v, 0.0
+
+
+def _ready(est: FgoEstimator, v: NDArray, v_sigma: float, t: float, cfg: FgoConfig, static_since: float | None) -> bool:
     """Start the smoother now? Without an IMU: at the first fix. With one: once moving
-    (yaw from the velocity), or after ``max_static_wait_s`` at rest."""
+    (yaw from the velocity ``v``, ECEF m/s, clearly above its noise ``v_sigma``), or after
+    ``max_static_wait_s`` at rest."""
     if not est.has_imu:
         return True
-    v = sol.v_ecef_mps[i]
-    if np.all(np.isfinite(v)) and np.linalg.norm(v) >= cfg.align_speed_mps:
+    if np.all(np.isfinite(v)) and np.linalg.norm(v) >= max(cfg.align_speed_mps, 2 * v_sigma):
         return True
-    t = float(sol.t_gps_s[i])
     return static_since is not None and t - static_since >= cfg.max_static_wait_s
+
+
+def _with_status(result: RunResult, est: FgoEstimator, k_of_epoch: NDArray, n_factors: NDArray,
+                 skip_reason: NDArray, copy_of: NDArray, restarts: int) -> RunResult:
+    """The per-epoch status (see :data:`EPOCH_STATUS`); duplicated epochs copy their twin."""
+    from dataclasses import replace
+
+    status = result.source.astype("<U9")
+    fgo = result.source == "fgo"
+    status[fgo & (n_factors == 0)] = "predicted"
+    for i in np.flatnonzero(fgo).tolist():
+        why = est.segment_starts.get(int(k_of_epoch[i]))
+        if why in ("reset", "restart"):
+            status[i] = why
+    dup = np.flatnonzero(copy_of >= 0)
+    per_epoch = {}
+    if dup.size:
+        src = copy_of[dup]
+        for name in ("p_ecef_m", "p_body_ecef_m", "p_online_ecef_m", "p_online_body_ecef_m", "v_ecef_mps", "clk_m",
+                     "drift_mps", "source"):
+            a = getattr(result, name).copy()
+            a[dup] = a[src]
+            per_epoch[name] = a
+        status[dup] = "duplicate"
+    return replace(result, **per_epoch, status=status, skip_reason=skip_reason, restarts=restarts)
 
 
 def _epoch_observations(ge: GateEpoch, keep: NDArray, usable: NDArray, sigma: NDArray, cand: _Candidates,

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from enum import Enum
 
 import gtsam
@@ -54,6 +54,7 @@ from fgo.factors import (
 from fgo.keys import CLOCK_SYMBOLS, STATE_SYMBOLS, ZERO_BIAS_KEY, ZERO_CLOCK_KEY, EpochKeys
 from fgo.noise import ClockNoise, ImuNoise, MotionNoise, ObservationNoise
 from gate.base import PredictedState, PredictionSource
+from gnss_io.corrections import geometric_range_m
 from gnss_io.errors import FgoError
 from gnss_io.types import SPEED_OF_LIGHT_MPS, ImuSamples, OdometrySamples
 
@@ -134,6 +135,10 @@ class FgoConfig:
     roll/pitch, rad). align_speed_mps : with an IMU the smoother starts once the single-point
     speed reaches this (yaw from the velocity direction), or after ``max_static_wait_s`` at
     rest (yaw then unknown). level_sigma_rad : without IMU the body is kept level this tightly.
+    max_prediction_s : an epoch without any GNSS factor is carried by the motion model alone;
+    once no GNSS factor has been added for longer than this the smoother stops, and restarts
+    from the next single-point fix (a MEMS IMU's prediction error grows as ½·b·t², ~20 m
+    after 30 s with a 0.05 m/s² bias; the constant-velocity model's similarly with a turn).
     """
 
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
@@ -153,6 +158,7 @@ class FgoConfig:
     align_speed_mps: float = 1.0
     max_static_wait_s: float = 30.0
     level_sigma_rad: float = 0.05
+    max_prediction_s: float = 30.0
 
 
 @dataclass(frozen=True)
@@ -207,6 +213,35 @@ class EpochObservations:
     sat_clk_drift_sps: NDArray[np.float64]
     doppler_sigma_mps: NDArray[np.float64]
     spp_clk_m: NDArray[np.float64]
+
+    @property
+    def n_factors(self) -> int:
+        """Pseudorange plus Doppler rows (the GNSS factors the epoch adds, Doppler permitting)."""
+        return int(self.pr_corrected_m.shape[0] + self.doppler_hz.shape[0])
+
+    def without_gnss(self) -> "EpochObservations":
+        """The same epoch with no pseudorange or Doppler row (a restart on priors alone)."""
+        return EpochObservations(**{f.name: getattr(self, f.name) if f.name == "spp_clk_m" else getattr(self, f.name)[:0]
+                                    for f in fields(self)})
+
+    def finite(self) -> "EpochObservations":
+        """Only rows whose every input is finite and whose sigma is positive.
+
+        A NaN measurement, satellite state or sigma turns into NaN in the linear system and
+        GTSAM reports it as an "indeterminate linear system" on a neighbouring key; such rows
+        carry no information, so they are dropped here (a no-op on clean data).
+        """
+        pr_ok = (np.isfinite(self.pr_corrected_m) & np.isfinite(self.pr_sigma_m) & (self.pr_sigma_m > 0)
+                 & np.isfinite(self.sat_p_ecef_m).all(axis=1))
+        d_ok = (np.isfinite(self.doppler_hz) & np.isfinite(self.wavelength_m) & np.isfinite(self.doppler_sigma_mps)
+                & (self.doppler_sigma_mps > 0) & np.isfinite(self.doppler_sat_p_ecef_m).all(axis=1)
+                & np.isfinite(self.sat_v_ecef_mps).all(axis=1) & np.isfinite(self.sat_clk_drift_sps))
+        if pr_ok.all() and d_ok.all():
+            return self
+        pr_names = ("clock_system", "pr_corrected_m", "pr_sigma_m", "sat_p_ecef_m")
+        return EpochObservations(**{
+            f.name: getattr(self, f.name) if f.name == "spp_clk_m"
+            else getattr(self, f.name)[pr_ok if f.name in pr_names else d_ok] for f in fields(self)})
 
 
 # --------------------------------------------------------------------------- engine
@@ -407,7 +442,10 @@ class IflEngine(FixedLagEngine):
             self.batch_values.insert(values)
 
     def state(self, keys: EpochKeys, t_gps_s: float, with_bias: bool) -> EpochState:
-        return _read_state(self._ifl, keys, t_gps_s, with_bias, self.systems)
+        try:
+            return _read_state(self._ifl, keys, t_gps_s, with_bias, self.systems)
+        except (RuntimeError, IndexError, ValueError) as err:
+            raise SmootherFailure(f"reading epoch {keys.k} from the smoother failed: {_gtsam_message(err)}") from None
 
 
 # --------------------------------------------------------------------------- estimator
@@ -473,6 +511,11 @@ class FgoEstimator:
         self.epoch_time: dict[int, float] = {}
         self.resets = 0
         self.clock_jumps = 0
+        #: smoother epoch k -> why a segment began there: "start", "reset" (GTSAM failure,
+        #: restarted from the prediction) or "restart" (after an outage, from a fix).
+        self.segment_starts: dict[int, str] = {}
+        self._jump_t: float | None = None   # epoch time of the detected clock jump
+        self._checked_t: float | None = None  # epoch time whose clock was checked for a jump
         self._all_segments: list[_Segment] = []
 
     def prepare(self, epoch_times_s: NDArray) -> None:
@@ -495,19 +538,31 @@ class FgoEstimator:
         return self.imu is not None
 
     @property
+    def yaw_rad(self) -> float | None:
+        """Heading of the latest estimate (rad, ENU, from east), None before the first start."""
+        return None if self._last is None else float(self._last.pose.rotation().yaw())
+
+    @property
     def last_k(self) -> int:
         """Smoother epoch number of the latest start()/step()."""
         return self._k
 
     # ------------------------------------------------------------------ start
     def start(self, t_gps_s: float, p_ecef_m: NDArray, v_ecef_mps: NDArray, clk_m: NDArray, drift_mps: float,
-              obs: EpochObservations, *, frame: NavFrame | None = None, yaw_rad: float | None = None) -> EpochState:
+              obs: EpochObservations, *, frame: NavFrame | None = None, yaw_rad: float | None = None,
+              velocity_sigma_mps: float | None = None, reason: str = "start") -> EpochState:
         """First epoch: priors from a single-point fix (antenna ``p_ecef_m``, ``v_ecef_mps``,
         clocks ``clk_m`` (S,) and drift in metres) plus the epoch's pseudoranges.
 
         ``yaw_rad`` (heading of body x, ENU, counter-clockwise from east) defaults to the
         direction of ``v_ecef_mps`` when it is fast enough, else unknown (σ = π).
+        ``velocity_sigma_mps`` overrides the velocity prior sigma (e.g. a velocity from
+        position differences); the yaw prior then widens to match (σ_v / speed).
+        ``reason`` is recorded in :attr:`segment_starts` (``"restart"`` after an outage).
+        A smoother still running is closed first.
         """
+        if self._segment is not None:
+            self.stop()
         cfg = self.config
         if self.frame is None:
             self.frame = frame if frame is not None else NavFrame.at(p_ecef_m)
@@ -522,8 +577,11 @@ class FgoEstimator:
                 roll, pitch = level_attitude_rad(self.imu.f_body_mps2[sel].mean(axis=0))
         yaw_sigma = cfg.init_yaw_sigma_rad
         if yaw_rad is None:
-            if v_nav is not None and np.hypot(v_nav[0], v_nav[1]) >= cfg.align_speed_mps:
+            speed = float(np.hypot(v_nav[0], v_nav[1])) if v_nav is not None else 0.0
+            if speed >= cfg.align_speed_mps:
                 yaw_rad = float(np.arctan2(v_nav[1], v_nav[0]))
+                if velocity_sigma_mps is not None:
+                    yaw_sigma = max(yaw_sigma, min(math.atan2(velocity_sigma_mps, speed), math.pi))
             else:
                 yaw_rad, yaw_sigma = 0.0, math.pi
         R = gtsam.Rot3.Ypr(yaw_rad, pitch, roll)
@@ -531,13 +589,46 @@ class FgoEstimator:
         pose = gtsam.Pose3(R, p_body_nav)
         vel = v_nav if v_nav is not None else np.zeros(3)
         v_sigma = cfg.init_velocity_sigma_mps if v_nav is not None else cfg.init_velocity_unknown_sigma_mps
+        if v_nav is not None and velocity_sigma_mps is not None:
+            v_sigma = float(velocity_sigma_mps)
         clk_known = np.isfinite(clk_m)
         fill = float(np.nanmean(clk_m)) if clk_known.any() else 0.0
         clk_s = np.where(clk_known, clk_m, fill) / C
         drift_sps = float(drift_mps) / C if np.isfinite(drift_mps) else 0.0
         bias = gtsam.imuBias.ConstantBias() if self.imu is not None else None
         state = EpochState(t_gps_s, pose, vel, bias, clk_s, drift_sps)
-        return self._begin_segment(state, obs, yaw_sigma, v_sigma, clk_known)
+        return self._begin_checked(state, obs, yaw_sigma, v_sigma, clk_known, reason)
+
+    def stop(self) -> None:
+        """End the current smoother segment (its estimates are kept); :meth:`start` begins
+        the next one. Used when an outage outlasts ``FgoConfig.max_prediction_s``."""
+        try:
+            self.flush()
+        except SmootherFailure as err:
+            logger.warning("%s; keeping predictions for the last epochs", err)
+            for k, st, _keys in self._pending.states:
+                self.online.setdefault(k, st)
+        self._pending = _Pending()
+        self._close_segment()
+
+    def _begin_checked(self, state: EpochState, obs: EpochObservations, yaw_sigma: float, v_sigma: float,
+                       clk_known: NDArray[np.bool_], reason: str) -> EpochState:
+        """:meth:`_begin_segment`, retried on priors alone if GTSAM fails on the epoch's
+        observations (a prior-only start is well posed). If even that fails the estimator
+        stays stopped at the given state; the run starts again at the next fix."""
+        for attempt in (obs.finite(), obs.without_gnss()):
+            try:
+                est = self._begin_segment(state, attempt, yaw_sigma, v_sigma, clk_known)
+            except SmootherFailure as err:
+                logger.warning("%s; starting the smoother again without this epoch's observations", err)
+                self._pending = _Pending()
+                self._segment = None
+                continue
+            self.segment_starts[self._k] = reason
+            return est
+        self.online.setdefault(self._k, state)
+        self._last = state
+        return state
 
     def _begin_segment(self, state: EpochState, obs: EpochObservations, yaw_sigma: float, v_sigma: float,
                        clk_known: NDArray[np.bool_]) -> EpochState:
@@ -639,7 +730,7 @@ class FgoEstimator:
         epoch from ``pred`` (counted in :attr:`resets`).
         """
         try:
-            return self._step(pred, obs)
+            return self._step(pred, obs.finite())
         except SmootherFailure as err:
             self.resets += 1
             log = logger.warning if self.resets <= 3 else logger.debug
@@ -647,10 +738,51 @@ class FgoEstimator:
                 " (further restarts are logged at debug level)" if self.resets == 3 else "")
             for k, st, _keys in self._pending.states:
                 self.online.setdefault(k, st)
+            self._pending = _Pending()
             self._close_segment()
             clk_known = np.ones(len(self.systems), dtype=bool)
-            return self._begin_segment(pred, obs, self.config.init_yaw_sigma_rad, self.config.init_velocity_sigma_mps,
-                                       clk_known)
+            return self._begin_checked(pred, obs, self.config.init_yaw_sigma_rad, self.config.init_velocity_sigma_mps,
+                                       clk_known, "reset")
+
+    def check_clock_jump(self, pred: EpochState, clock_system: NDArray, pr_corrected_m: NDArray,
+                         sat_p_ecef_m: NDArray, spp_clk_m: NDArray) -> EpochState:
+        """Detect a receiver clock jump at ``pred.t_gps_s`` and re-initialise the clocks.
+
+        The offset per constellation is the single-point clock minus the predicted one where
+        the epoch has a fix, else the median pseudorange residual at the predicted state
+        (common to all satellites of a jump, robust to a few NLOS ones). If any offset
+        exceeds ``ClockNoise.jump_threshold_s`` (10 µs = 3 km: far beyond position or
+        multipath errors, far below a 1 ms step) the epoch is a jump: every clock moves by its
+        offset (constellations without one by the median of the others, a jump being common
+        to the receiver), :meth:`step` drops the clock continuity for this epoch and the
+        counter :attr:`clock_jumps` increases. Returns ``pred`` or the corrected prediction.
+        Call it before the gate sees the prediction (else a jump looks like every satellite
+        being wrong); :meth:`step` calls it itself if it was not called for this epoch.
+        """
+        t = pred.t_gps_s
+        self._checked_t = t
+        with np.errstate(invalid="ignore"):
+            offset = np.asarray(spp_clk_m, dtype=np.float64) / C - pred.clk_s
+        clock_system = np.asarray(clock_system)
+        if clock_system.size and not np.all(np.isfinite(offset)):
+            p_ant = self.antenna_ecef(pred)[0]
+            clk_of_row = np.zeros(clock_system.shape[0])
+            for j, s in enumerate(self.systems):
+                clk_of_row[clock_system == s] = pred.clk_s[j]
+            with np.errstate(invalid="ignore"):
+                res_s = (np.asarray(pr_corrected_m) - geometric_range_m(sat_p_ecef_m, p_ant)) / C - clk_of_row
+            for j, s in enumerate(self.systems):
+                sel = (clock_system == s) & np.isfinite(res_s)
+                if not np.isfinite(offset[j]) and sel.any():
+                    offset[j] = float(np.median(res_s[sel]))
+        known = np.isfinite(offset)
+        if not known.any() or float(np.max(np.abs(offset[known]))) <= self.config.clock.jump_threshold_s:
+            return pred
+        offset = np.where(known, offset, float(np.median(offset[known])))
+        self.clock_jumps += 1
+        self._jump_t = t
+        logger.info("receiver clock jump at t = %.3f (%.3g s)", t, float(np.max(np.abs(offset))))
+        return EpochState(t, pred.pose, pred.v_nav_mps, pred.bias, pred.clk_s + offset, pred.drift_sps)
 
     def flush(self) -> None:
         """Run the smoother on epochs collected since the last update (if any)."""
@@ -693,15 +825,10 @@ class FgoEstimator:
         if dt <= 0:
             raise FgoError(f"epoch times must increase (t = {t:.3f} after {last.t_gps_s:.3f})")
 
-        # Receiver clock jump: the single-point clock leaves the drift prediction by far.
-        spp_clk_s = obs.spp_clk_m / C
-        gap = np.abs(spp_clk_s - pred.clk_s)
-        jump = bool(np.any(np.isfinite(gap) & (gap > cfg.clock.jump_threshold_s)))
-        if jump:
-            self.clock_jumps += 1
-            logger.info("receiver clock jump at t = %.3f (%.3g s)", t, float(np.nanmax(gap)))
-            clk_init = np.where(np.isfinite(spp_clk_s), spp_clk_s, pred.clk_s)
-            pred = EpochState(t, pred.pose, pred.v_nav_mps, pred.bias, clk_init, pred.drift_sps)
+        # Receiver clock jump (see check_clock_jump): clocks re-initialised, continuity dropped.
+        if self._checked_t != t:
+            pred = self.check_clock_jump(pred, obs.clock_system, obs.pr_corrected_m, obs.sat_p_ecef_m, obs.spp_clk_m)
+        jump = self._jump_t == t
 
         # Doubles go in by keyword: pybind then rejects the ~45 other overloads of insert
         # by name, 3x faster than by trying to convert the value to each type.
@@ -729,6 +856,13 @@ class FgoEstimator:
         lin.insert(values)
         for f in clock_dynamics_factors(prev, keys, self.systems, dt, cfg.clock, lin, bias_continuity=not jump):
             graph.add(f)
+        if jump:
+            # The re-initialised clocks get a prior (the offset estimate is good to the
+            # prediction's range error, far inside 1 µs = 300 m): a constellation without
+            # observations at this epoch would otherwise have no factor tying its new clock.
+            for j, s in enumerate(self.systems):
+                graph.add(gtsam.PriorFactorDouble(keys.clock(s), float(pred.clk_s[j]),
+                                                  gtsam.noiseModel.Isotropic.Sigma(1, cfg.clock.bias_prior_s)))
         self._prev_values = values
         self._add_gnss(graph, values, new_keys, keys, pred, obs)
         self._pending_pim = None
@@ -776,8 +910,9 @@ class FgoEstimator:
             if k not in self.smoothed:
                 try:
                     self.smoothed[k] = seg.engine.state(EpochKeys(k), self.epoch_time[k], self.imu is not None)
-                except RuntimeError:
-                    self.smoothed[k] = self.online[k]
+                except (SmootherFailure, RuntimeError):
+                    if k in self.online:
+                        self.smoothed[k] = self.online[k]
         self._segment = None
 
     def finish(self) -> dict[int, EpochState]:
@@ -797,14 +932,19 @@ class FgoEstimator:
         out = dict(self.smoothed)
         for seg in self._all_segments:
             eng = seg.engine
-            ks = [k for k in out if k >= seg.first_k and (k < self._next_first(seg))]
+            ks = [k for k in out if k >= seg.first_k and (k < self._next_first(seg))
+                  and eng.batch_values.exists(EpochKeys(k).pose)]
             if not ks:
                 continue
             # Start from the smoothed states (the initial guesses for everything else).
             initial = gtsam.Values(eng.batch_values)
             for k in ks:
                 self._update_state(initial, EpochKeys(k), out[k])
-            result = eng.solve_batch(initial)
+            try:
+                result = eng.solve_batch(initial)
+            except SmootherFailure as err:
+                logger.warning("%s; keeping the fixed-lag estimates of epochs %d-%d", err, ks[0], ks[-1])
+                continue
             for k in ks:
                 out[k] = self._read_state(result, EpochKeys(k), out[k].t_gps_s)
         return out

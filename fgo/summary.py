@@ -29,6 +29,8 @@ __all__ = [
     "truth_point",
     "run_errors_m",
     "summarize",
+    "EpochCounts",
+    "epoch_counts",
     "write_outputs",
     "OUTPUT_FILES",
 ]
@@ -104,17 +106,68 @@ def run_errors_m(result: RunResult, log: GnssLog) -> tuple[NDArray[np.float64], 
             horizontal_errors_m(result.t_gps_s, p_online, log.truth))
 
 
+@dataclass(frozen=True)
+class EpochCounts:
+    """What happened to the epochs of a run (``summary.json``; docs/fgo.md, "Hard data").
+
+    epochs_fgo / epochs_predicted / epochs_reset / epochs_restart / epochs_spp /
+    epochs_duplicate / epochs_none : epochs per ``status`` (fgo.run.EPOCH_STATUS); they add
+    up to the number of epochs. epochs_fgo_any : all epochs with a smoother state (fgo +
+    predicted + reset + restart). epochs_predicted_why : predicted epochs by cause,
+    ``no_satellites`` (no usable observation) or ``all_excluded`` (the gate or the elevation
+    mask removed every one). epochs_skipped : epochs without a smoother state by reason
+    (fgo.run.SKIP_REASONS; single-point rows before the smoother started count as
+    ``waiting_for_motion`` or not at all when they started it). smoother_resets : GTSAM
+    failures recovered locally (restart from the prediction). restarts_after_outage :
+    restarts from a fix after more than ``max_prediction_s`` without GNSS factors.
+    clock_jumps : receiver clock jumps detected (clocks re-initialised).
+    """
+
+    epochs_fgo: int
+    epochs_predicted: int
+    epochs_reset: int
+    epochs_restart: int
+    epochs_spp: int
+    epochs_duplicate: int
+    epochs_none: int
+    epochs_fgo_any: int
+    epochs_predicted_why: dict[str, int]
+    epochs_skipped: dict[str, int]
+    smoother_resets: int
+    restarts_after_outage: int
+    clock_jumps: int
+
+
+def epoch_counts(result: RunResult) -> EpochCounts:
+    """Counts of :class:`EpochCounts` from a run's per-epoch ``status`` and ``skip_reason``."""
+    status = result.status if result.status is not None else result.source
+    n = {s: int(np.sum(status == s)) for s in ("fgo", "predicted", "reset", "restart", "spp", "duplicate", "none")}
+    pred = status == "predicted"
+    why = {"no_satellites": int(np.sum(pred & (result.n_candidates == 0))),
+           "all_excluded": int(np.sum(pred & (result.n_candidates > 0)))}
+    skipped: dict[str, int] = {}
+    if result.skip_reason is not None:
+        reasons, c = np.unique(result.skip_reason[result.skip_reason != ""], return_counts=True)
+        skipped = {str(r): int(k) for r, k in zip(reasons, c)}
+    return EpochCounts(
+        epochs_fgo=n["fgo"], epochs_predicted=n["predicted"], epochs_reset=n["reset"], epochs_restart=n["restart"],
+        epochs_spp=n["spp"], epochs_duplicate=n["duplicate"], epochs_none=n["none"],
+        epochs_fgo_any=n["fgo"] + n["predicted"] + n["reset"] + n["restart"],
+        epochs_predicted_why=why, epochs_skipped=skipped, smoother_resets=int(result.resets),
+        restarts_after_outage=int(result.restarts), clock_jumps=int(result.clock_jumps))
+
+
 def summarize(result: RunResult, log: GnssLog, *, log_path: str = "", settings: dict[str, Any] | None = None
               ) -> dict[str, Any]:
     """The ``summary.json`` content (keys in docs/fgo.md)."""
     wall = result.wall_s
     n_obs = int(result.keep.size)
+    counts = epoch_counts(result)
     summary: dict[str, Any] = {
         "gate": result.gate,
         "log": log_path,
         "epochs": result.n_epochs,
-        "epochs_fgo": int(np.sum(result.source == "fgo")),
-        "epochs_spp": int(np.sum(result.source == "spp")),
+        **asdict(counts),
         "duration_s": result.duration_s,
         "wall_s": wall,
         "epochs_per_s": result.n_epochs / wall if wall > 0 else float("inf"),
@@ -123,7 +176,6 @@ def summarize(result: RunResult, log: GnssLog, *, log_path: str = "", settings: 
         "n_kept": int(result.keep.sum()),
         "n_excluded": int(n_obs - result.keep.sum()),
         "resets": result.resets,
-        "clock_jumps": result.clock_jumps,
         "systems": list(result.systems),
         "timings_s": dict(result.timings_s),
     }
@@ -151,6 +203,7 @@ def write_outputs(out_dir: Path, result: RunResult, log: GnssLog, summary: dict[
     v_enu = _ecef_to_enu_vectors(result.v_ecef_mps, result.p_ecef_m)
     extra: dict[str, NDArray] = {
         "source": result.source,
+        "status": result.status if result.status is not None else result.source,
         "x_body_ecef_m": result.p_body_ecef_m[:, 0], "y_body_ecef_m": result.p_body_ecef_m[:, 1],
         "z_body_ecef_m": result.p_body_ecef_m[:, 2],
         "ve_mps": v_enu[:, 0], "vn_mps": v_enu[:, 1], "vu_mps": v_enu[:, 2],
