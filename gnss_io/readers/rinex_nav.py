@@ -403,15 +403,15 @@ def _fields(block: list[str], first_col: int, cont_col: int, n_fields: int, n_li
             if line[:cont_col].strip():
                 return None
             start, n = cont_col, 4
-        for j in range(n):
-            text = line[start + j * _FIELD:start + (j + 1) * _FIELD].strip()
-            if not text:
-                values.append(math.nan)
-                continue
+        line = line.replace("D", "E").replace("d", "e")  # Fortran exponents, once per line
+        for a in range(start, start + n * _FIELD, _FIELD):
+            text = line[a:a + _FIELD]
             try:
-                values.append(float(text.replace("D", "E").replace("d", "e")))
+                values.append(float(text))  # float() ignores the padding blanks itself
             except ValueError:
-                return None
+                if text.strip():
+                    return None
+                values.append(math.nan)  # blank (or past the end of a cut line)
     values = values[:n_fields]
     values += [math.nan] * (n_fields - len(values))
     return values
