@@ -35,7 +35,7 @@ _CONVERT_EXAMPLES = """examples:
 
   # static u-blox F9P in Hong Kong (RINEX 3.02): the surveyed point is the reference for every epoch
   H=../shared/data/hk_tst_static_2020
-  fgo-convert rinex $H/2020_06_03_TST_03.obs $H/hksc155d.20n $H/hksc155d.20g $H/hksc155d.20l \
+  fgo-convert rinex $H/2020_06_03_TST_03.obs $H/hksc155d.20n $H/hksc155d.20g $H/hksc155d.20l \\
       --truth-static 22.299915404,114.177707462,4.89 -o hk.mcap
   # (or --truth $H/groundTruth_TST.csv: headerless tow,tow,lat,lon,h, the week from the observations;
   #  it covers only 157 s of the 986 s)
