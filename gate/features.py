@@ -329,15 +329,13 @@ def candidate_rows(solved_obs: NDArray, sat_valid: NDArray, pr_corrected_m: NDAr
 
 def features_from_log(log: GnssLog, config: FeatureConfig = FeatureConfig(), *, name: str = "log") -> FeatureSet:
     """Single-point solution of every epoch, then the sequences of every candidate observation."""
-    from gnss_io.orbits import EphemerisTable
+    from gnss_io.precise import orbit_source
     from gnss_io.spp import SppConfig, solve_spp
 
     obs = log.obs
     if obs.n_obs == 0:
         raise InputError(f"{name}: no GNSS observations")
-    if not log.ephemerides:
-        raise InputError(f"{name}: no ephemerides (topic /gnss/ephemeris is empty)")
-    sol = solve_spp(obs, EphemerisTable.from_records(log.ephemerides), log.iono,
+    sol = solve_spp(obs, orbit_source(log, name=name), log.iono,
                     SppConfig(elevation_mask_deg=config.elevation_mask_deg))
     ep = obs.epoch_index
     cand = candidate_rows(sol.solved[ep], sol.sat_valid, sol.pr_corrected_m, sol.el_rad, config.elevation_mask_deg)
@@ -384,7 +382,7 @@ def log_features(path: Path, config: FeatureConfig = FeatureConfig(), *, cache_d
     ``cache_dir`` defaults to :func:`default_cache_dir`. ``require_labels`` raises
     :class:`InputError` for a log without ``/labels/nlos``.
     """
-    from gnss_io.log import read_log
+    from gnss_io.log import SATELLITE_TOPICS, read_log
 
     path = Path(path)
     if not path.is_file():
@@ -405,7 +403,7 @@ def log_features(path: Path, config: FeatureConfig = FeatureConfig(), *, cache_d
             return FeatureSet(**cols, source=np.zeros(n, np.int64), sources=(str(path),), config=config)
         except (OSError, KeyError, ValueError) as err:
             logger.warning("%s: unreadable feature cache %s (%s); extracting again", path, cache_file, err)
-    log = read_log(path, topics=("obs", "ephemeris", "iono", "labels"))
+    log = read_log(path, topics=("obs", *SATELLITE_TOPICS, "labels"))
     has_labels = log.labels is not None and len(log.labels) > 0
     if require_labels and not has_labels:
         raise InputError(f"{path}: log has no NLOS labels (/labels/nlos)")
@@ -507,11 +505,11 @@ def gate_epochs(log: GnssLog, config: FeatureConfig = FeatureConfig()) -> list:
     from the single-point solution (for benchmarks and tests of the per-epoch path; the
     smoother itself builds its own)."""
     from gate.base import GateEpoch
-    from gnss_io.orbits import EphemerisTable
+    from gnss_io.precise import orbit_source
     from gnss_io.spp import SppConfig, solve_spp
 
     obs = log.obs
-    sol = solve_spp(obs, EphemerisTable.from_records(log.ephemerides), log.iono,
+    sol = solve_spp(obs, orbit_source(log), log.iono,
                     SppConfig(elevation_mask_deg=config.elevation_mask_deg))
     ep = obs.epoch_index
     cand = candidate_rows(sol.solved[ep], sol.sat_valid, sol.pr_corrected_m, sol.el_rad, config.elevation_mask_deg)

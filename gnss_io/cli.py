@@ -43,6 +43,12 @@ _CONVERT_EXAMPLES = """examples:
   # any other delimited reference: name its columns
   fgo-convert rinex ... --truth ref.txt --truth-columns tow=0,lat=1,lon=2,h=3 --truth-delimiter ';'
 
+  # precise orbits instead of (or next to) broadcast ones: SP3 (+ RINEX clock files, optional);
+  # navigation files are then optional and serve the ionosphere, GLONASS channels, group delays
+  fgo-convert rinex $D/Berlin_Potsdamer_Platz.obs --sp3 $D/gbm19001.sp3 -o berlin_sp3.mcap
+  fgo-convert rinex $D/Berlin_Potsdamer_Platz.obs $D/brdc1580.16n $D/brdc1580.16g --sp3 $D/gbm19001.sp3 \
+      [--clk igs19001.clk] -o berlin_sp3_iono.mcap
+
   # smartLoc RXM-RAWX table with NLOS labels
   fgo-convert smartloc $D/nlos_labels_rxm_rawx_first60s.csv --nav $D/brdc1580.16n --nav $D/brdc1580.16g -o labels.mcap
 """
@@ -88,6 +94,14 @@ def _add_side_options(p: argparse.ArgumentParser) -> None:
                    help="IMU roll,pitch,yaw (deg) relative to a forward-right-down body (rtklibexplorer convention)")
     p.add_argument("--lever", default="0,0,0", metavar="X,Y,Z",
                    help="antenna position relative to the IMU in the forward-left-up body frame, metres")
+    p.add_argument("--sp3", type=Path, nargs="+", action="extend", default=[], metavar="FILE",
+                   help="precise orbits and clocks (SP3-a/b/c/d, GPS time; several files are merged): the "
+                        "satellite source for the satellites they cover, broadcast records for the rest; "
+                        "centre-of-mass positions (no antenna offset applied), IGS clocks + relativity + "
+                        "broadcast group delay (if the log has broadcast records)")
+    p.add_argument("--clk", type=Path, nargs="+", action="extend", default=[], metavar="FILE",
+                   help="RINEX clock files (30 s / 5 s satellite clocks, AS records); preferred over the SP3 "
+                        "clocks where they cover a satellite (needs --sp3)")
     p.add_argument("-v", "--verbose", action="store_true")
     p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
 
@@ -101,7 +115,9 @@ def build_convert_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("rinex", help="RINEX 2.11/3.x observation + navigation files",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
     r.add_argument("obs", type=Path, help="RINEX observation file")
-    r.add_argument("nav", type=Path, nargs="+", help="RINEX navigation file(s): GPS .n, GLONASS .g, mixed .rnx")
+    r.add_argument("nav", type=Path, nargs="*",
+                   help="RINEX navigation file(s): GPS .n, GLONASS .g, mixed .rnx (optional with --sp3; "
+                        "give them before the options)")
     _add_side_options(r)
     u = sub.add_parser("ubx", help="u-blox UBX stream (RXM-RAWX + RXM-SFRBX)",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
@@ -114,8 +130,8 @@ def build_convert_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("smartloc", help="smartLoc RXM-RAWX CSV with NLOS labels and reference",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
     s.add_argument("table", type=Path, help="smartLoc ;-separated RXM-RAWX table")
-    s.add_argument("--nav", type=Path, action="append", default=[], required=True,
-                   help="RINEX navigation file (repeatable)")
+    s.add_argument("--nav", type=Path, action="append", default=[],
+                   help="RINEX navigation file (repeatable; required unless --sp3 is given)")
     _add_side_options(s)
     return parser
 
@@ -149,7 +165,8 @@ def _side_inputs(args: argparse.Namespace):
                       truth_columns=truth_columns, truth_static_llh=truth_static, imu=args.imu, imu_format=fmt,
                       imu_rpy_deg=parse_triplet(args.imu_rpy_deg, "--imu-rpy-deg"),
                       lever_body_m=parse_triplet(args.lever, "--lever"), odometry=args.odometry,
-                      odometry_time_offset_s=args.odometry_time_offset)
+                      odometry_time_offset_s=args.odometry_time_offset, sp3=tuple(args.sp3),
+                      clk=tuple(args.clk))
 
 
 def convert_main(argv: list[str] | None = None) -> int:
@@ -181,10 +198,10 @@ def convert_main(argv: list[str] | None = None) -> int:
             write_log(args.out, log, force=args.force)
         dt = time.perf_counter() - t0
         parts = [f"{log.obs.n_epochs} epochs", f"{log.obs.n_obs} observations", f"{len(log.ephemerides)} ephemerides"]
-        for name in ("truth", "imu", "odometry", "labels"):
+        for name in ("truth", "imu", "odometry", "labels", "precise_orbits", "precise_clocks"):
             item = getattr(log, name)
             if item is not None:
-                parts.append(f"{len(item)} {name}")
+                parts.append(f"{len(item)} {name.replace('_', ' ')}")
         console.print(f"wrote {args.out}: {', '.join(parts)} in {dt:.2f} s "
                       f"({log.obs.n_epochs / dt:.0f} epochs/s; reading {t_read:.2f} s)")
 
@@ -233,8 +250,8 @@ def spp_main(argv: list[str] | None = None) -> int:
         from rich.table import Table
 
         from evaluation.metrics import error_stats_m, horizontal_errors_m
-        from gnss_io.log import read_log
-        from gnss_io.orbits import EphemerisTable
+        from gnss_io.log import SATELLITE_TOPICS, read_log
+        from gnss_io.precise import orbit_source
         import numpy as np
 
         from gnss_io.products import OutputSet, write_columns_csv, write_json, write_trajectory_csv
@@ -249,14 +266,12 @@ def spp_main(argv: list[str] | None = None) -> int:
         out = outs.folder(args.out, ["trajectory.csv", "residuals.csv", "summary.json"])
         console = Console(stderr=True)
         t0 = time.perf_counter()
-        log = read_log(args.log, topics=("obs", "ephemeris", "iono", "truth"))
-        if not log.ephemerides:
-            raise InputError(f"{args.log}: log has no ephemerides")
+        log = read_log(args.log, topics=("obs", *SATELLITE_TOPICS, "truth"))
         read_s = time.perf_counter() - t0
         config = SppConfig(elevation_mask_deg=args.elevation_mask_deg, cn0_mask_dbhz=args.cn0_mask_dbhz,
                            systems=systems, use_ionosphere=not args.no_iono)
         t1 = time.perf_counter()
-        table = EphemerisTable.from_records(log.ephemerides)
+        table = orbit_source(log, name=args.log)
         sol = solve_spp(log.obs, table, log.iono, config)
         solve_s = time.perf_counter() - t1
         extra = {f"clk_{s}_m": sol.clk_m[:, j] for j, s in enumerate(sol.systems)}

@@ -41,6 +41,8 @@ class SideInputs:
     reference at every observation epoch (static receiver), instead of a ``truth`` file.
     imu_rpy_deg: IMU roll/pitch/yaw relative to a forward-right-down body; lever_body_m:
     antenna relative to the IMU in the (forward-left-up) body frame.
+    sp3 / clk: precise orbit (SP3) and clock (RINEX clock) files, stored in the log as the
+    satellite source (see :mod:`gnss_io.precise`); with ``sp3`` navigation files are optional.
     """
 
     truth: Path | None = None
@@ -55,6 +57,8 @@ class SideInputs:
     lever_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     odometry: Path | None = None
     odometry_time_offset_s: float | None = None
+    sp3: tuple[Path, ...] = ()
+    clk: tuple[Path, ...] = ()
 
 
 def glonass_slots(ephemerides) -> dict[str, int]:
@@ -63,10 +67,14 @@ def glonass_slots(ephemerides) -> dict[str, int]:
 
 
 def from_rinex(obs_path: Path, nav_paths: Sequence[Path], side: SideInputs = SideInputs()) -> GnssLog:
-    """RINEX observation file + navigation files (+ side inputs) -> log."""
-    if not nav_paths:
-        raise InputError("at least one RINEX navigation file is needed")
-    ephemerides, iono = read_rinex_nav(list(nav_paths))
+    """RINEX observation file + navigation files (+ side inputs) -> log.
+
+    With precise orbits (``side.sp3``) the navigation files are optional: they then serve the
+    ionosphere model, the GLONASS channels, the group delays and the satellites the SP3 lacks.
+    """
+    if not nav_paths and not side.sp3:
+        raise InputError("at least one RINEX navigation file is needed (or precise orbits: --sp3)")
+    ephemerides, iono = read_rinex_nav(list(nav_paths)) if nav_paths else ([], None)
     obs = read_rinex_obs(obs_path, glonass_slots=glonass_slots(ephemerides))
     info = LogInfo(source="rinex", source_files=tuple(str(Path(p).name) for p in [obs_path, *nav_paths]),
                    receiver=_rinex_receiver(obs_path), leap_seconds=-1)
@@ -90,8 +98,8 @@ def from_ubx(ubx_path: Path, nav_paths: Sequence[Path] = (), side: SideInputs = 
         extra, extra_iono = read_rinex_nav(list(nav_paths))
         ephemerides += list(extra)
         iono = iono or extra_iono
-    if not ephemerides:
-        raise InputError(f"{ubx_path}: no broadcast ephemerides in the stream; pass --nav files")
+    if not ephemerides and not side.sp3:
+        raise InputError(f"{ubx_path}: no broadcast ephemerides in the stream; pass --nav files (or --sp3)")
     info = LogInfo(source="ubx", source_files=tuple(str(Path(p).name) for p in [ubx_path, *nav_paths]),
                    receiver=ubx.receiver, leap_seconds=ubx.leap_seconds)
     log = GnssLog(obs=ubx.obs, ephemerides=tuple(ephemerides), iono=iono, info=info)
@@ -100,10 +108,10 @@ def from_ubx(ubx_path: Path, nav_paths: Sequence[Path] = (), side: SideInputs = 
 
 def from_smartloc(csv_path: Path, nav_paths: Sequence[Path], side: SideInputs = SideInputs()) -> GnssLog:
     """smartLoc RXM-RAWX table (observations, NLOS labels, reference) + navigation files -> log."""
-    if not nav_paths:
-        raise InputError("at least one navigation file (--nav) is needed")
+    if not nav_paths and not side.sp3:
+        raise InputError("at least one navigation file (--nav) is needed (or precise orbits: --sp3)")
     contents = read_smartloc(csv_path)
-    ephemerides, iono = read_rinex_nav(list(nav_paths))
+    ephemerides, iono = read_rinex_nav(list(nav_paths)) if nav_paths else ([], None)
     info = LogInfo(source="smartloc", source_files=tuple(str(Path(p).name) for p in [csv_path, *nav_paths]),
                    receiver="u-blox (smartLoc)", leap_seconds=contents.leap_seconds)
     log = GnssLog(obs=contents.obs, ephemerides=tuple(ephemerides), iono=iono, truth=contents.truth,
@@ -111,7 +119,48 @@ def from_smartloc(csv_path: Path, nav_paths: Sequence[Path], side: SideInputs = 
     return _attach_side(log, side)
 
 
+def _attach_precise(log: GnssLog, side: SideInputs) -> GnssLog:
+    """Precise orbits/clocks of ``side`` cropped to the observations (what interpolation needs)."""
+    if not side.sp3:
+        if side.clk:
+            raise InputError("--clk needs --sp3: a clock file gives clocks, the orbits come from SP3")
+        return log
+    from gnss_io.readers.clk import crop_clocks, read_clk_files
+    from gnss_io.readers.sp3 import crop_sp3, read_sp3_files
+
+    t0, t1 = float(log.obs.epoch_t_gps_s[0]), float(log.obs.epoch_t_gps_s[-1])
+    orbits = read_sp3_files(side.sp3)
+    names = ", ".join(Path(p).name for p in side.sp3)
+    _check_overlap(log, orbits.t_gps_s, Path(names), "precise orbit")
+    if orbits.t_gps_s[0] > t0 or orbits.t_gps_s[-1] < t1:
+        logger.warning("%s: precise orbits cover only part of the observations (GPS TOW %.0f-%.0f); "
+                       "epochs outside use broadcast records where the log has them", names,
+                       gps_week_tow(float(orbits.t_gps_s[0]))[1], gps_week_tow(float(orbits.t_gps_s[-1]))[1])
+    orbits = crop_sp3(orbits, t0, t1)
+    clocks = None
+    if side.clk:
+        clocks = read_clk_files(side.clk)
+        clk_names = ", ".join(Path(p).name for p in side.clk)
+        _check_overlap(log, clocks.t_gps_s, Path(clk_names), "precise clock")
+        clocks = crop_clocks(clocks, t0, t1)
+    if log.iono is None:
+        logger.warning("no broadcast ionosphere parameters (no navigation file with them): the log has no "
+                       "ionosphere model, single-frequency positions carry the full ionospheric delay")
+    if not log.ephemerides:
+        logger.warning("no broadcast records: group delays (TGD/BGD) are not applied to the precise clocks "
+                       "(up to ~2 m of range for GPS)")
+        if np.any(log.obs.system == "R") and not np.all(np.isfinite(log.obs.freq_hz[log.obs.system == "R"])):
+            logger.warning("no GLONASS channel numbers (they come with GLONASS navigation records): "
+                           "GLONASS carrier frequencies unknown, so their Doppler is not used")
+    files = log.info.source_files + tuple(Path(p).name for p in (*side.sp3, *side.clk))
+    logger.info("precise orbits: %d epochs x %d satellites%s", len(orbits), orbits.sat_id.size,
+                f"; clocks: {len(clocks)} epochs x {clocks.sat_id.size} satellites" if clocks is not None else "")
+    return replace(log, precise_orbits=orbits, precise_clocks=clocks,
+                   info=replace(log.info, source_files=files))
+
+
 def _attach_side(log: GnssLog, side: SideInputs) -> GnssLog:
+    log = _attach_precise(log, side)
     week = int(gps_week_tow(float(log.obs.epoch_t_gps_s[0]))[0])
     truth = log.truth
     if side.truth is not None:

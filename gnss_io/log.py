@@ -13,6 +13,8 @@ topic                schema                    one message per
 /ground_truth        foxglove.LocationFix      reference sample (for map panels)
 /ground_truth/state  fgo.v1.TruthState         reference sample (full precision, ECEF)
 /labels/nlos         fgo.v1.NlosLabels         labelled epoch
+/gnss/precise_orbit  fgo.v1.PreciseOrbitEpoch  SP3 epoch (precise orbits and clocks)
+/gnss/precise_clock  fgo.v1.PreciseClockEpoch  RINEX clock epoch (precise clocks)
 ==================== ========================= ==========================================
 
 MCAP ``log_time`` is GPS time as nanoseconds after 1970-01-01 *in the GPS time scale*
@@ -53,11 +55,14 @@ from gnss_io.types import (
     NlosLabels,
     ObservationTable,
     OdometrySamples,
+    PreciseClocks,
+    PreciseOrbits,
     TruthSamples,
     gps_week_tow,
 )
 
-__all__ = ["TOPICS", "IMU_BATCH", "write_log", "read_log", "iter_epochs", "log_time_ns", "check_output_path"]
+__all__ = ["TOPICS", "SATELLITE_TOPICS", "IMU_BATCH", "write_log", "read_log", "iter_epochs", "log_time_ns",
+           "check_output_path"]
 
 logger = logging.getLogger(__name__)
 
@@ -70,7 +75,11 @@ TOPICS = {
     "truth_fix": "/ground_truth",
     "truth": "/ground_truth/state",
     "labels": "/labels/nlos",
+    "precise_orbit": "/gnss/precise_orbit",
+    "precise_clock": "/gnss/precise_clock",
 }
+#: Topics that give satellite states (what :func:`gnss_io.precise.orbit_source` needs).
+SATELLITE_TOPICS = ("ephemeris", "iono", "precise_orbit", "precise_clock")
 IMU_BATCH = 100
 _METADATA_NAME = "fgo"
 
@@ -117,6 +126,10 @@ def _write_contents(writer: Writer, log: GnssLog) -> None:
                              log_time=t0_ns, publish_time=t0_ns)
     for rec in log.ephemerides:
         writer.write_message(TOPICS["ephemeris"], _ephemeris_to_msg(rec), log_time=t0_ns, publish_time=t0_ns)
+    if log.precise_orbits is not None:
+        _write_precise_orbits(writer, log.precise_orbits)
+    if log.precise_clocks is not None:
+        _write_precise_clocks(writer, log.precise_clocks)
 
     obs = log.obs
     week, tow = gps_week_tow(obs.epoch_t_gps_s)
@@ -150,6 +163,34 @@ def _ephemeris_to_msg(rec: Ephemeris):
         return m.Ephemeris(glonass=m.GlonassEphemeris(**{k: list(v) if isinstance(v, tuple) else v
                                                           for k, v in d.items()}))
     raise TypeError(f"not an ephemeris record: {type(rec).__name__}")
+
+
+def _write_precise_orbits(writer: Writer, orbits: PreciseOrbits) -> None:
+    """One message per SP3 epoch with the satellites that have a position or a clock there."""
+    m = messages()
+    week, tow = gps_week_tow(orbits.t_gps_s)
+    have = np.isfinite(orbits.p_ecef_m[..., 0]) | np.isfinite(orbits.clk_s)
+    for i in range(len(orbits)):
+        k = have[i]
+        p = orbits.p_ecef_m[i, k]
+        msg = m.PreciseOrbitEpoch(gps_week=int(week[i]), gps_tow_s=float(tow[i]), sat_id=orbits.sat_id[k].tolist(),
+                                  x_ecef_m=p[:, 0].tolist(), y_ecef_m=p[:, 1].tolist(), z_ecef_m=p[:, 2].tolist(),
+                                  clk_s=orbits.clk_s[i, k].tolist())
+        ns = log_time_ns(float(orbits.t_gps_s[i]))
+        writer.write_message(TOPICS["precise_orbit"], msg, log_time=ns, publish_time=ns)
+
+
+def _write_precise_clocks(writer: Writer, clocks: PreciseClocks) -> None:
+    """One message per clock epoch with the satellites that have a clock there."""
+    m = messages()
+    week, tow = gps_week_tow(clocks.t_gps_s)
+    have = np.isfinite(clocks.clk_s)
+    for i in range(len(clocks)):
+        k = have[i]
+        msg = m.PreciseClockEpoch(gps_week=int(week[i]), gps_tow_s=float(tow[i]), sat_id=clocks.sat_id[k].tolist(),
+                                  clk_s=clocks.clk_s[i, k].tolist())
+        ns = log_time_ns(float(clocks.t_gps_s[i]))
+        writer.write_message(TOPICS["precise_clock"], msg, log_time=ns, publish_time=ns)
 
 
 def _write_imu(writer: Writer, imu: ImuSamples) -> None:
@@ -279,6 +320,8 @@ def read_log(path: Path, *, topics: Iterable[str] | None = None) -> GnssLog:
         truth=_truth_from_msgs(collected["truth"]),
         labels=_labels_from_msgs(collected["labels"]),
         info=_info_from_metadata(meta),
+        precise_orbits=_precise_orbits_from_msgs(collected["precise_orbit"]),
+        precise_clocks=_precise_clocks_from_msgs(collected["precise_clock"]),
     )
 
 
@@ -385,3 +428,38 @@ def _labels_from_msgs(msgs: list) -> NlosLabels | None:
         nlos=np.array([s for m in msgs for s in m.nlos], dtype=np.int8),
         pr_error_m=np.array([s for m in msgs for s in m.pr_error_m], dtype=np.float64),
     )
+
+def _precise_grid(msgs: list, columns: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """(T,) epochs, (S,) satellites and one (T, S) NaN-filled grid per column of the messages."""
+    t_msg = np.array([m.gps_week * 604800.0 + m.gps_tow_s for m in msgs], dtype=np.float64)
+    counts = np.array([len(m.sat_id) for m in msgs], dtype=np.int64)
+    sat_flat = np.array([s for m in msgs for s in m.sat_id], dtype="<U3")
+    t_flat = np.repeat(t_msg, counts)
+    t, ti = np.unique(t_flat if t_flat.size else t_msg, return_inverse=True)
+    sats, si = np.unique(sat_flat, return_inverse=True)
+    grids = []
+    for c in columns:
+        g = np.full((t.size, sats.size), np.nan)
+        if sat_flat.size:
+            g[ti.reshape(-1), si] = np.array([v for m in msgs for v in getattr(m, c)], dtype=np.float64)
+        grids.append(g)
+    return t, sats, grids
+
+
+def _precise_orbits_from_msgs(msgs: list) -> PreciseOrbits | None:
+    if not msgs:
+        return None
+    if any(not (len(m.sat_id) == len(m.x_ecef_m) == len(m.y_ecef_m) == len(m.z_ecef_m) == len(m.clk_s))
+           for m in msgs):
+        raise InputError(f"{TOPICS['precise_orbit']}: message columns of different lengths")
+    t, sats, (x, y, z, clk) = _precise_grid(msgs, ("x_ecef_m", "y_ecef_m", "z_ecef_m", "clk_s"))
+    return PreciseOrbits(t, sats, np.stack([x, y, z], axis=2), clk)
+
+
+def _precise_clocks_from_msgs(msgs: list) -> PreciseClocks | None:
+    if not msgs:
+        return None
+    if any(len(m.sat_id) != len(m.clk_s) for m in msgs):
+        raise InputError(f"{TOPICS['precise_clock']}: message columns of different lengths")
+    t, sats, (clk,) = _precise_grid(msgs, ("clk_s",))
+    return PreciseClocks(t, sats, clk)

@@ -72,6 +72,15 @@ _MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
         ("sat_id", "string", True), ("signal", "string", True), ("nlos", "sint32", True),
         ("pr_error_m", "double", True),
     ],
+    "PreciseOrbitEpoch": [
+        ("gps_week", "uint32", False), ("gps_tow_s", "double", False), ("sat_id", "string", True),
+        ("x_ecef_m", "double", True), ("y_ecef_m", "double", True), ("z_ecef_m", "double", True),
+        ("clk_s", "double", True),
+    ],
+    "PreciseClockEpoch": [
+        ("gps_week", "uint32", False), ("gps_tow_s", "double", False), ("sat_id", "string", True),
+        ("clk_s", "double", True),
+    ],
 }
 _ONEOF = {"Ephemeris": "record"}
 
@@ -89,6 +98,8 @@ class LogMessages:
     Odometry: Any
     TruthState: Any
     NlosLabels: Any
+    PreciseOrbitEpoch: Any
+    PreciseClockEpoch: Any
 
 
 @cache

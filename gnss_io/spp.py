@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from gnss_io.corrections import elevation_azimuth_at_rad, klobuchar_delay_m, saastamoinen_delay_m, sagnac_m
 from gnss_io.errors import InputError
-from gnss_io.orbits import EphemerisTable, SatelliteStates, transmit_states
+from gnss_io.orbits import SatelliteSource, SatelliteStates
 from gnss_io.signals import applies_broadcast_group_delay, primary_signal_mask
 from gnss_io.types import SPEED_OF_LIGHT_MPS, KlobucharParams, ObservationTable
 
@@ -108,9 +108,14 @@ def observation_sigma_m(el_rad: NDArray, cn0_dbhz: NDArray, *, sigma_zenith_m: f
     return sigma_zenith_m / sin_el * cn0_factor
 
 
-def solve_spp(obs: ObservationTable, ephemerides: EphemerisTable, iono: KlobucharParams | None,
+def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: KlobucharParams | None,
               config: SppConfig = SppConfig()) -> SppSolution:
-    """Solve every epoch of ``obs``; see the module docstring for the model."""
+    """Solve every epoch of ``obs``; see the module docstring for the model.
+
+    ``ephemerides`` is any satellite source: broadcast records (:class:`~gnss_io.orbits.EphemerisTable`)
+    or precise products (:class:`~gnss_io.precise.PreciseSource`), as :func:`gnss_io.precise.orbit_source`
+    gives them for a log.
+    """
     n, n_ep = obs.n_obs, obs.n_epochs
     if n_ep == 0:
         raise InputError("no observation epochs to solve")
@@ -234,12 +239,12 @@ def solve_spp(obs: ObservationTable, ephemerides: EphemerisTable, iono: Klobucha
     )
 
 
-def _candidate_states(ephemerides: EphemerisTable, obs: ObservationTable, t_rx: NDArray,
+def _candidate_states(ephemerides: SatelliteSource, obs: ObservationTable, t_rx: NDArray,
                       candidate: NDArray[np.bool_]) -> SatelliteStates:
     """Transmit-time states of the candidate rows (NaN/invalid elsewhere), with each row's
     satellite clock for its own signal (group delay added back where it does not apply)."""
     idx = np.flatnonzero(candidate)
-    sub = transmit_states(ephemerides, obs.sat_id[idx], t_rx[idx], obs.pr_m[idx])
+    sub = ephemerides.transmit_states(obs.sat_id[idx], t_rx[idx], obs.pr_m[idx])
     no_tgd = ~applies_broadcast_group_delay(obs.sat_id[idx], obs.signal[idx])
     clk = np.where(no_tgd, sub.clk_s + sub.tgd_s, sub.clk_s)
     n = obs.n_obs

@@ -42,7 +42,7 @@ _BAD_CLOCK_US = 999999.0  # SP3: clock values >= 999999 mean "unknown"
 _GPS_ALIGNED = {"GPS", "GAL", "GST", "QZS", "QZSS"}
 #: Largest header counts we believe: a 1-s orbit file for a week has 604,800 epochs; SP3-d
 #: limits the satellite count to three digits.
-_MAX_EPOCHS = 10_000_000
+_MAX_EPOCHS = 1_000_000
 _MAX_SATS = 999
 
 
