@@ -17,7 +17,7 @@ import pytest
 from gnss_io.errors import InputError
 from gnss_io.orbits import EphemerisTable, satellite_states
 from gnss_io.readers.rinex_nav import read_rinex_nav
-from gnss_io.types import GlonassEphemeris, gps_seconds
+from gnss_io.types import GlonassEphemeris, KeplerEphemeris, gps_seconds
 
 LOGGER = "gnss_io.readers.rinex_nav"
 
@@ -334,3 +334,42 @@ def test_hong_kong_gps_records_repeated_in_hours_c_and_d_are_identical(hk_dir):
         assert rd == rc, rd.sat_id
     both, _ = read_rinex_nav([hk_dir / "hksc155c.20n", hk_dir / "hksc155d.20n"])
     assert len(both) == len(c) + len(d) - len(shared)
+
+
+def test_hong_kong_records_equal_what_rtklib_reads_from_the_same_files(hk_dir):
+    # RTKLIB (readrnx, via pyrtklib) is the independent reader that accepted these files.
+    p = pytest.importorskip("pyrtklib")
+    obs, nav, sta = p.obs_t(), p.nav_t(), p.sta_t()
+    for name in HK_NAV:
+        assert p.readrnx(str(hk_dir / name), 1, "", obs, nav, sta) > 0
+    ours, _ = read_rinex_nav([hk_dir / n for n in HK_NAV])
+    systems = {p.SYS_GPS: "G", p.SYS_GAL: "E", p.SYS_CMP: "C", p.SYS_GLO: "R"}
+
+    def sat_id(sat: int) -> str:
+        prn = p.Arr1Dint(1)
+        return f"{systems[p.satsys(sat, prn)]}{prn[0]:02d}"
+
+    def gps_s(t) -> float:  # RTKLIB gtime_t (Unix seconds, GPST for ephemerides)
+        return float(t.time) - 315964800.0 + float(t.sec)
+
+    def kepler_key(sat, toe, toc, af0, sqrt_a, e, i0, m0, omega, omega_dot, tgd, iode, health):
+        return (sat, toe, toc, af0, sqrt_a, e, i0, m0, omega, omega_dot, tgd, iode, health)
+
+    theirs = set()
+    for i in range(nav.n):
+        e = nav.eph[i]
+        sat = sat_id(e.sat)
+        # Galileo: RTKLIB keeps both BGDs; the one of the message's clock (data source bit 8 = F/NAV).
+        tgd = e.tgd[1] if sat[0] == "E" and not e.code & (1 << 8) else e.tgd[0]
+        # RTKLIB stores A; its square root differs from the file's sqrt(A) in the last bit.
+        theirs.add(kepler_key(sat, gps_s(e.toe), gps_s(e.toc), e.f0, round(e.A ** 0.5, 6), e.e, e.i0, e.M0,
+                              e.omg, e.OMGd, tgd, e.iode, e.svh))
+    mine = {kepler_key(r.sat_id, r.toe_gps_s, r.toc_gps_s, r.af0_s, round(r.sqrt_a_sqrtm, 6), r.e, r.i0_rad,
+                       r.m0_rad, r.omega_rad, r.omega_dot_radps, r.tgd_s, r.iode, r.health)
+            for r in ours if isinstance(r, KeplerEphemeris)}
+    assert mine == theirs
+    glonass_theirs = {(sat_id(g.sat), gps_s(g.toe), -g.taun, g.frq, g.svh, tuple(round(x, 6) for x in g.pos))
+                      for g in (nav.geph[i] for i in range(nav.ng))}
+    glonass_mine = {(r.sat_id, r.toe_gps_s, r.clk_bias_s, r.freq_slot, r.health, tuple(round(x, 6) for x in r.p_ecef_m))
+                    for r in ours if isinstance(r, GlonassEphemeris)}
+    assert glonass_mine == glonass_theirs
