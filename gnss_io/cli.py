@@ -251,7 +251,7 @@ def spp_main(argv: list[str] | None = None) -> int:
 
         from evaluation.metrics import error_stats_m, horizontal_errors_m
         from gnss_io.log import SATELLITE_TOPICS, read_log
-        from gnss_io.precise import orbit_source
+        from gnss_io.precise import describe_source, orbit_source
         import numpy as np
 
         from gnss_io.products import OutputSet, write_columns_csv, write_json, write_trajectory_csv
@@ -281,7 +281,7 @@ def spp_main(argv: list[str] | None = None) -> int:
         summary = {"log": str(args.log), "epochs": log.obs.n_epochs, "epochs_solved": int(sol.solved.sum()),
                    "epochs_per_s": log.obs.n_epochs / solve_s if solve_s > 0 else float("inf"),
                    "solve_s": solve_s, "read_s": read_s, "n_obs": log.obs.n_obs, "n_used": int(sol.used.sum()),
-                   "systems": list(sol.systems), "config": asdict(config)}
+                   "systems": list(sol.systems), "orbits": describe_source(table), "config": asdict(config)}
         if log.truth is not None:
             stats = error_stats_m(horizontal_errors_m(sol.t_gps_s, sol.p_ecef_m, log.truth))
             summary.update(asdict(stats))
@@ -298,6 +298,7 @@ def spp_main(argv: list[str] | None = None) -> int:
                 v = summary[k]
                 tab.add_row(k, f"{v:.2f}" if isinstance(v, float) else str(v))
         console.print(tab)
+        console.print(f"satellite states: {summary['orbits']}")
         console.print(f"wrote {out}/trajectory.csv, residuals.csv, summary.json")
 
     return run_cli("fgo-spp", work, debug=args.debug, verbose=args.verbose)

@@ -45,7 +45,8 @@ from gnss_io.errors import InputError
 from gnss_io.orbits import EphemerisTable, SatelliteSource, SatelliteStates
 from gnss_io.types import SPEED_OF_LIGHT_MPS, GnssLog, PreciseClocks, PreciseOrbits
 
-__all__ = ["PreciseSource", "interpolate_orbits", "interpolate_clocks", "make_precise_source", "orbit_source"]
+__all__ = ["PreciseSource", "interpolate_orbits", "interpolate_clocks", "make_precise_source", "orbit_source",
+           "describe_source"]
 
 logger = logging.getLogger(__name__)
 
@@ -340,3 +341,17 @@ def orbit_source(log: GnssLog, *, name: str | Path = "log") -> SatelliteSource:
                        "their single-frequency clocks omit it (up to ~2 m of range): %s", name, len(missing),
                        ", ".join(missing[:12]) + (" ..." if len(missing) > 12 else ""))
     return src
+
+
+def describe_source(source: SatelliteSource) -> str:
+    """One line naming where satellite states come from (for summaries and console output)."""
+    if isinstance(source, PreciseSource):
+        parts = [f"precise orbits (SP3, {source.orbits.sat_id.size} satellites)"]
+        if source.clocks is not None:
+            parts.append(f"clock file ({source.clocks.sat_id.size} satellites)")
+        if source.broadcast is not None:
+            parts.append("broadcast records for the other satellites/times")
+        return ", ".join(parts)
+    if isinstance(source, EphemerisTable):
+        return f"broadcast records ({len(source)})"
+    return type(source).__name__
