@@ -240,7 +240,9 @@ def detect_truth_format(path: Path) -> TruthFormat:
 def _detect_headerless(path: Path, data: list[str]) -> TruthFormat:
     """``week-tow`` or ``tow-tow`` for headerless numeric rows, decided on all rows."""
     delim = _sniff_delimiter(data[0])
-    rows = [_fields(ln, delim) for ln in data]
+    # The first 2000 rows decide (a time-of-week column changes within them, a week does not);
+    # the reader then checks every row.
+    rows = [_fields(ln, delim) for ln in data[:2000]]
     width = len(rows[0])
     if width < 5:
         raise InputError(f"{path}: unknown reference-trajectory format (first line {_show(data[0])}); "
@@ -296,6 +298,11 @@ def _fields(line: str, delimiter: str | None) -> list[str]:
     return parts[:-1] if parts and parts[-1] == "" and len(parts) > 1 else parts
 
 
+def _split(line: str, delimiter: str | None) -> list[str]:
+    """Fields of a data row, unstripped (``float`` ignores the blanks around a number)."""
+    return line.split(delimiter) if delimiter is not None else line.split()
+
+
 def _to_float(s: str) -> float:
     try:
         return float(s)
@@ -317,7 +324,7 @@ def _show(line: str) -> str:
 
 
 def _decimals(s: str) -> int:
-    s = s.lower().split("e")[0]
+    s = s.strip().lower().split("e")[0]
     return len(s) - s.index(".") - 1 if "." in s else 0
 
 
@@ -548,7 +555,7 @@ def read_csv_truth(path: Path, *, height_offset_m: float = 0.0, gps_week: int | 
     if not body:
         raise InputError(f"{path}: the reference file has a header and no data rows")
     line_nos = [n for n, _ in body]
-    rows = [_fields(ln, delim) for _, ln in body]
+    rows = [_split(ln, delim) for _, ln in body]
     used = list(cols.values())
     if len(rows[0]) < max(used) + 1:
         raise InputError(f"{path}:{line_nos[0]}: {len(rows[0])} fields, fewer than the header's columns")
@@ -613,12 +620,12 @@ def read_columns_truth(path: Path, columns: TruthColumns, *, gps_week: int | Non
     # Leading lines whose time field is not a number are a header; after the first data row every
     # line is data.
     first = next((i for i, (_, ln) in enumerate(content)
-                  if _first_is_number(_fields(ln, delim)[columns.tow_col:columns.tow_col + 1])), None)
+                  if _first_is_number(_split(ln, delim)[columns.tow_col:columns.tow_col + 1])), None)
     if first is None:
         raise InputError(f"{path}: no numeric reference rows (only a header?)")
     body = content[first:]
     line_nos = [n for n, _ in body]
-    rows = [_fields(ln, delim) for _, ln in body]
+    rows = [_split(ln, delim) for _, ln in body]
     span = 3 if (columns.angle_unit == "dms" and delim is None) else 1
     used = [c for c in (columns.week_col, columns.tow_col, columns.h_col) if c is not None]
     used += [c + k for c in (columns.lat_col, columns.lon_col) for k in range(span)]
@@ -626,14 +633,20 @@ def read_columns_truth(path: Path, columns: TruthColumns, *, gps_week: int | Non
     if len(rows[0]) < need:
         raise InputError(f"{path}:{line_nos[0]}: {len(rows[0])} fields, the column layout needs {need}")
     _check_rows(path, line_nos, rows, used, last_complete or line_nos[-1] != lines[-1][0], "reference")
-    if columns.angle_unit == "dms":
-        lat = np.array([_dms_to_deg(r[columns.lat_col:columns.lat_col + span]) for r in rows])
-        lon = np.array([_dms_to_deg(r[columns.lon_col:columns.lon_col + span]) for r in rows])
+    if columns.angle_unit == "dms" and span == 3:
+        if _has_hemisphere_letters(body):
+            rows = [_fold_hemispheres(r) for r in rows]
+            _check_rows(path, line_nos, rows, used, True, "reference")
+        lat = _dms_columns(path, line_nos, rows, columns.lat_col, "latitude")
+        lon = _dms_columns(path, line_nos, rows, columns.lon_col, "longitude")
+    elif columns.angle_unit == "dms":
+        lat = np.array([_dms_to_deg(r[columns.lat_col:columns.lat_col + 1]) for r in rows])
+        lon = np.array([_dms_to_deg(r[columns.lon_col:columns.lon_col + 1]) for r in rows])
         for name, v, c in (("latitude", lat, columns.lat_col), ("longitude", lon, columns.lon_col)):
             bad = np.flatnonzero(~np.isfinite(v))
             if len(bad):
                 i = bad[0]
-                raise InputError(f"{path}:{line_nos[i]}: {name} {' '.join(rows[i][c:c + span])!r} is not D M S.sss")
+                raise InputError(f"{path}:{line_nos[i]}: {name} {rows[i][c].strip()!r} is not D M S.sss")
     else:
         lat = _floats(path, line_nos, rows, columns.lat_col, "latitude")
         lon = _floats(path, line_nos, rows, columns.lon_col, "longitude")
@@ -716,12 +729,11 @@ def read_inertial_explorer(path: Path, *, gps_week: int | None = None, height_of
     if not body:
         raise InputError(f"{path}: the Inertial Explorer export has a header and no data rows")
     line_nos = [n for n, _ in body]
-    rows = []
-    for n, ln in body:
-        fields = ln.split()
+    rows = [ln.split() for _, ln in body]
+    if _has_hemisphere_letters(body):
         # Hemisphere letters are separate fields or glued to the seconds (59.7N): fold them into a
         # sign so that every row has the plain layout of the column names.
-        rows.append(_fold_hemispheres(fields))
+        rows = [_fold_hemispheres(r) for r in rows]
     ndms = len(rows[0]) - len(names)
     said_dms = bool(_DMS_UNIT.search(header_text))
     if ndms == 4:
@@ -742,14 +754,8 @@ def read_inertial_explorer(path: Path, *, gps_week: int | None = None, height_of
     used += [field(k) + d for k in ("lat", "lon") for d in (range(3) if dms else range(1))]
     _check_rows(path, line_nos, rows, used, last_complete or line_nos[-1] != lines[-1][0], "reference")
     if dms:
-        lat = np.array([_dms_to_deg(r[field("lat"):field("lat") + 3]) for r in rows])
-        lon = np.array([_dms_to_deg(r[field("lon"):field("lon") + 3]) for r in rows])
-        for name, v, key in (("latitude", lat, "lat"), ("longitude", lon, "lon")):
-            bad = np.flatnonzero(~np.isfinite(v))
-            if len(bad):
-                i = bad[0]
-                raise InputError(f"{path}:{line_nos[i]}: {name} "
-                                 f"{' '.join(rows[i][field(key):field(key) + 3])!r} is not D M S.sss")
+        lat = _dms_columns(path, line_nos, rows, field("lat"), "latitude")
+        lon = _dms_columns(path, line_nos, rows, field("lon"), "longitude")
     else:
         lat = _floats(path, line_nos, rows, field("lat"), "latitude")
         lon = _floats(path, line_nos, rows, field("lon"), "longitude")
@@ -765,6 +771,32 @@ def read_inertial_explorer(path: Path, *, gps_week: int | None = None, height_of
     _check_week_tow(path, week, tow, line_nos)
     t = gps_seconds(week if week is not None else _need_week(path, gps_week, "the Inertial Explorer export"), tow)
     return _finish(path, t, _llh_to_ecef(lat, lon, h + height_offset_m), line_nos)
+
+
+_HEMI_LETTER = re.compile(r"[NSWnsw]|[Ee](?![-+0-9])")
+
+
+def _has_hemisphere_letters(body: Sequence[tuple[int, str]]) -> bool:
+    """Whether any row holds an N/S/E/W (not the ``e`` of an exponent): only then rows are folded."""
+    return any(_HEMI_LETTER.search(ln) for _, ln in body)
+
+
+def _dms_columns(path: Path, line_nos: Sequence[int], rows: Sequence[Sequence[str]], col: int,
+                 what: str) -> np.ndarray:
+    """Degrees (N,) from the three fields ``col, col+1, col+2`` holding ``D M S.sss``.
+
+    The sign is read from the text of the degrees, so that ``-0 30 00.0`` is -0.5°.
+    """
+    d = _floats(path, line_nos, rows, col, what)
+    m = _floats(path, line_nos, rows, col + 1, what)
+    s = _floats(path, line_nos, rows, col + 2, what)
+    negative = np.fromiter((r[col].lstrip().startswith("-") for r in rows), dtype=bool, count=len(rows))
+    ok = (d == np.round(d)) & (m >= 0) & (m < 60) & (s >= 0) & (s < 60)
+    bad = np.flatnonzero(~ok)
+    if len(bad):
+        i = bad[0]
+        raise InputError(f"{path}:{line_nos[i]}: {what} {' '.join(rows[i][col:col + 3])!r} is not D M S.sss")
+    return np.where(negative, -1.0, 1.0) * (np.abs(d) + m / 60.0 + s / 3600.0)
 
 
 def _fold_hemispheres(fields: list[str]) -> list[str]:
