@@ -183,39 +183,169 @@ def save_model(model: NlosModel, path: Path, *, force: bool = False) -> Path:
     return path
 
 
+#: bounds on what a model file may make the loader allocate: the whole archive uncompressed
+#: (the shipped models are 0.3-0.5 MB compressed, ~1 MB uncompressed) and one array
+MAX_MODEL_BYTES = 256 * 2**20
+MAX_ARRAY_BYTES = 128 * 2**20
+#: hyper-parameters that size allocations (network widths, tree counts), with their ranges;
+#: every other numeric parameter must merely be finite
+PARAM_BOUNDS: dict[str, tuple[float, float]] = {
+    "hidden_size": (1, 4096), "mlp_hidden": (1, 8192), "n_heads": (1, 64), "epochs": (1, 100_000),
+    "batch_size": (1, 100_000), "n_threads": (1, 256), "n_jobs": (1, 256), "n_estimators": (1, 100_000),
+    "max_depth": (1, 64), "max_train_samples": (2, 10_000_000), "seed": (0, 2**32 - 1),
+}
+#: feature windows a model may declare (steps of the sequence, their spacing in s)
+N_STEPS_BOUNDS = (1, 600)
+STEP_S_BOUNDS = (1e-3, 600.0)
+
+
+def _check_archive(path: Path) -> None:
+    """Bound every array of the ``.npz`` by its header before numpy allocates it.
+
+    ``np.load`` allocates each member's array from the shape in its ``.npy`` header; a crafted
+    header (or a damaged one) could ask for terabytes. Here every member must be a ``.npy``
+    whose header parses, holds no object dtype, claims no more bytes than the member holds
+    uncompressed and at most :data:`MAX_ARRAY_BYTES`; the archive at most :data:`MAX_MODEL_BYTES`.
+    """
+    import zipfile
+
+    from numpy.lib import format as npy
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = zf.infolist()
+            total = sum(i.file_size for i in infos)
+            if total > MAX_MODEL_BYTES:
+                raise InputError(f"{path}: model archive unpacks to {total / 2**20:.0f} MB, more than "
+                                 f"{MAX_MODEL_BYTES / 2**20:.0f} MB")
+            for info in infos:
+                if not info.filename.endswith(".npy"):
+                    raise InputError(f"{path}: model archive member {info.filename!r} is not a .npy array")
+                with zf.open(info) as f:
+                    version = npy.read_magic(f)
+                    if version == (1, 0):
+                        shape, _fortran, dtype = npy.read_array_header_1_0(f, max_header_size=10_000)
+                    elif version in ((2, 0), (3, 0)):
+                        shape, _fortran, dtype = npy.read_array_header_2_0(f, max_header_size=10_000)
+                    else:
+                        raise InputError(f"{path}: {info.filename}: unknown .npy version {version}")
+                    header_len = f.tell()
+                if dtype.hasobject:
+                    raise InputError(f"{path}: {info.filename}: object arrays are not allowed in a model file")
+                nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+                if nbytes > MAX_ARRAY_BYTES or nbytes > info.file_size - header_len:
+                    raise InputError(f"{path}: {info.filename}: header claims {shape} {dtype} ({nbytes} bytes) "
+                                     f"but the member holds {info.file_size - header_len}")
+    except InputError:
+        raise
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError, KeyError) as err:
+        raise InputError(f"{path}: not a readable model file ({type(err).__name__}: {err})") from None
+    except Exception as err:  # noqa: BLE001 - zlib.error and friends from a damaged member
+        raise InputError(f"{path}: damaged model file ({type(err).__name__}: {err})") from None
+
+
+def _check_meta(path: Path, meta: object) -> dict:
+    """The ``__meta__`` record's fields that shape the model, checked before anything is built."""
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: damaged model record (not a JSON object)")
+    params = meta.get("params", {})
+    features = meta.get("features", {})
+    if not isinstance(params, dict) or not isinstance(features, dict):
+        raise InputError(f"{path}: damaged model record (params/features are not objects)")
+    for key, value in params.items():
+        if isinstance(value, bool) or value is None or isinstance(value, str):
+            continue
+        values = value if isinstance(value, list) else [value]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in values):
+            raise InputError(f"{path}: model parameter {key}={value!r} is not a finite number")
+        if key in PARAM_BOUNDS:
+            lo, hi = PARAM_BOUNDS[key]
+            if not all(lo <= v <= hi for v in values):
+                raise InputError(f"{path}: model parameter {key}={value!r} is outside [{lo}, {hi}]")
+    n_steps, step_s = features.get("n_steps", 5), features.get("step_s", 1.0)
+    if not (isinstance(n_steps, int) and not isinstance(n_steps, bool)
+            and N_STEPS_BOUNDS[0] <= n_steps <= N_STEPS_BOUNDS[1]):
+        raise InputError(f"{path}: model feature window n_steps={n_steps!r} is outside {list(N_STEPS_BOUNDS)}")
+    if not (isinstance(step_s, (int, float)) and STEP_S_BOUNDS[0] <= step_s <= STEP_S_BOUNDS[1]):
+        raise InputError(f"{path}: model feature step_s={step_s!r} is outside {list(STEP_S_BOUNDS)}")
+    return meta
+
+
+def _check_arrays(path: Path, kind: str, arrays: dict, features: FeatureConfig) -> None:
+    """Every learned number finite; the networks' sequence length the feature window's."""
+    for name, a in arrays.items():
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise InputError(f"{path}: model array {name!r} holds NaN or infinite values")
+        if a.dtype.kind not in "fiub":
+            raise InputError(f"{path}: model array {name!r} has dtype {a.dtype}, not numbers")
+    if kind in ("attn_lstm", "lstm") and "n_steps" in arrays:
+        n = arrays["n_steps"]
+        if n.shape != () or int(n) != features.n_steps:
+            raise InputError(f"{path}: network sequence length {n.tolist()} differs from the feature window "
+                             f"{features.n_steps}")
+
+
 def load_model(name_or_path: str | Path) -> NlosModel:
-    """Read a model file (or a shipped model by name); warns on version mismatches."""
+    """Read a model file (or a shipped model by name); warns on version mismatches.
+
+    Nothing in the file is trusted: the archive's array headers are bounded before numpy
+    allocates (:func:`_check_archive`), ``allow_pickle=False``, hyper-parameters and the
+    feature window are range-checked before a network is built, every learned number must be
+    finite, and the model must predict finite probabilities on a probe input. A stored ONNX
+    graph is used only if it is the project exporter's graph of these weights
+    (:func:`gate.nets.stored_graph_problem`). Every failure is an :class:`InputError`.
+    """
     path = resolve_model_path(name_or_path)
+    _check_archive(path)
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, EOFError, KeyError) as err:
         raise InputError(f"{path}: not a readable model file ({type(err).__name__}: {err})") from None
+    except Exception as err:  # noqa: BLE001 - BadZipFile, zlib.error from a damaged archive
+        raise InputError(f"{path}: damaged model file ({type(err).__name__}: {err})") from None
     if "__meta__" not in arrays:
         raise InputError(f"{path}: not an fgo NLOS model file (no __meta__ record)")
     try:
-        meta = json.loads(str(arrays.pop("__meta__")))
-    except json.JSONDecodeError as err:
+        meta = _check_meta(path, json.loads(str(arrays.pop("__meta__"))))
+    except (json.JSONDecodeError, RecursionError) as err:
         raise InputError(f"{path}: damaged model record: {err}") from None
     if meta.get("format") != MODEL_FORMAT:
         raise InputError(f"{path}: not an fgo NLOS model file (format {meta.get('format')!r})")
-    if int(meta.get("format_version", -1)) > MODEL_FORMAT_VERSION:
+    if not isinstance(meta.get("format_version"), int) or meta["format_version"] > MODEL_FORMAT_VERSION:
         raise InputError(f"{path}: model file format {meta.get('format_version')} is newer than this toolkit reads "
                          f"({MODEL_FORMAT_VERSION})")
     kind = meta.get("kind")
     if kind not in ESTIMATORS:
         raise InputError(f"{path}: unknown model kind {kind!r}")
-    _check_versions(path, kind, meta.get("versions", {}))
+    versions = meta.get("versions", {})
+    _check_versions(path, kind, versions if isinstance(versions, dict) else {})
+    try:
+        features = FeatureConfig.from_dict(meta.get("features", {}))
+    except (KeyError, TypeError, ValueError) as err:
+        raise InputError(f"{path}: damaged feature settings ({type(err).__name__}: {err})") from None
+    _check_arrays(path, kind, arrays, features)
     params = _params_from_json(meta.get("params", {}))
     try:
         est = ESTIMATORS[kind].from_arrays(params, arrays)
+        if hasattr(est, "restore_learned_meta"):
+            learned = meta.get("learned", {})
+            est.restore_learned_meta(learned if isinstance(learned, dict) else {})
+        model = NlosModel(kind, est, features, meta)
+        # a probe epoch of three satellites: shapes that do not fit and degenerate numbers show here
+        p, _ = model.predict_epoch(np.zeros((3, features.n_steps, len(FEATURE_NAMES)), dtype=np.float32))
+    except FgoError:
+        raise
     except KeyError as err:
         raise InputError(f"{path}: model file lacks array {err}") from None
     except TypeError as err:
         raise InputError(f"{path}: model parameters do not fit {kind}: {err}") from None
-    if hasattr(est, "restore_learned_meta"):
-        est.restore_learned_meta(meta.get("learned", {}))
-    return NlosModel(kind, est, FeatureConfig.from_dict(meta.get("features", {})), meta)
+    except Exception as err:  # noqa: BLE001 - torch/xgboost/numpy raise many types on arrays that do not fit
+        raise InputError(f"{path}: model arrays do not fit a {kind} model ({type(err).__name__}: "
+                         f"{' '.join(str(err).split())[:200]})") from None
+    if np.shape(p) != (3,) or not np.all((np.asarray(p) >= 0) & (np.asarray(p) <= 1)):
+        raise InputError(f"{path}: the {kind} model does not give probabilities in [0, 1] (damaged model?)")
+    return model
 
 
 def _check_versions(path: Path, kind: str, written: dict) -> None:

@@ -261,8 +261,14 @@ def _info_from_metadata(meta: dict[str, str]) -> LogInfo:
     mounting = None
     if "imu_mounting" in meta:
         d = json.loads(meta["imu_mounting"])
-        mounting = ImuMounting(R_body_imu=tuple(tuple(r) for r in d["R_body_imu"]),
-                               lever_body_m=tuple(d["lever_body_m"]))
+        R = np.asarray(d["R_body_imu"], dtype=np.float64)
+        lever = np.asarray(d["lever_body_m"], dtype=np.float64)
+        if R.shape != (3, 3) or lever.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(lever).all()):
+            raise ValueError(f"imu_mounting needs a finite 3x3 R_body_imu and 3 lever_body_m, got {d!r:.80}")
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+            raise ValueError("imu_mounting R_body_imu is not a rotation matrix")
+        mounting = ImuMounting(R_body_imu=tuple(tuple(float(v) for v in r) for r in R),
+                               lever_body_m=tuple(float(v) for v in lever))
     return LogInfo(
         schema_version=meta.get("schema_version", ""),
         source=meta.get("source", ""),
@@ -288,7 +294,7 @@ def read_log(path: Path, *, topics: Iterable[str] | None = None) -> GnssLog:
     meta: dict[str, str] = {}
     with _open(path) as f:
         try:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
             for record in reader.iter_metadata():
                 if record.name == _METADATA_NAME:
                     meta = dict(record.metadata)
@@ -307,6 +313,39 @@ def read_log(path: Path, *, topics: Iterable[str] | None = None) -> GnssLog:
         raise InputError(f"{path}: log schema version {meta.get('schema_version')!r}, this toolkit reads {SCHEMA_VERSION!r}")
     if "obs" in wanted and not collected["obs"]:
         raise InputError(f"{path}: log has no {TOPICS['obs']} messages")
+    try:
+        info = _info_from_metadata(meta)
+    except (ValueError, KeyError, TypeError, AttributeError) as err:  # json.JSONDecodeError is a ValueError
+        raise InputError(f"{path}: damaged 'fgo' metadata record ({type(err).__name__}: {err})") from None
+    try:
+        log = _log_from_collected(collected, info)
+    except (ValueError, TypeError, KeyError, IndexError) as err:  # fields of the wrong length or type
+        raise InputError(f"{path}: inconsistent messages ({type(err).__name__}: {err})") from None
+    _check_log_times(path, log)
+    return log
+
+
+#: GPS weeks a log can carry (1999-08-22 .. 2058); a time outside is damage, not data
+_WEEK_BOUNDS = (1024, 4096)
+
+
+def _check_log_times(path: Path, log: GnssLog) -> None:
+    """InputError for epoch or sample times that are not finite or fall outside GPS weeks 1024-4095."""
+    lo_s, hi_s = _WEEK_BOUNDS[0] * 604800.0, _WEEK_BOUNDS[1] * 604800.0
+    series = {"observation epoch": log.obs.epoch_t_gps_s}
+    for name in ("imu", "odometry", "truth", "labels"):
+        item = getattr(log, name)
+        if item is not None:
+            series[f"{name} sample"] = item.t_gps_s
+    for what, t in series.items():
+        t = np.asarray(t, dtype=np.float64)
+        if t.size and (not np.isfinite(t).all() or t.min() < lo_s or t.max() >= hi_s):
+            bad = t[~np.isfinite(t) | (t < lo_s) | (t >= hi_s)][0]
+            raise InputError(f"{path}: {what} time {bad!r} s is outside GPS weeks {_WEEK_BOUNDS[0]}-"
+                             f"{_WEEK_BOUNDS[1] - 1} (damaged log)")
+
+
+def _log_from_collected(collected: dict[str, list], info: LogInfo) -> GnssLog:
     iono = None
     if collected["iono"]:
         k = collected["iono"][-1]
@@ -319,7 +358,7 @@ def read_log(path: Path, *, topics: Iterable[str] | None = None) -> GnssLog:
         odometry=_odometry_from_msgs(collected["odometry"]),
         truth=_truth_from_msgs(collected["truth"]),
         labels=_labels_from_msgs(collected["labels"]),
-        info=_info_from_metadata(meta),
+        info=info,
         precise_orbits=_precise_orbits_from_msgs(collected["precise_orbit"]),
         precise_clocks=_precise_clocks_from_msgs(collected["precise_clock"]),
     )
@@ -330,7 +369,7 @@ def iter_epochs(path: Path) -> Iterator[Epoch]:
     path = Path(path)
     with _open(path) as f:
         try:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
             for _s, _c, _m, msg in reader.iter_decoded_messages(topics=[TOPICS["obs"]]):
                 yield _obs_from_msgs([msg]).epoch(0)
         except (McapError, EOFError, ValueError, OSError) as err:
@@ -428,6 +467,7 @@ def _labels_from_msgs(msgs: list) -> NlosLabels | None:
         nlos=np.array([s for m in msgs for s in m.nlos], dtype=np.int8),
         pr_error_m=np.array([s for m in msgs for s in m.pr_error_m], dtype=np.float64),
     )
+
 
 def _precise_grid(msgs: list, columns: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
     """(T,) epochs, (S,) satellites and one (T, S) NaN-filled grid per column of the messages."""
