@@ -146,7 +146,8 @@ def test_explicit_columns_dms_semicolon(tmp_path: Path) -> None:
 
 
 def test_explicit_columns_whitespace_dms_spans_three_fields(tmp_path: Path) -> None:
-    rows = "".join(f"{WEEK} {t:.3f} {dms(la)} {dms(lo)} {h:.4f}\n" for t, la, lo, h in zip(TOW_S, LAT_DEG, LON_DEG, H_M))
+    rows = "".join(f"{WEEK} {t:.3f} {dms(la)} {dms(lo)} {h:.4f}\n"
+                   for t, la, lo, h in zip(TOW_S, LAT_DEG, LON_DEG, H_M))
     p = write(tmp_path, "ref.txt", rows)
     cols = parse_truth_columns("week=0,tow=1,lat=2,lon=5,h=8", angle_unit="dms", delimiter="space")
     assert_same(read_truth(p, fmt="columns", columns=cols))
@@ -192,7 +193,8 @@ def test_ambiguous_headerless_rows_ask_for_columns(tmp_path: Path) -> None:
 
 def test_unknown_format_lists_the_accepted_ones(tmp_path: Path) -> None:
     p = write(tmp_path, "ref.txt", "time latitude_rad longitude_rad\n1 0.3 1.9\n")
-    with pytest.raises(InputError, match=r"unknown reference-trajectory format.*RTKLIB.*Inertial Explorer.*--truth-columns"):
+    accepted = r"unknown reference-trajectory format.*RTKLIB.*Inertial Explorer.*--truth-columns"
+    with pytest.raises(InputError, match=accepted):
         read_truth(p)
 
 

@@ -472,8 +472,8 @@ def _librsf_rows(path: Path, kind: str) -> tuple[list[int], np.ndarray]:
     lines, last_complete = _lines(path)
     if lines and not last_complete and (kind + " ").startswith(lines[-1][1]):
         # "poi" at the end of the file: a record cut before its first number.
-        raise InputError(f"{path}:{lines[-1][0]}: the last line {lines[-1][1]!r} is a {kind} record cut off before its numbers; "
-                         f"the file looks truncated")
+        raise InputError(f"{path}:{lines[-1][0]}: the last line {lines[-1][1]!r} is a {kind} record cut off "
+                         f"before its numbers; the file looks truncated")
     picked = [(n, ln.split()[1:]) for n, ln in lines if ln.startswith(kind + " ")]
     if not picked:
         raise InputError(f"{path}: no '{kind}' lines")
