@@ -131,7 +131,7 @@ def _attach_precise(log: GnssLog, side: SideInputs) -> GnssLog:
     t0, t1 = float(log.obs.epoch_t_gps_s[0]), float(log.obs.epoch_t_gps_s[-1])
     orbits = read_sp3_files(side.sp3)
     names = ", ".join(Path(p).name for p in side.sp3)
-    _check_overlap(log, orbits.t_gps_s, Path(names), "precise orbit")
+    _check_product_overlap(log, orbits.t_gps_s, names, "precise orbit")
     if orbits.t_gps_s[0] > t0 or orbits.t_gps_s[-1] < t1:
         logger.warning("%s: precise orbits cover only part of the observations (GPS TOW %.0f-%.0f); "
                        "epochs outside use broadcast records where the log has them", names,
@@ -141,7 +141,7 @@ def _attach_precise(log: GnssLog, side: SideInputs) -> GnssLog:
     if side.clk:
         clocks = read_clk_files(side.clk)
         clk_names = ", ".join(Path(p).name for p in side.clk)
-        _check_overlap(log, clocks.t_gps_s, Path(clk_names), "precise clock")
+        _check_product_overlap(log, clocks.t_gps_s, clk_names, "precise clock")
         clocks = crop_clocks(clocks, t0, t1)
     if log.iono is None:
         logger.warning("no broadcast ionosphere parameters (no navigation file with them): the log has no "
@@ -157,6 +157,16 @@ def _attach_precise(log: GnssLog, side: SideInputs) -> GnssLog:
                 f"; clocks: {len(clocks)} epochs x {clocks.sat_id.size} satellites" if clocks is not None else "")
     return replace(log, precise_orbits=orbits, precise_clocks=clocks,
                    info=replace(log.info, source_files=files))
+
+
+def _check_product_overlap(log: GnssLog, t: np.ndarray, names: str, what: str) -> None:
+    t0, t1 = float(log.obs.epoch_t_gps_s[0]), float(log.obs.epoch_t_gps_s[-1])
+    if len(t) == 0 or t[-1] < t0 or t[0] > t1:
+        w0, s0 = gps_week_tow(t0)
+        raise InputError(f"{names}: {what} times (GPS week {int(gps_week_tow(float(t[0]))[0])} TOW "
+                         f"{gps_week_tow(float(t[0]))[1]:.0f}-{gps_week_tow(float(t[-1]))[1]:.0f}) do not overlap "
+                         f"the observations (week {int(w0)} TOW {float(s0):.0f}-{gps_week_tow(t1)[1]:.0f}): "
+                         "give the product of the observation day")
 
 
 def _attach_side(log: GnssLog, side: SideInputs) -> GnssLog:

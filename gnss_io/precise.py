@@ -333,11 +333,11 @@ def orbit_source(log: GnssLog, *, name: str | Path = "log") -> SatelliteSource:
                         - set(log.precise_orbits.sat_id.tolist()))
         logger.info("%s: precise orbits%s for the %d satellites they cover, broadcast records for %d others",
                     name, " and clock file" if log.precise_clocks is not None else "", n_prec, len(others))
-    sys_kep = set(log.precise_orbits.sat_id.astype("<U1").tolist()) & {"G", "J", "E", "C"}
-    missing = sorted(s for s in log.precise_orbits.sat_id.tolist()
-                     if s[:1] in sys_kep and s not in set(src.tgd_sat_id.tolist()))
+    # Only satellites that are observed matter; GLONASS has no group delay in this model.
+    observed = set(log.obs.sat_id.tolist()) & set(log.precise_orbits.sat_id.tolist())
+    missing = sorted(s for s in observed if s[:1] in ("G", "J", "E", "C") and s not in set(src.tgd_sat_id.tolist()))
     if missing:
-        logger.warning("%s: no broadcast group delay (TGD/BGD) for %d satellites of the precise orbits; "
+        logger.warning("%s: no broadcast group delay (TGD/BGD) for %d observed satellites of the precise orbits; "
                        "their single-frequency clocks omit it (up to ~2 m of range): %s", name, len(missing),
                        ", ".join(missing[:12]) + (" ..." if len(missing) > 12 else ""))
     return src

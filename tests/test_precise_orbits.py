@@ -454,13 +454,21 @@ def test_berlin_fgo_spp_with_sp3_matches_broadcast(berlin_dir):
     assert abs(h["sp3 + nav"] - h["broadcast"]) < 1.5
 
 
-def test_fgo_convert_cli_errors_for_sp3_options(berlin_dir, tmp_path, capsys):
+def test_fgo_convert_cli_errors_for_sp3_options(berlin_dir, sp3_file, tmp_path, capsys):
     from gnss_io.cli import convert_main
 
     obs = berlin_dir / "Berlin_Potsdamer_Platz.obs"
-    assert convert_main(["rinex", str(obs), "-o", str(tmp_path / "a.mcap")]) == 1
-    assert "--sp3" in capsys.readouterr().err
-    assert convert_main(["rinex", str(obs), str(berlin_dir / "brdc1580.16n"), "--clk", str(berlin_dir / "gbm19001.sp3"),
-                         "-o", str(tmp_path / "b.mcap")]) == 1
-    assert "--clk needs --sp3" in capsys.readouterr().err
+    nav = str(berlin_dir / "brdc1580.16n")
+    cases = [
+        (["rinex", str(obs)], "(or precise orbits: --sp3)"),
+        (["rinex", str(obs), nav, "--clk", str(berlin_dir / "gbm19001.sp3")], "--clk needs --sp3"),
+        # the synthetic file spans 00:00-06:00 of the drive's day, the drive is at 11:10
+        (["rinex", str(obs), "--sp3", str(sp3_file)], "precise orbit times (GPS week 1900 TOW 86400-108000) do not "
+                                                      "overlap the observations"),
+        (["rinex", str(obs), "--sp3", str(berlin_dir / "brdc1580.16n")], "not an SP3 file"),
+    ]
+    for i, (argv, message) in enumerate(cases):
+        assert convert_main([*argv, "-o", str(tmp_path / f"{i}.mcap")]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("fgo-convert: error: ") and message in err[0], err
     assert not any(tmp_path.iterdir())
