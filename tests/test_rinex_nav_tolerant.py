@@ -373,3 +373,17 @@ def test_hong_kong_records_equal_what_rtklib_reads_from_the_same_files(hk_dir):
     glonass_mine = {(r.sat_id, r.toe_gps_s, r.clk_bias_s, r.freq_slot, r.health, tuple(round(x, 6) for x in r.p_ecef_m))
                     for r in ours if isinstance(r, GlonassEphemeris)}
     assert glonass_mine == glonass_theirs
+
+
+@pytest.mark.parametrize("edit", ["delete", "repeat"])
+def test_a_lost_or_repeated_line_never_shifts_values_into_wrong_fields(tmp_path, edit):
+    # Whatever line is lost or repeated, each record read is one of the originals or skipped.
+    records = [_record_v3(r) for r in (G01, C01_D2, E07_INAV)] + [_record_v3(R01)]
+    header = _header("3.02", "M")
+    original, _ = read_rinex_nav([_write(tmp_path / "orig.rnx", header + sum(records, []))])
+    body = sum(records, [])
+    for i in range(len(body)):
+        lines = body[:i] + body[i + 1:] if edit == "delete" else body[:i + 1] + body[i:]
+        got, _ = read_rinex_nav([_write(tmp_path / f"{edit}{i}.rnx", header + lines)])
+        assert set(got) <= set(original), (edit, i)
+        assert len(got) >= len(original) - 2, (edit, i)  # at most the edited record and one neighbour

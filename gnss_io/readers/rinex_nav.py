@@ -182,9 +182,10 @@ def _parse_file(path: Path) -> _FileNav:
     n_damaged = n_orphans
     iono = header.iono
     for kind, block in blocks:
-        if block and _has_stray_lines(kind, block, header):
+        extra = _extra_lines(kind, block, header) if block else ""
+        if extra == "glued":
             n_damaged += 1  # the glued record; this one is still read from its own lines
-        parsed = _parse_block(kind, block, header)
+        parsed = None if extra == "inside" else _parse_block(kind, block, header)
         if parsed is None:
             n_damaged += 1
             continue
@@ -306,7 +307,7 @@ def _blocks(body: list[str], header: _Header) -> tuple[list[tuple[str, list[str]
     for line in body:
         if starts(line):
             if v4:
-                blocks.append((line[1:].strip(), []))
+                blocks.append((line[1:].strip() or "?", []))  # "?": a "> " line without a type
             else:
                 blocks.append(("", [line]))
             current = blocks[-1][1]
@@ -359,9 +360,13 @@ def _parse_block(kind: str, block: list[str], header: _Header):
     if t_s is None:
         return None
     n_lines = _LINES[system]
-    # A Keplerian record may lack its last line (transmission time, fit interval); fewer
-    # lines than that is a record cut off.
-    if len(block) < (n_lines if system == "R" else n_lines - 1):
+    # Fewer lines: a record cut off, or a line lost inside it (the values after it would be
+    # read into the wrong fields). A Keplerian record may lack its whole last line
+    # (transmission time, fit interval: not needed) — then its 7th line is the accuracy,
+    # health, group delay line, whose 3rd/4th fields are given; were a line lost earlier, the
+    # 7th line would be the last one, whose 3rd/4th fields are spares, blank.
+    if len(block) < n_lines and not (
+            system != "R" and len(block) == n_lines - 1 and block[-1][cont_col + 2 * _FIELD:].strip()):
         return None
     n_fields = _N_GLONASS_FIELDS if system == "R" else _N_KEPLER_FIELDS
     values = _fields(block, first_col, cont_col, n_fields, min(len(block), n_lines))
@@ -370,22 +375,30 @@ def _parse_block(kind: str, block: list[str], header: _Header):
     return ("eph", sat, t_s, kind.split()[2] if kind else "", values)
 
 
-def _has_stray_lines(kind: str, block: list[str], header: _Header) -> bool:
-    """More lines than a record of its system has (RINEX 3.05 and 4 GLONASS records have a
-    5th line): a following record whose epoch line is damaged was glued to this one."""
-    if kind and not kind.startswith("EPH"):
-        return False  # STO/EOP/ION records: skipped, their length is not checked
+def _extra_lines(kind: str, block: list[str], header: _Header) -> str:
+    """Lines after the record's last one (RINEX 3.05 and 4 GLONASS records have a 5th line).
+
+    "" if none; "glued" if the first extra line is not a continuation line: a following record
+    whose epoch line is damaged was glued to this one, whose own lines are intact; "inside" if
+    it is one: a line was repeated or inserted inside this record, whose fields would shift.
+    """
     if kind:
         tokens = kind.split()
-        if len(tokens) < 3 or tokens[2] not in _V4_MESSAGES.get(tokens[1][:1], ()):
-            return False  # a message we skip (CNAV has 9 lines, CNV2 10, ...)
+        if tokens[0] != "EPH" or len(tokens) < 3 or tokens[2] not in _V4_MESSAGES.get(tokens[1][:1], ()):
+            return ""  # STO/EOP/ION records and messages we skip (CNAV has 9 lines, CNV2 10)
         system = tokens[1][:1]
     else:
         system = header.system if header.version < 3.0 else block[0][:1]
     n_max = _MAX_LINES.get(system)
     if n_max is None:
-        return False
-    return any(line.strip() for line in block[n_max:])
+        return ""
+    if system == "R" and header.version < 3.05:
+        n_max = _LINES["R"]  # the 5th GLONASS line exists from RINEX 3.05 on
+    extra = [line for line in block[n_max:] if line.strip()]
+    if not extra:
+        return ""
+    cont_col = 3 if header.version < 3.0 else 4
+    return "inside" if not extra[0][:cont_col].strip() else "glued"
 
 
 def _fields(block: list[str], first_col: int, cont_col: int, n_fields: int, n_lines: int) -> list[float] | None:
@@ -456,7 +469,9 @@ def _kepler_records(rows: list[tuple[str, float, str, list[float]]], v4: bool) -
     with np.errstate(invalid="ignore"):
         good = (np.all(np.isfinite(required), axis=1)
                 & (sqrt_a >= _SQRT_A_RANGE[0]) & (sqrt_a <= _SQRT_A_RANGE[1]) & (ecc >= 0) & (ecc < 0.5)
-                & (toe_sow >= 0) & (toe_sow <= SECONDS_PER_WEEK))
+                & (toe_sow >= 0) & (toe_sow <= SECONDS_PER_WEEK)
+                # integer fields beyond 32 bits are a damaged number, not a value
+                & ~(np.abs(v[:, _K_IODE]) >= 2.0**31) & ~(np.abs(v[:, _K_HEALTH]) >= 2.0**31))
     n_bad = int((~good).sum())
     sat, epoch, message, v, system, is_c, is_e = (a[good] for a in (sat, epoch, message, v, system, is_c, is_e))
     col = {f: c[good] for f, c in col.items()}
@@ -521,7 +536,8 @@ def _glonass_records(rows: list[tuple[str, float, list[float]]], header: _Header
     radius = np.linalg.norm(p, axis=1)
     with np.errstate(invalid="ignore"):
         good = (np.all(np.isfinite(required), axis=1)
-                & (radius >= _GLONASS_RADIUS_M[0]) & (radius <= _GLONASS_RADIUS_M[1]))
+                & (radius >= _GLONASS_RADIUS_M[0]) & (radius <= _GLONASS_RADIUS_M[1])
+                & (slot >= -7) & (slot <= 24) & ~(np.abs(v[:, _R_HEALTH]) >= 2.0**31))
     n_bad = int((~good).sum())
     sat, epoch_utc, v, p, vel, acc, slot = (a[good] for a in (sat, epoch_utc, v, p, vel, acc, slot))
     health = np.where(np.isfinite(v[:, _R_HEALTH]), v[:, _R_HEALTH], 0.0)
