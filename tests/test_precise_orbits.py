@@ -162,6 +162,21 @@ def test_sp3d_reader_reads_90_satellites_and_skips_ep_v_ev_records(kepler, sp3_f
     assert np.max(np.abs(orb.clk_s - clk[:, order])) <= 0.5e-12 + 1e-18
 
 
+def test_compressed_products_read_like_plain_ones(kepler, sp3_file, tmp_path):
+    import gzip
+
+    _recs, _table, ids, t, _p, clk = kepler
+    gz = tmp_path / "kep.sp3.gz"
+    gz.write_bytes(gzip.compress(sp3_file.read_bytes()))
+    assert dataclass_arrays_equal(read_sp3(gz), read_sp3(sp3_file))
+    plain = _write_clk(tmp_path / "a.clk", t[:3], ids[:4], clk[:3, :4])
+    (tmp_path / "a.clk.gz").write_bytes(gzip.compress(plain.read_bytes()))
+    assert dataclass_arrays_equal(read_rinex_clk(tmp_path / "a.clk.gz"), read_rinex_clk(plain))
+    (tmp_path / "empty.sp3").write_bytes(b"")
+    with pytest.raises(InputError, match="empty file"):
+        read_sp3(tmp_path / "empty.sp3")
+
+
 def test_sp3_bad_markers_become_nan(kepler, tmp_path):
     _recs, _table, ids, t, p, clk = kepler
     p, clk = p.copy(), clk.copy()

@@ -19,6 +19,7 @@ from typing import Sequence
 import numpy as np
 
 from gnss_io.errors import InputError
+from gnss_io.readers.compression import read_bytes
 from gnss_io.types import PreciseClocks
 
 __all__ = ["read_rinex_clk", "read_clk_files", "merge_clocks", "crop_clocks"]
@@ -42,12 +43,8 @@ def read_rinex_clk(path: Path) -> PreciseClocks:
         ``AS`` records, no satellite clock at all.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such file")
-    try:
-        lines = path.read_text(encoding="ascii", errors="replace").splitlines()
-    except OSError as err:
-        raise InputError(f"{path}: cannot read ({err})") from None
+    # plain, gzip (.gz), Unix compress (.Z), bzip2 or zip, as IGS products are distributed
+    lines = read_bytes(path).decode("ascii", errors="replace").splitlines()
     if not lines or "RINEX VERSION / TYPE" not in lines[0] or lines[0][20:21] != "C":
         raise InputError(f"{path}: not a RINEX clock file (line 1 must be 'RINEX VERSION / TYPE' of type C)")
     end = next((i for i, ln in enumerate(lines[:5000]) if "END OF HEADER" in ln[60:]), None)

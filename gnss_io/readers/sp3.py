@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gnss_io.errors import InputError
+from gnss_io.readers.compression import read_bytes
 from gnss_io.types import PreciseOrbits
 
 __all__ = ["Sp3Orbits", "read_sp3", "read_sp3_files", "merge_sp3", "interpolate_sp3", "crop_sp3"]
@@ -90,12 +91,8 @@ def read_sp3(path: Path) -> PreciseOrbits:
         a truncated file (fewer epochs than the header announces), fewer than two epochs.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such file")
-    try:
-        lines = path.read_text(encoding="ascii", errors="replace").splitlines()
-    except OSError as err:
-        raise InputError(f"{path}: cannot read ({err})") from None
+    # plain, gzip (.gz), Unix compress (.Z), bzip2 or zip, as IGS products are distributed
+    lines = read_bytes(path).decode("ascii", errors="replace").splitlines()
     if not lines or len(lines[0]) < 2 or not lines[0].startswith("#") or lines[0][1:2] not in "abcd":
         raise InputError(f"{path}: not an SP3 file (first line must start with #a/#b/#c/#d)")
     n_announced, _n_sats, body = _header_counts(path, lines)
