@@ -189,7 +189,7 @@ def test_a_file_whose_every_record_is_damaged_is_refused(tmp_path):
     for rec in recs:
         rec[3] = rec[3][:4] + "?" * 19 + rec[3][23:]  # toe unreadable
     path = _write(tmp_path / "all_bad.rnx", _header("3.02", "M") + sum(recs, []))
-    with pytest.raises(InputError, match=r"all_bad\.rnx: all 2 navigation records are damaged"):
+    with pytest.raises(InputError, match=r"all_bad\.rnx: no usable navigation record, 2 of 2 damaged"):
         read_rinex_nav([path])
 
 

@@ -209,8 +209,8 @@ def _parse_file(path: Path) -> _FileNav:
                      ", ".join(f"{n} {k}" for k, n in sorted(skipped.items())))
     if not file_records:
         if n_bad:
-            raise InputError(f"{path}: all {n_bad} navigation records are damaged (missing or "
-                             "unreadable orbit/clock values, or an impossible orbit); truncated or damaged file?")
+            raise InputError(f"{path}: no usable navigation record, {n_bad} of {n_total} damaged (missing "
+                             "or unreadable orbit/clock values, or an impossible orbit); truncated or damaged file?")
         raise InputError(f"{path}: no GPS/GLONASS/Galileo/BeiDou/QZSS ephemeris records")
     if n_bad:
         logger.warning("%s: %d of %d records skipped (damaged)", path, n_bad, n_total)
@@ -322,7 +322,8 @@ def _parse_block(kind: str, block: list[str], header: _Header):
     """One record -> ("eph"|"ion"|"skip", sat, epoch GPS s (system time), message, fields).
 
     None when the record is damaged: an unreadable epoch or number, a continuation line that
-    is not one, stray lines after it, or (for records we read) a missing line of orbit values.
+    is not one, or (for records we read) a missing line. Lines beyond the record's last one
+    are judged by :func:`_extra_lines`.
     """
     while block and not block[-1].strip():
         block = block[:-1]  # trailing blank lines separate records in some files
