@@ -74,6 +74,11 @@ R01 = ("R01", "2020 06 03 01 45 00", [
     8.498656250000e+03, -1.179232597351e+00, -1.862645149231e-09, 0.0,
     1.964758984375e+04, -1.494419097900e+00, 0.0, 1.0,
     -1.387758398438e+04, -2.834570884705e+00, 1.862645149231e-09, 0.0])
+# QZSS (J01's orbit: sqrt(A) 6493 m^0.5, e 0.075) with G01's clock/harmonics; fit flag 0 = 2 h.
+J01 = ("J01", G01[1], G01[2][:8] + [7.5e-02, G01[2][9], 6.493e+03] + G01[2][11:28] + [0.0])
+# SBAS (4 lines) and IRNSS (8 lines): no model downstream, skipped with a count.
+S20 = ("S20", "2020 06 03 04 00 00", [0.0, 0.0, 2.6e5] + [1.0e4, 0.0, 0.0, 0.0] * 3)
+I02 = ("I02", G01[1], [x if x is not None else 0.0 for x in G01[2]])
 KLOBUCHAR = ([6.5193e-09, 2.2352e-08, -5.9605e-08, -1.1921e-07], [8.6016e+04, 9.8304e+04, -6.5536e+04, -5.2429e+05])
 
 HK_NAV = [f"hksc155{h}.20{s}" for h in "cd" for s in "nglb"]
@@ -211,7 +216,8 @@ def _rinex4_mixed() -> list[str]:
               "    " + _d19(0.0)]
     lines += ["> EOP G01 LNAV", "    2020 06 03 00 00 00" + "".join(_d19(x) for x in (0.1, 1e-3, 0.0)),
               " " * 23 + "".join(_d19(x) for x in (0.3, 1e-3, 0.0)), "    " + "".join(_d19(x) for x in (2.6e5, -0.2, 1e-4, 0.0))]
-    for rec, message in ((G01, "LNAV"), (E08_FNAV, "FNAV"), (E07_INAV, "INAV"), (C01_D2, "D2"), (C11_D1, "D1")):
+    for rec, message in ((G01, "LNAV"), (E08_FNAV, "FNAV"), (E07_INAV, "INAV"), (C01_D2, "D2"), (C11_D1, "D1"),
+                         (J01, "LNAV"), (S20, "SBAS"), (I02, "LNAV")):
         lines += [f"> EPH {rec[0]} {message}"] + _record_v3(rec)
     lines += ["> EPH R01 FDMA"] + _record_v3(R01) + [_glonass_v4_line()]
     # A CNAV record (9 lines, another layout): no model for it here, skipped.
@@ -221,21 +227,24 @@ def _rinex4_mixed() -> list[str]:
 
 def test_rinex4_records_equal_the_same_broadcasts_written_as_rinex3(tmp_path, caplog):
     v3 = _header("3.04", "M", _ionosphere_v3()) + sum(
-        (_record_v3(r) for r in (G01, E08_FNAV, E07_INAV, C01_D2, C11_D1, R01)), [])
+        (_record_v3(r) for r in (G01, E08_FNAV, E07_INAV, C01_D2, C11_D1, J01, S20, I02, R01)), [])
     with caplog.at_level(logging.DEBUG, logger=LOGGER):
         got, iono4 = read_rinex_nav([_write(tmp_path / "mixed4.rnx", _rinex4_mixed())])
-    want, iono3 = read_rinex_nav([_write(tmp_path / "mixed3.rnx", v3)])
+        want, iono3 = read_rinex_nav([_write(tmp_path / "mixed3.rnx", v3)])
     assert got == want
-    assert [r.sat_id for r in got] == ["C01", "C11", "E07", "E08", "G01", "R01"]
+    assert [r.sat_id for r in got] == ["C01", "C11", "E07", "E08", "G01", "J01", "R01"]
     assert iono4 == iono3 and iono4 is not None
     assert iono4.alpha == tuple(KLOBUCHAR[0]) and iono4.beta == tuple(KLOBUCHAR[1])
     assert not [m for m in caplog.messages if "damaged" in m]
-    assert any("1 G CNAV" in m for m in caplog.messages)  # the skip is counted, not silent
+    # the skips are counted, not silent
+    assert any("1 G CNAV" in m and "1 I" in m and "1 S" in m for m in caplog.messages if "mixed4" in m)
+    assert any("1 I, 1 S" in m for m in caplog.messages if "mixed3" in m)
     by_sat = {r.sat_id: r for r in got}
     # Data source 258 (bits 1, 8): F/NAV, clock for E1/E5a -> BGD(E1,E5a); 517 (bits 0, 2, 9):
     # I/NAV, clock for E1/E5b -> BGD(E1,E5b).
     assert by_sat["E08"].tgd_s == -6.053596735001e-09
     assert by_sat["E07"].tgd_s == 3.492459654808e-09
+    assert by_sat["J01"].fit_interval_s == 2 * 3600.0 and by_sat["G01"].fit_interval_s == 4 * 3600.0
     r01 = by_sat["R01"]
     assert isinstance(r01, GlonassEphemeris) and r01.freq_slot == 1
     # km -> m; 1e-6 m: the product km × 1000 rounds in the last bit
