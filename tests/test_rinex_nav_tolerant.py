@@ -252,6 +252,13 @@ def test_rinex4_records_equal_the_same_broadcasts_written_as_rinex3(tmp_path, ca
     assert r01.toe_gps_s == gps_seconds(2108, 3 * 86400 + 6300 + 18.0)  # UTC + 18 s
 
 
+def test_glonass_fifth_line_of_rinex_305_is_read_past(tmp_path):
+    v302, _ = read_rinex_nav([_write(tmp_path / "r302.rnx", _header("3.02", "M") + _record_v3(R01) + _record_v3(G01))])
+    v305, _ = read_rinex_nav([_write(tmp_path / "r305.rnx", _header("3.05", "M") + _record_v3(R01)
+                                     + [_glonass_v4_line()] + _record_v3(G01))])
+    assert v305 == v302 and len(v302) == 2
+
+
 def test_rinex4_file_with_only_skipped_messages_is_refused(tmp_path):
     lines = _header("4.00", "M") + ["> EPH G05 CNAV", _record_v3(G01)[0]] + ["    " + _d19(1.0) * 4] * 8
     with pytest.raises(InputError, match="no GPS/GLONASS/Galileo/BeiDou/QZSS ephemeris records"):
