@@ -333,6 +333,12 @@ def orbit_source(log: GnssLog, *, name: str | Path = "log") -> SatelliteSource:
                         - set(log.precise_orbits.sat_id.tolist()))
         logger.info("%s: precise orbits%s for the %d satellites they cover, broadcast records for %d others",
                     name, " and clock file" if log.precise_clocks is not None else "", n_prec, len(others))
+        served = sorted(set(others) & set(log.obs.sat_id.tolist()))
+        if served:
+            # Broadcast and precise orbits/clocks differ by ~1-3 m per satellite (orbit error,
+            # antenna vs centre of mass, clock datum): one solution mixes both. Worth a line.
+            logger.warning("%s: %d observed satellites are not in the precise orbits and use broadcast records: %s",
+                           name, len(served), ", ".join(served[:12]) + (" ..." if len(served) > 12 else ""))
     # Only satellites that are observed matter; GLONASS has no group delay in this model.
     observed = set(log.obs.sat_id.tolist()) & set(log.precise_orbits.sat_id.tolist())
     missing = sorted(s for s in observed if s[:1] in ("G", "J", "E", "C") and s not in set(src.tgd_sat_id.tolist()))

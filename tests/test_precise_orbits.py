@@ -404,6 +404,17 @@ def test_log_round_trip_keeps_precise_orbits_and_clocks(kepler, tmp_path):
     assert isinstance(orbit_source(back), type(make_precise_source(orbits)))
 
 
+def test_orbit_source_says_which_observed_satellites_fall_back_to_broadcast(kepler, caplog):
+    recs, _table, ids, t, p, clk = kepler
+    gps = np.char.startswith(ids, "G")
+    orbits = PreciseOrbits(t, ids[gps], p[:, gps], clk[:, gps])
+    log = GnssLog(obs=_small_obs(t[3]), ephemerides=tuple(recs), precise_orbits=orbits)  # observes G01 G02 E05
+    with caplog.at_level("WARNING", logger="gnss_io.precise"):
+        orbit_source(log, name="m.mcap")
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines == ["m.mcap: 1 observed satellites are not in the precise orbits and use broadcast records: E05"]
+
+
 def test_orbit_source_refuses_a_log_without_orbits(kepler):
     with pytest.raises(InputError, match="no satellite orbits"):
         orbit_source(GnssLog(obs=_small_obs(T0_GPS_S)), name="x.mcap")
