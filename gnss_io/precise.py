@@ -42,7 +42,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gnss_io.errors import InputError
-from gnss_io.orbits import EphemerisTable, SatelliteSource, SatelliteStates
+from gnss_io.orbits import EphemerisTable, SatelliteSource, SatelliteStates, satellite_states, transmit_states
 from gnss_io.types import SPEED_OF_LIGHT_MPS, GnssLog, PreciseClocks, PreciseOrbits
 
 __all__ = ["PreciseSource", "interpolate_orbits", "interpolate_clocks", "make_precise_source", "orbit_source",
@@ -210,8 +210,6 @@ class PreciseSource:
         st = self._precise_states(sat_q, t_q)
         if self.broadcast is None or st.valid.all():
             return st
-        from gnss_io.orbits import satellite_states
-
         rest = np.flatnonzero(~st.valid)
         return _fill(st, rest, satellite_states(self.broadcast, sat_q[rest], t_q[rest]))
 
@@ -237,8 +235,6 @@ class PreciseSource:
         st = self._precise_states(sat_q, t_tx)
         if self.broadcast is None or st.valid.all():
             return st
-        from gnss_io.orbits import transmit_states
-
         rest = np.flatnonzero(~st.valid)
         return _fill(st, rest, transmit_states(self.broadcast, sat_q[rest], t_rx[rest], pr[rest]))
 
@@ -264,7 +260,10 @@ class PreciseSource:
         rel_rate = -2.0 * (np.einsum("ij,ij->i", v_inertial, v_inertial)
                            - _MU_EARTH_M3PS2 / np.linalg.norm(p, axis=1)) / SPEED_OF_LIGHT_MPS**2
         tgd = self._group_delay(sat_q)
-        factor = np.array([_GROUP_DELAY_FACTOR.get(x, 0.0) for x in sat_q.astype("<U1").tolist()])
+        system = sat_q.astype("<U1")
+        factor = np.zeros(system.shape[0])
+        for letter, f in _GROUP_DELAY_FACTOR.items():
+            factor[system == letter] = f
         clk_sf = clk + rel_s + factor * tgd
         nan3 = np.full_like(p, np.nan)
         return SatelliteStates(

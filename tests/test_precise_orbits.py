@@ -38,7 +38,8 @@ _GPS_EPOCH = dt.datetime(1980, 1, 6)
 
 def _constellation() -> tuple[list[KeplerEphemeris], NDArray]:
     """90 MEO satellites (G01-G32, E01-E30, C06-C33), one record each at the middle of the span."""
-    ids = [f"G{k:02d}" for k in range(1, 33)] + [f"E{k:02d}" for k in range(1, 31)] + [f"C{k:02d}" for k in range(6, 34)]
+    ids = ([f"G{k:02d}" for k in range(1, 33)] + [f"E{k:02d}" for k in range(1, 31)]
+           + [f"C{k:02d}" for k in range(6, 34)])
     sqrt_a = {"G": 5153.6, "E": 5440.6, "C": 5282.6}
     tgd = {"G": 5.1e-9, "E": -2.3e-9, "C": -4.0e-9}
     toe = T0_GPS_S + 3 * 3600.0
@@ -241,7 +242,8 @@ def test_rinex_clock_reader_reads_as_records(kepler, tmp_path):
 ])
 def test_rinex_clock_reader_refuses_bad_files(kepler, tmp_path, case, match):
     _recs, _table, ids, t, _p, clk = kepler
-    path = _write_clk(tmp_path / "c.clk", t[:3], ids[:4], clk[:3, :4], time_system="GLO" if case == "glonass_time" else "GPS")
+    system = "GLO" if case == "glonass_time" else "GPS"
+    path = _write_clk(tmp_path / "c.clk", t[:3], ids[:4], clk[:3, :4], time_system=system)
     lines = path.read_text().splitlines()
     if case == "not_clock":
         lines[0] = lines[0][:20] + "O" + lines[0][21:]
@@ -271,7 +273,8 @@ def test_interpolated_orbits_match_the_kepler_truth_within_1cm(kepler, sp3_file)
     err_v = np.linalg.norm(v - truth.v_ecef_mps, axis=1)
     inner = (tq > t[4]) & (tq < t[-5])  # a centred 10-point window
     print(f"Kepler, 15-min SP3, 10-point Lagrange: position RMS {np.sqrt(np.mean(err_p[inner] ** 2)) * 1e3:.2f} mm, "
-          f"max {err_p[inner].max() * 1e3:.2f} mm (within 1 h of the file ends: max {err_p[~inner].max() * 1e3:.2f} mm); "
+          f"max {err_p[inner].max() * 1e3:.2f} mm (within 1 h of the file ends: "
+          f"max {err_p[~inner].max() * 1e3:.2f} mm); "
           f"velocity max {err_v.max() * 1e3:.3f} mm/s")
     # 1 cm with a centred window: the file's 0.5 mm rounding plus the degree-9 truncation error
     # at 15-min spacing (~0.5 mm); within 4 samples of the file ends the window is one-sided and
