@@ -134,9 +134,9 @@ def interpolate_orbits(
     right = np.searchsorted(t_grid, np.where(inside, t_q, t_grid[0]))
     start = np.clip(right - m // 2, 0, T - m)
     # Queries share few windows (satellite, first node); everything but the basis is per window.
-    win, inv = np.unique(np.stack([s, start], axis=1), axis=0, return_inverse=True)
+    key, inv = np.unique(s * T + start, return_inverse=True)  # 1-D key: a fast sort
     inv = inv.reshape(-1)
-    w_s, w_start = win[:, 0], win[:, 1]
+    w_s, w_start = key // T, key % T
     # Node times relative to the window's first node: keeps the products well scaled.
     t_ref = t_grid[w_start]
     tn = t_grid[w_start[:, None] + np.arange(m)[None, :]] - t_ref[:, None]  # (P, m)
