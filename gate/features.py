@@ -54,6 +54,8 @@ import json
 import logging
 import os
 import secrets
+import zipfile
+import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -401,8 +403,11 @@ def log_features(path: Path, config: FeatureConfig = FeatureConfig(), *, cache_d
             n = cols["X"].shape[0]
             logger.info("%s: features from cache %s", path, cache_file)
             return FeatureSet(**cols, source=np.zeros(n, np.int64), sources=(str(path),), config=config)
-        except (OSError, KeyError, ValueError) as err:
-            logger.warning("%s: unreadable feature cache %s (%s); extracting again", path, cache_file, err)
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as err:
+            # a damaged entry (a killed writer of an older version, a full disk): derived data,
+            # so extract again and let the write below replace it
+            logger.warning("%s: unreadable feature cache %s (%s: %s); extracting again", path, cache_file,
+                           type(err).__name__, err)
     log = read_log(path, topics=("obs", *SATELLITE_TOPICS, "labels"))
     has_labels = log.labels is not None and len(log.labels) > 0
     if require_labels and not has_labels:

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from gnss_io.cli_support import install_signal_handlers, parse_triplet, run_cli
-from gnss_io.cli_types import FgoArgumentParser, UsageError, finite_float, float_in
+from gnss_io.cli_types import FgoArgumentParser, UsageError, finite_float, finite_triplet, float_in
 from gnss_io.errors import InputError
 from gnss_io.readers.imu import ImuCsvFormat
 from gnss_io.readers.truth import TRUTH_FORMATS, TruthFormat, parse_truth_columns
@@ -90,9 +90,9 @@ def _add_side_options(p: argparse.ArgumentParser) -> None:
                    help="IMU time scale: GPST seconds since 1970 (default), since 1980-01-06, or Unix UTC")
     p.add_argument("--imu-accel-unit", choices=("g", "mps2"), default="g")
     p.add_argument("--imu-gyro-unit", choices=("radps", "degps"), default="radps")
-    p.add_argument("--imu-rpy-deg", default="0,0,0", metavar="R,P,Y",
+    p.add_argument("--imu-rpy-deg", type=finite_triplet, default="0,0,0", metavar="R,P,Y",
                    help="IMU roll,pitch,yaw (deg) relative to a forward-right-down body (rtklibexplorer convention)")
-    p.add_argument("--lever", default="0,0,0", metavar="X,Y,Z",
+    p.add_argument("--lever", type=finite_triplet, default="0,0,0", metavar="X,Y,Z",
                    help="antenna position relative to the IMU in the forward-left-up body frame, metres")
     p.add_argument("--sp3", type=Path, nargs="+", action="extend", default=[], metavar="FILE",
                    help="precise orbits and clocks (SP3-a/b/c/d, GPS time; several files are merged): the "

@@ -33,6 +33,7 @@ __all__ = [
     "probability",
     "positive_int",
     "nonneg_int",
+    "finite_triplet",
     "int_in",
     "PARAMETER_CONSTRAINTS",
     "check_gate_params",
@@ -139,6 +140,16 @@ def positive_int(text: str) -> int:
 def nonneg_int(text: str) -> int:
     """An integer >= 0."""
     return int_in(0)(text)
+
+
+def finite_triplet(text: str) -> str:
+    """``"X,Y,Z"`` with three finite numbers; returns the text (parsed later where it is used)."""
+    parts = str(text).split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {text!r}")
+    for part in parts:
+        finite_float(part)
+    return str(text)
 
 
 # --------------------------------------------------------------------------- gate parameters
