@@ -14,7 +14,6 @@ This module imports only the standard library: it runs before everything else.
 from __future__ import annotations
 
 import contextlib
-import logging
 import os
 import signal
 import sys
@@ -25,7 +24,6 @@ from gnss_io.errors import FgoError, InputError, Interrupted
 
 __all__ = ["run_cli", "install_signal_handlers", "deferred_signals", "parse_triplet", "parse_value"]
 
-logger = logging.getLogger("fgo")
 
 _SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -75,6 +73,8 @@ def install_signal_handlers(prog: str) -> None:
     if threading.current_thread() is not threading.main_thread():
         return  # signal.signal works only in the main thread (e.g. a test calling main())
     for s in _SIGNALS:
+        if signal.getsignal(s) is signal.SIG_IGN:
+            continue  # ignored by whoever started us (nohup, a shell's background job): keep it so
         signal.signal(s, _on_signal)
 
 
@@ -155,6 +155,8 @@ def fgo_report() -> int:
 
 def run_cli(prog: str, work: Callable[[], None], *, debug: bool = False, verbose: bool = False) -> int:
     """Run ``work``; return the process exit code."""
+    import logging  # here, not at the top: this module runs before everything else, keep it light
+
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                         format=f"{prog}: %(levelname)s: %(message)s")
     _SignalState.prog = prog
@@ -171,11 +173,18 @@ def run_cli(prog: str, work: Callable[[], None], *, debug: bool = False, verbose
         _SignalState.active = False
         _print_interrupted()
         return 130
-    except FgoError as err:
+    except Exception as err:
         _SignalState.active = False
-        print(f"{prog}: error: {err}", file=sys.stderr)
-        return 1
-    except Exception as err:  # a bug, not bad input: still one line unless asked
+        if _SignalState.raised is not None:
+            # The signal's Interrupted was turned into another exception on its way up, e.g.
+            # by a C extension's module initialisation (pybind11: "ImportError: initialization
+            # failed"): still an interruption, not an error.
+            _print_interrupted()
+            return 128 + _SignalState.raised
+        if isinstance(err, FgoError):
+            print(f"{prog}: error: {err}", file=sys.stderr)
+            return 1
+        # A bug, not bad input: still one line unless asked.
         if debug or os.environ.get("FGO_DEBUG") == "1":
             raise
         print(f"{prog}: internal error: {type(err).__name__}: {err} (rerun with --debug for details)",

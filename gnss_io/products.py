@@ -28,8 +28,9 @@ Why a journal and not a swap of folders: an output folder may hold the user's ow
 non-empty one only with ``renameat2(RENAME_EXCHANGE)``, which would also move those files.
 With the journal a kill (SIGKILL: the only signal that can land inside the commit) leaves
 either the complete old set plus stale temporaries (before the commit point) or a journal
-whose temporaries are all complete; the next run into the folder, holding the lock, rolls
-that journal forward (:func:`recover_folder`) before anything else, so the set becomes the
+whose temporaries are all complete; the next run into the folder (already in its first
+check, when no one else holds the lock, and again under the lock at write time) rolls that
+journal forward (:func:`recover_folder`) before anything else, so the set becomes the
 complete new one, and deletes the stale temporaries of its own products. Each final path is
 at every moment either the complete old or the complete new file (``rename(2)``).
 
@@ -48,6 +49,7 @@ import errno
 import fcntl
 import fnmatch
 import json
+import logging
 import math
 import os
 import re
@@ -75,6 +77,8 @@ JOURNAL_PATTERN = re.compile(r"^\.fgo-commit\.(\d+)\.([0-9a-f]{12})\.json$")
 #: Staging folders of whole-folder writers: ``.fgo-stage.<pid>.<random>.tmp``.
 STAGE_PATTERN = re.compile(r"^\.fgo-stage\.(\d+)\.([0-9a-f]{12})\.tmp$")
 _JOURNAL_FORMAT = "fgo-commit-1"
+
+logger = logging.getLogger(__name__)
 
 
 def _fault_delay_s() -> float:
@@ -147,15 +151,50 @@ def recover_folder(folder: Path) -> int:
             # Written to a temporary and renamed, so never torn; unreadable means not ours.
             continue
         for tmp, final in renames:
-            if tmp.exists():
+            with contextlib.suppress(FileNotFoundError):  # done already (by a concurrent repair)
                 os.replace(tmp, final)
         for d in deletes:
             with contextlib.suppress(FileNotFoundError):
                 d.unlink()
         journal.unlink(missing_ok=True)
         _fsync_path(folder, directory=True)
+        logger.warning("%s: completed the output set of an interrupted run (pid %s)", folder, m.group(1))
         n += 1
     return n
+
+
+def _repair_now(lock: "_Lock", folder: Path, names: set[str], own_folder: bool) -> None:
+    """At the start of a run: if no one is writing, finish a killed run's commit and remove
+    stale temporaries of these products now, so the check that follows sees whole sets."""
+    try:
+        if not lock.acquire(wait=False):
+            return  # someone is writing: they repair it under the lock
+    except OSError:
+        return  # e.g. not allowed to create the lock file: the write will report it
+    try:
+        recover_folder(folder)
+        _remove_stale(folder, names, stages=own_folder)
+    finally:
+        lock.release()
+
+
+def _remove_stale(folder: Path, names: set[str], *, stages: bool) -> None:
+    """Temporaries of the products ``names`` in ``folder`` left by killed runs (the caller holds
+    their lock, so no live run writes them); other files, other products' temporaries:
+    untouched. ``stages``: also staging folders of dead processes (``folder`` is an output
+    folder whose lock the caller holds)."""
+    try:
+        entries = os.listdir(folder)
+    except OSError:
+        return
+    for name in entries:
+        m = TEMP_PATTERN.match(name)
+        if m and m.group(1) in names and int(m.group(2)) != os.getpid():
+            with contextlib.suppress(FileNotFoundError):
+                (folder / name).unlink()
+        m = STAGE_PATTERN.match(name)
+        if m and stages and not _pid_alive(int(m.group(1))):
+            shutil.rmtree(folder / name, ignore_errors=True)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -258,6 +297,11 @@ class OutputSet:
             raise InputError(f"{out_dir}: exists and is not a folder")
         _check_writable_folder(out_dir, "output folder")
         finals = [(out_dir / n).absolute() for n in names]
+        if out_dir.is_dir() and os.access(out_dir, os.W_OK | os.X_OK):
+            for sub in sorted({f.parent for f in finals} | {out_dir.absolute()}):
+                if sub.is_dir():
+                    _repair_now(_Lock(out_dir.absolute(), is_folder=True), sub,
+                                {f.name for f in finals if f.parent == sub}, own_folder=sub == out_dir.absolute())
         for f in finals:
             if f.is_dir():
                 raise InputError(f"{f}: is a folder, expected a product file")
@@ -280,10 +324,12 @@ class OutputSet:
         """
         path = Path(path)
         if path.is_dir():
-            raise InputError(f"{path}: is a folder, expected an {what} file name")
+            raise InputError(f"{path}: is a folder; the {what} needs a file name")
+        parent = path.parent.absolute()
+        if parent.is_dir() and os.access(parent, os.W_OK | os.X_OK):
+            _repair_now(_Lock(parent / f".{path.name}.lock", is_folder=False), parent, {path.name}, own_folder=False)
         if path.exists() and not self.force:
             raise OutputExistsError(f"{path}: exists (use --force to overwrite)")
-        parent = path.parent.absolute()
         in_declared = any(parent == f or f in parent.parents for f in self._folders)
         if in_declared or parents:  # e.g. --save OUT/run.rrd: made with the output folder at write time
             _check_writable_folder(parent, f"the folder of the {what}")
@@ -421,21 +467,7 @@ class OutputSet:
                                         + " (use --force to overwrite)")
 
     def _remove_stale(self, folder: Path) -> None:
-        """Temporaries of *our* products left by killed runs (we hold their lock, so no live
-        run writes them); other files, other products' temporaries: untouched."""
-        ours = {f.name for f in self._finals if f.parent == folder}
-        try:
-            names = os.listdir(folder)
-        except OSError:
-            return
-        for name in names:
-            m = TEMP_PATTERN.match(name)
-            if m and m.group(1) in ours and int(m.group(2)) != os.getpid():
-                with contextlib.suppress(FileNotFoundError):
-                    (folder / name).unlink()
-            m = STAGE_PATTERN.match(name)
-            if m and folder in self._folders and not _pid_alive(int(m.group(1))):
-                shutil.rmtree(folder / name, ignore_errors=True)
+        _remove_stale(folder, {f.name for f in self._finals if f.parent == folder}, stages=folder in self._folders)
 
     def _commit(self) -> None:
         self._collect_stages()
