@@ -21,7 +21,7 @@ from gnss_io.log import read_log, write_log
 from gnss_io.orbits import EphemerisTable, satellite_states, select_ephemeris, transmit_states
 from gnss_io.precise import interpolate_orbits, make_precise_source, orbit_source
 from gnss_io.readers.clk import read_rinex_clk
-from gnss_io.readers.sp3 import read_sp3
+from gnss_io.readers.sp3 import read_sp3, read_sp3_files
 from gnss_io.types import (
     SPEED_OF_LIGHT_MPS, Epoch, GnssLog, KeplerEphemeris, ObservationTable, PreciseClocks, PreciseOrbits,
     dataclass_arrays_equal, gps_seconds,
@@ -176,6 +176,20 @@ def test_compressed_products_read_like_plain_ones(kepler, sp3_file, tmp_path):
     (tmp_path / "empty.sp3").write_bytes(b"")
     with pytest.raises(InputError, match="empty file"):
         read_sp3(tmp_path / "empty.sp3")
+
+
+def test_consecutive_sp3_files_merge_into_one_grid(kepler, sp3_file, tmp_path):
+    # Two "days" sharing the boundary epoch (as daily products do), one with fewer satellites.
+    _recs, _table, ids, t, p, clk = kepler
+    a = _write_sp3(tmp_path / "a.sp3", t[:13], ids, p[:13], clk[:13], extra_records=False)
+    b = _write_sp3(tmp_path / "b.sp3", t[12:], ids[:60], p[12:, :60], clk[12:, :60], extra_records=False)
+    merged = read_sp3_files([a, b])
+    whole = read_sp3(sp3_file)
+    assert np.array_equal(merged.t_gps_s, whole.t_gps_s) and np.array_equal(merged.sat_id, whole.sat_id)
+    in_b = np.isin(merged.sat_id, ids[:60])
+    assert np.array_equal(merged.p_ecef_m[:13], whole.p_ecef_m[:13])
+    assert np.array_equal(merged.p_ecef_m[13:, in_b], whole.p_ecef_m[13:, in_b])
+    assert np.isnan(merged.p_ecef_m[13:, ~in_b]).all()
 
 
 def test_sp3_bad_markers_become_nan(kepler, tmp_path):
