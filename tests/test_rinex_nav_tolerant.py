@@ -189,6 +189,29 @@ def test_a_record_whose_epoch_line_is_damaged_is_counted_and_its_neighbour_kept(
     assert caplog.messages == [f"{path}: 1 of 3 records skipped (damaged)"]
 
 
+@pytest.mark.parametrize("cut", [8, 20, 30])  # inside the 1st (cols 4-22) or 2nd number
+def test_a_file_cut_inside_the_last_number_of_its_last_record_warns(tmp_path, caplog, cut):
+    # Only the transmission time / fit interval line is cut: the orbit is whole, yet the file
+    # is truncated, and the cut number (0.26 of 0.266400000000D+06) is not the broadcast one.
+    text = "\n".join(_header("3.02", "M") + _record_v3(G01) + _record_v3(C01_D2))
+    last = text.rfind("\n") + 1
+    path = tmp_path / "cut.rnx"
+    path.write_text(text[:last + cut])
+    with caplog.at_level(logging.WARNING, logger=LOGGER):
+        records, _ = read_rinex_nav([path])
+    assert [r.sat_id for r in records] == ["G01"]
+    assert caplog.messages == [f"{path}: 1 of 2 records skipped (damaged)"]
+
+
+def test_a_file_without_a_final_line_end_is_read_whole(tmp_path, caplog):
+    text = "\n".join(_header("3.02", "M") + _record_v3(G01) + _record_v3(C01_D2, cut_trailing_blanks=True))
+    path = tmp_path / "no_newline.rnx"
+    path.write_text(text)
+    with caplog.at_level(logging.WARNING, logger=LOGGER):
+        records, _ = read_rinex_nav([path])
+    assert [r.sat_id for r in records] == ["C01", "G01"] and not caplog.messages
+
+
 def test_a_file_whose_every_record_is_damaged_is_refused(tmp_path):
     recs = [_record_v3(r) for r in (G01, C01_D2)]
     for rec in recs:

@@ -176,6 +176,9 @@ def _parse_file(path: Path) -> _FileNav:
     header = _parse_header(lines, path)
     v4 = header.version >= 4.0
     blocks, n_orphans = _blocks(lines[header.body_start:], header)
+    if blocks and _ends_inside_a_number(data):
+        blocks.pop()  # a truncated file: its cut record is damaged even if its orbit lines are whole
+        n_orphans += 1
     kepler_rows: list[tuple[str, float, str, list[float]]] = []
     glonass_rows: list[tuple[str, float, list[float]]] = []
     skipped: collections.Counter = collections.Counter()
@@ -216,6 +219,18 @@ def _parse_file(path: Path) -> _FileNav:
         logger.warning("%s: %d of %d records skipped (damaged)", path, n_bad, n_total)
     logger.debug("%s: %d records", path, len(file_records))
     return _FileNav(file_records, iono)
+
+
+_COMPLETE_NUMBER_END = re.compile(rb"\d[DEde][+-]\d\d\s*$")
+
+
+def _ends_inside_a_number(data: bytes) -> bool:
+    """The file stops without a line end after a number cut short (``0.86`` of
+    ``0.864000000000D+05``): RINEX numbers end in a two-digit exponent."""
+    if not data or data[-1:] in (b"\n", b"\r"):
+        return False
+    last = data[data.rfind(b"\n") + 1:]
+    return bool(last.strip()) and _COMPLETE_NUMBER_END.search(last) is None
 
 
 def _parse_header(lines: list[str], path: Path) -> _Header:
