@@ -206,6 +206,8 @@ def test_sp3_bad_markers_become_nan(kepler, tmp_path):
 
 @pytest.mark.parametrize("case, match", [
     ("truncated", "truncated SP3 file: header announces 25 epochs, found 13 and no EOF line"),
+    ("cut_line", r"truncated SP3 file: the last line \(line \d+\) is cut short"),
+    ("bad_number", r"malformed SP3 record at line 30 "),
     ("zero_epochs", "announces 0 epochs"),
     ("absurd_epochs", "announces 9999999 epochs"),
     ("zero_sats", "announces 0 satellites"),
@@ -221,6 +223,17 @@ def test_sp3_reader_refuses_damaged_headers_and_truncation(kepler, tmp_path, cas
         text = path.read_text().splitlines()
         cut = [i for i, ln in enumerate(text) if ln.startswith("*")][12] + 3  # inside epoch 13
         path.write_text("\n".join(text[:cut]) + "\n")
+    elif case == "cut_line":
+        _write_sp3(path, t, ids, p, clk, **kw)
+        text = path.read_text()
+        path.write_text(text[:len(text) // 2 - 20].rstrip("\n") + "\n")  # the half file, last line mid-record
+        assert not path.read_text().splitlines()[-1].startswith("*")
+    elif case == "bad_number":
+        _write_sp3(path, t, ids, p, clk, **kw)
+        text = path.read_text().splitlines()
+        text[29] = text[29][:10] + "x" + text[29][11:]
+        assert text[29].startswith("P")
+        path.write_text("\n".join(text) + "\n")
     elif case == "zero_epochs":
         _write_sp3(path, t, ids, p, clk, n_epochs_header=0, **kw)
     elif case == "absurd_epochs":

@@ -111,8 +111,10 @@ def read_sp3(path: Path) -> PreciseOrbits:
     rec_sat: list[str] = []
     rec_vals: list[tuple[float, float, float, float]] = []
     seen_eof = False
+    i = body
     try:
-        for ln in lines[body:]:
+        for i in range(body, len(lines)):
+            ln = lines[i]
             tag = ln[:1]
             if tag == "*":
                 epochs.append(_epoch_gps_s(ln))
@@ -130,7 +132,15 @@ def read_sp3(path: Path) -> PreciseOrbits:
                 break
             # 'EP', 'V', 'EV' records and blank lines: not used (see the module docstring)
     except (ValueError, IndexError) as err:
-        raise InputError(f"{path}: malformed SP3 record ({err})") from None
+        if i == len(lines) - 1:  # the last line, cut short: a truncated download or copy
+            raise InputError(f"{path}: truncated SP3 file: the last line (line {i + 1}) is cut short") from None
+        raise InputError(f"{path}: malformed SP3 record at line {i + 1} ({err})") from None
+    if not seen_eof:
+        last = next((j for j in range(len(lines) - 1, body - 1, -1) if lines[j].strip()), body)
+        if lines[last].startswith("P") and len(lines[last].rstrip()) < 60:
+            raise InputError(f"{path}: truncated SP3 file: the last line (line {last + 1}) is cut short")
+        if len(epochs) >= n_announced:
+            logger.warning("%s: SP3 file has no EOF line; reading its %d epochs", path, len(epochs))
     if len(epochs) < n_announced:
         raise InputError(f"{path}: truncated SP3 file: header announces {n_announced} epochs, "
                          f"found {len(epochs)}{'' if seen_eof else ' and no EOF line'}")
