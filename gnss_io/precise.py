@@ -16,15 +16,17 @@ state refers to (no Sagnac rotation), clock for a single-frequency user.
   preferred when given: 30 s / 5 s samples instead of 5–15 min); both must be present.
   High-degree polynomials through clock samples ring on their noise.
 - **Relativity**: IGS clocks exclude the periodic relativistic term; it is added here,
-  Δt_rel = −2 r·v / c² (IERS Conventions 2010 eq. 10.9; the broadcast model has the same term as
-  F·e·√A·sin E), and its rate −2 (|v_i|² − μ/|r|) / c² goes into the drift.
+  Δt_rel = −2 r·v / c² (the IGS convention, as RTKLIB's ``peph2pos`` applies it; the broadcast
+  model has the same term as F·e·√A·sin E), and its rate −2 (|v_i|² − μ/|r|) / c² goes into the
+  drift.
 - **Group delay**: IGS clocks refer to the ionosphere-free pair (GPS L1/L2 P, Galileo E1/E5a,
   BeiDou B1I/B3I). The single-frequency clock uses the broadcast group delay of the satellite
   from the log's broadcast records: GPS/QZSS/Galileo ``clk − TGD`` (as the broadcast model;
   Galileo's BGD E1/E5b stands in for E1/E5a, ~1 ns), BeiDou ``clk + f3²/(f1² − f3²)·TGD1``
-  (B1I from the B1I/B3I clock). Without broadcast records no group delay is applied (GPS TGD is
-  up to ~±6 ns, ~2 m of range; a warning says so). ``tgd_s`` carries the value used, as for
-  broadcast states, so other signals can add it back.
+  (B1I from the B1I/B3I clock; products on another BeiDou pair, e.g. B1I/B2I in older MGEX
+  files, are off by ~0.5·TGD1, a few decimetres). Without broadcast records no group delay is
+  applied (GPS TGD is up to ~±6 ns, ~2 m of range; a warning says so). ``tgd_s`` carries the
+  value used, as for broadcast states, so other signals can add it back.
 - **Not applied**: the antenna phase-centre offset. SP3 positions are the centre of mass;
   GPS broadcast orbits refer to the antenna phase centre, ~1–2 m away (mostly radial).
 
