@@ -4,7 +4,9 @@ A reader of the fixed-width text itself (RINEX 2.10/2.11 GPS ``.n``, GLONASS ``.
 Galileo ``.l`` files; RINEX 3.02–3.05 single-system and mixed files; RINEX 4.00 files with
 ``> EPH``/``> STO``/``> EOP``/``> ION`` records). It replaces georinex, which refuses records
 whose trailing fields are blank (RINEX allows them; the Leica Spider BeiDou files of the Hong
-Kong SatRef network end every record so) and needs ~1 s per file.
+Kong SatRef network end every record so) and needs ~1 s per file. RTKLIB's reader (pyrtklib)
+reads them but is a benchmark-only C dependency that hands back C structs; the tests check this
+reader against both (georinex on the Berlin files, RTKLIB on the Hong Kong files).
 
 Parsing follows the RINEX text rules:
 
@@ -15,8 +17,9 @@ Parsing follows the RINEX text rules:
   "not given": orbit and clock fields are required, the rest fall back as RTKLIB does (group
   delay and health 0, issue of data −1, accuracy NaN, fit interval 4 h, week from toc);
 - a record that cannot be used (a non-number in a field, a missing orbit or clock value, an
-  impossible orbit, a cut-off record at the end of a truncated file, stray lines) is skipped,
-  and one warning per file gives the count; a file with no usable record is refused.
+  impossible orbit, a lost or repeated line inside it, a cut-off record at the end of a
+  truncated file — also one cut inside its last number) is skipped, and one warning per file
+  gives the count; a file with no usable record is refused.
 
 Vendor conventions are converted once, here:
 
