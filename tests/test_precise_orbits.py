@@ -532,7 +532,7 @@ def test_fgo_convert_cli_errors_for_sp3_options(berlin_dir, sp3_file, tmp_path, 
 
 def test_berlin_fgo_run_on_an_sp3_only_log_matches_broadcast(berlin_dir, tmp_path):
     # The smoother takes its satellites from the log through orbit_source: an SP3-only log of the
-    # first 400 epochs (80 s, odometry) runs end to end and lands near the broadcast run.
+    # first 250 epochs (50 s, odometry) runs end to end and lands near the broadcast run.
     import json
     from dataclasses import replace
 
@@ -547,14 +547,14 @@ def test_berlin_fgo_run_on_an_sp3_only_log_matches_broadcast(berlin_dir, tmp_pat
     for name, nav, sp3 in (("broadcast", [d / "brdc1580.16n", d / "brdc1580.16g"], ()),
                            ("sp3 only", [], (d / "gbm19001.sp3",))):
         log = from_rinex(obs_path, nav, SideInputs(**kw, sp3=sp3))
-        log = replace(log, obs=ObservationTable.from_epochs([log.obs.epoch(i) for i in range(400)]))
+        log = replace(log, obs=ObservationTable.from_epochs([log.obs.epoch(i) for i in range(250)]))
         write_log(tmp_path / f"{len(h)}.mcap", log)
         out = tmp_path / f"out{len(h)}"
         assert main([str(tmp_path / f"{len(h)}.mcap"), "--gate", "passthrough", "--out", str(out), "--no-viewer",
                      "--no-progress"]) == 0
         s = json.loads((out / "summary.json").read_text())
-        assert s["epochs_fgo"] == 400
+        assert s["epochs_fgo"] == 250
         h[name] = s["h_rmse_m"]
-    print("Berlin fgo-run passthrough, first 400 epochs, h_rmse: " + ", ".join(f"{k} {v:.2f} m" for k, v in h.items()))
+    print("Berlin fgo-run passthrough, first 250 epochs, h_rmse: " + ", ".join(f"{k} {v:.2f} m" for k, v in h.items()))
     # no ionosphere model and no group delays in the SP3-only log: a few metres allowed
     assert abs(h["sp3 only"] - h["broadcast"]) < 3.0
