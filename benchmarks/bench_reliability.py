@@ -26,7 +26,7 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-VERDICTS = ("clean", "traceback", "internal", "accepted", "partial", "messy", "words")
+VERDICTS = ("clean", "traceback", "internal", "accepted", "warned", "partial", "messy", "words")
 
 
 def _shared_data() -> Path:
@@ -49,10 +49,16 @@ def run_matrix(workdir: Path, only: str = "") -> tuple[list, dict]:
         verdict = outcome.verdict(case)
         results.append((case, outcome, verdict))
         per_cmd[case.cmd]["tried"] += 1
-        per_cmd[case.cmd][verdict if not (verdict == "clean" and case.id in ACCEPTED_PARTIAL) else "warned"] += 1
+        per_cmd[case.cmd][verdict if not (verdict == "clean" and case.id in ACCEPTED_PARTIAL) else "partial_ok"] += 1
         if verdict != "clean":
             print(f"[{i + 1}/{len(cases)}] {verdict:9s} {case.id}: {outcome.lines[-1][:160] if outcome.lines else ''}",
                   file=sys.stderr)
+    from tests.test_reliability import changed_inputs
+
+    changed = changed_inputs(ws)
+    if changed:
+        per_cmd["(inputs)"]["partial"] += len(changed)
+        print(f"inputs changed by the cases: {changed[:10]}", file=sys.stderr)
     return results, per_cmd
 
 
@@ -88,9 +94,11 @@ def main(argv: list[str] | None = None) -> int:
             faults = {k: v for k, v in faults.items() if not isinstance(v, (list, dict))}
             faults["seconds"] = round(time.perf_counter() - t1, 1)
 
-    cols = ("tried", "clean", "warned", "internal", "accepted", "traceback", "partial", "messy", "words")
-    names = {"tried": "inputs tried", "clean": "clean errors", "warned": "accepted partial (warning)",
-             "internal": "internal errors", "accepted": "accepted-bad (exit 0)", "traceback": "tracebacks",
+    cols = ("tried", "clean", "partial_ok", "internal", "accepted", "warned", "traceback", "partial", "messy",
+            "words")
+    names = {"tried": "inputs tried", "clean": "clean errors", "partial_ok": "documented partial (warning)",
+             "internal": "internal errors", "accepted": "accepted-bad, silent", "warned": "accepted-bad, warning",
+             "traceback": "tracebacks",
              "partial": "partial outputs", "messy": "not one error line", "words": "error misses its words"}
     total = collections.Counter()
     for c in per_cmd.values():
@@ -116,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         args.json.write_text(json.dumps({"matrix": {c: dict(v) for c, v in per_cmd.items()}, "total": dict(total),
                                          "faults": faults,
                                          "failing": [{"id": c.id, "verdict": v, "code": str(o.code),
-                                                      "stderr": o.stderr[-1000:]} for c, o, v in failing]},
+                                                      "stderr": o.stderr[-1000:]} for c, o, v in failing],
+                                         "seconds": {c.id: round(o.seconds, 3) for c, o, _ in results}},
                                         indent=2) + "\n")
     if tmp is not None:
         tmp.cleanup()

@@ -88,6 +88,7 @@ class Workspace:
     data: Path
     good: dict[str, Path] = field(default_factory=dict)
     bad: dict[tuple[str, str], Path] = field(default_factory=dict)
+    inputs_snapshot: dict = field(default_factory=dict)
 
     def runs(self, case_id: str) -> Path:
         d = self.root / "runs" / re.sub(r"[^A-Za-z0-9_.+-]", "_", case_id)
@@ -298,6 +299,7 @@ def build_workspace(root: Path, data: Path) -> Workspace:
     from gnss_io.sim.cli import main as sim_main
 
     ws = Workspace(root=root, data=data)
+    ws.inputs_snapshot = {}
     inp = root / "inputs"
     inp.mkdir(parents=True, exist_ok=True)
     B, W = data / "berlin_potsdamer_platz", data / "walk_0827"
@@ -306,7 +308,7 @@ def build_workspace(root: Path, data: Path) -> Workspace:
     _small_rinex_obs(B / "Berlin_Potsdamer_Platz.obs", inp / "small.obs", 20.0)
     ws.good["obs"] = inp / "small.obs"
     ws.good["nav"] = B / "brdc1580.16n"
-    _ubx_prefix(W / "gnss_1730.ubx", inp / "small.ubx", 0.35)
+    _ubx_prefix(W / "gnss_1730.ubx", inp / "small.ubx", 0.2)
     ws.good["ubx"] = inp / "small.ubx"
     ws.good["smartloc"] = B / "nlos_labels_rxm_rawx_first60s.csv"
     ws.good["truth_librsf"] = B / "ground_truth_librsf.txt"
@@ -321,6 +323,12 @@ def build_workspace(root: Path, data: Path) -> Workspace:
     for name, text in (("obs", True), ("nav", True), ("ubx", False), ("smartloc", True), ("truth_librsf", True),
                        ("truth_pos", True), ("truth_csv", True), ("imu", True), ("odometry", True)):
         _file_variants(ws, name, ws.good[name], text=text)
+
+    # the whole walk stream cut mid-frame (the accepted partial input: enough ephemerides before the cut)
+    full = (W / "gnss_1730.ubx").read_bytes()
+    for kind, frac in (("cut50", 0.5), ("cut99", 0.99), ("cutmid", 0.75)):
+        (inp / "ubx" / f"full_{kind}.ubx").write_bytes(full[: int(len(full) * frac) + 7])
+        ws.bad[("ubx_full", kind)] = inp / "ubx" / f"full_{kind}.ubx"
 
     # wrong units, NaN, times that do not overlap
     imu = np.loadtxt(ws.good["imu"], delimiter=",")
@@ -387,6 +395,29 @@ def build_workspace(root: Path, data: Path) -> Workspace:
 
     ws.bad[("smartloc", "nan")] = _replace_in_copy(ws.good["smartloc"], inp / "smartloc" / "nan.csv", smartloc_nan)
 
+    # impossible dates (month 13, day 32) in an observation epoch and a navigation record,
+    # and a RINEX header declaring 99,999 observation types (must fail fast, not allocate)
+    def bad_epoch_date(lines: list[str]) -> list[str]:
+        i = [k for k, ln in enumerate(lines) if ln.startswith(" 16  6  6 11 10 4")][1]
+        lines[i] = " 16 13 32" + lines[i][9:]
+        return lines
+
+    ws.bad[("obs", "bad_date")] = _replace_in_copy(ws.good["obs"], inp / "obs" / "bad_date.obs", bad_epoch_date)
+
+    def bad_nav_date(lines: list[str]) -> list[str]:
+        i = [k for k, ln in enumerate(lines) if ln.startswith(" 1 16  6  6")][3]
+        lines[i] = lines[i][:3] + "16 13 32" + lines[i][11:]
+        return lines
+
+    ws.bad[("nav", "bad_date")] = _replace_in_copy(ws.good["nav"], inp / "nav" / "bad_date.16n", bad_nav_date)
+
+    def many_types(lines: list[str]) -> list[str]:
+        i = [k for k, ln in enumerate(lines) if "# / TYPES OF OBSERV" in ln][0]
+        lines[i] = f"{99999:6d}" + lines[i][6:]
+        return lines
+
+    ws.bad[("obs", "huge_type_count")] = _replace_in_copy(ws.good["obs"], inp / "obs" / "types.obs", many_types)
+
     # navigation of another year (Hong Kong 2020) for the Berlin 2016 observations
     hk_nav = sorted((data / "hk_tst_static_2020").glob("*N*")) + sorted((data / "hk_tst_static_2020").glob("*.*n"))
     ws.bad[("nav", "no_overlap")] = hk_nav[0] if hk_nav else inp / "nav" / "missing.n"
@@ -420,7 +451,14 @@ def build_workspace(root: Path, data: Path) -> Workspace:
     # a regular file where a folder is expected
     (inp / "a_file").write_text("not a folder\n")
     ws.good["a_file"] = inp / "a_file"
+    ws.inputs_snapshot = _snapshot(inp)
     return ws
+
+
+def changed_inputs(ws: Workspace) -> list[str]:
+    """Inputs some case created, changed or removed (each case must leave them as they were)."""
+    now = _snapshot(ws.root / "inputs")
+    return sorted(k for k in set(now) | set(ws.inputs_snapshot) if now.get(k) != ws.inputs_snapshot.get(k))
 
 
 # --------------------------------------------------------------------------- cases
@@ -479,7 +517,8 @@ def _convert_cases() -> list[Case]:
                                                                    "--truth-time-offset", "126641.7"])))
     for kind in ("cut50", "cut99", "cutmid"):  # the documented accept option
         cases.append(Case(f"fgo-convert/ubx/{kind}+accept", "fgo-convert",
-                          lambda w, o, k=kind: ubx(w, o, ubx_file=w.bad[("ubx", k)], extra=["--accept-truncated"])))
+                          lambda w, o, k=kind: ubx(w, o, ubx_file=w.bad[("ubx_full", k)],
+                                                   extra=["--accept-truncated"])))
     for kind, words in (("mps2_as_g", "--imu-accel-unit mps2"), ("degps_as_radps", "--imu-gyro-unit degps"),
                         ("nan", "nan"), ("no_overlap", "overlap"), ("time_backwards", "backwards")):
         cases.append(Case(f"fgo-convert/imu/{kind}", "fgo-convert",
@@ -514,6 +553,9 @@ def _convert_cases() -> list[Case]:
                                                       "--odometry-time-offset", "300000"]), "overlap"))
     cases.append(Case("fgo-convert/nav/no_overlap", "fgo-convert",
                       lambda w, o: rinex(w, o, nav=w.bad[("nav", "no_overlap")])))
+    cases.append(Case("fgo-convert/nav/bad_date", "fgo-convert", lambda w, o: rinex(w, o, nav=w.bad[("nav", "bad_date")])))
+    for k in ("bad_date", "huge_type_count"):
+        cases.append(Case(f"fgo-convert/obs/{k}", "fgo-convert", lambda w, o, k=k: rinex(w, o, obs=w.bad[("obs", k)])))
     for opt in ("--truth-time-offset", "--truth-height-offset", "--odometry-time-offset"):
         for kind, value in NUMBER_KINDS.items():
             cases.append(Case(f"fgo-convert/option{opt}/{kind}", "fgo-convert",
@@ -745,10 +787,16 @@ def _report_cases() -> list[Case]:
     return cases
 
 
+#: id prefixes of the slow cases (0.5-4 s each: a feature extraction, or the same navigation
+#: reader as fgo-convert/nav through a slower command); run with -m slow or FGO_SLOW=1
+SLOW_PREFIXES = ("fgo-eval/feature-cache/", "fgo-convert/smartloc-nav/", "fgo-sim/nav/")
+
+
 def build_cases() -> list[Case]:
     """Every case of the matrix (ids unique)."""
     cases = (_convert_cases() + _spp_cases() + _sim_cases() + _run_cases() + _train_cases() + _eval_cases()
              + _compare_cases() + _report_cases())
+    cases = [replace(c, slow=c.id.startswith(SLOW_PREFIXES)) for c in cases]
     ids = [c.id for c in cases]
     assert len(ids) == len(set(ids)), [i for i in ids if ids.count(i) > 1]
     return cases
@@ -781,7 +829,8 @@ class Outcome:
 
     def verdict(self, case: Case) -> str:
         """``clean`` (as required), or what went wrong: ``traceback``, ``internal``,
-        ``accepted`` (exit 0 on bad input), ``partial`` (files left), ``messy`` (exit 1 but not
+        ``accepted`` (exit 0 on bad input), ``warned`` (exit 0 on bad input, with a warning
+        line: not a documented partial input), ``partial`` (files left), ``messy`` (exit 1 but not
         one ``fgo-xxx: error:`` line), ``words`` (the error does not say what it should)."""
         if self.traceback:
             return "traceback"
@@ -792,8 +841,8 @@ class Outcome:
             ok = (self.code == 0 and len(warn) == 1 and ACCEPTED_PARTIAL[case.id] in warn[0]
                   and not any(": error:" in ln for ln in self.lines))
             return "clean" if ok else "messy"
-        if self.code == 0:
-            return "accepted"
+        if self.code == 0:  # bad input taken: with a warning said about it, or silently
+            return "warned" if any("warning" in ln.lower() for ln in self.lines) else "accepted"
         if self.leftovers:
             return "partial"
         if self.code != 1 or len(self.lines) != 1 or not self.lines[0].startswith(f"{case.cmd}: error:"):
@@ -828,7 +877,6 @@ def run_case(case: Case, ws: Workspace) -> Outcome:
 
     out_dir = ws.runs(case.id)
     argv = case.argv(ws, out_dir)
-    inputs_before = _snapshot(ws.root / "inputs")
     before = _snapshot(out_dir)
     mod, fn = ENTRY_POINTS[case.cmd]
     main = getattr(importlib.import_module(mod), fn)
@@ -857,8 +905,6 @@ def run_case(case: Case, ws: Workspace) -> Outcome:
         leftovers: tuple[str, ...] = ()
     else:
         leftovers = tuple(sorted(k for k, v in after.items() if before.get(k) != v and not k.startswith("cache")))
-    changed_inputs = [k for k, v in _snapshot(ws.root / "inputs").items() if inputs_before.get(k) != v]
-    leftovers += tuple(f"inputs/{k}" for k in changed_inputs)
     shutil.rmtree(out_dir, ignore_errors=True)
     return Outcome(case.id, code, err.getvalue(), leftovers, seconds, crashed)
 
@@ -889,8 +935,16 @@ def test_matrix_has_every_kind_of_case() -> None:
     assert set(ACCEPTED_PARTIAL) <= ids
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
-def test_bad_input(case: Case, workspace: Workspace) -> None:
+def _run_slow(config: pytest.Config) -> bool:
+    mark = config.getoption("-m") or ""
+    return os.environ.get("FGO_SLOW") == "1" or ("slow" in mark and "not slow" not in mark)
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c.slow else c for c in CASES],
+                         ids=[c.id for c in CASES])
+def test_bad_input(case: Case, workspace: Workspace, request: pytest.FixtureRequest) -> None:
+    if case.slow and not _run_slow(request.config):
+        pytest.skip("slow case (run with -m slow or FGO_SLOW=1)")
     outcome = run_case(case, workspace)
     verdict = outcome.verdict(case)
     assert verdict == "clean", (f"{verdict}: exit {outcome.code}, stderr {outcome.stderr[-1500:]!r}, "
@@ -916,6 +970,11 @@ def test_console_script_exit_code(case_id: str, workspace: Workspace) -> None:
     assert proc.returncode == 1, proc.stderr
     assert len(lines) == 1 and lines[0].startswith(f"{case.cmd}: error:"), proc.stderr
     assert not any(out_dir.rglob("*"))
+
+
+def test_cases_left_the_inputs_as_they_were(workspace: Workspace) -> None:
+    """Runs after the matrix (file order): no case wrote into, or changed, an input."""
+    assert changed_inputs(workspace) == []
 
 
 def test_stored_onnx_graph_of_other_weights_is_never_run() -> None:
