@@ -75,13 +75,13 @@ class RunConfig:
                                  pr_sigma_zenith_m=args.pr_sigma)
         smoother = SmootherConfig(lag_s=args.lag, solver=SolverKind(args.solver), update_every_s=args.update_every)
         fgo = FgoConfig(smoother=smoother, obs=noise, use_imu=not args.no_imu, use_odometry=not args.no_odometry,
-                        use_doppler=not args.no_doppler)
+                        use_doppler=not args.no_doppler, static=args.static)
         settings = {"solver": args.solver, "lag_s": args.lag, "update_every_s": args.update_every,
                     "robust": args.robust, "robust_k": noise.kernel_width if args.robust != "none" else None,
                     "weighting": args.weighting, "elevation_mask_deg": args.elevation_mask_deg,
                     "pr_sigma_zenith_m": args.pr_sigma,
                     "use_imu": not args.no_imu, "use_odometry": not args.no_odometry,
-                    "use_doppler": not args.no_doppler,
+                    "use_doppler": not args.no_doppler, "static": args.static,
                     "gate_params": {k: str(v) for k, v in params}}
         return RunConfig(log_path=args.log, gate=args.gate, gate_params=tuple(params), out_dir=args.out,
                          save_rrd=args.save, viewer=not args.no_viewer, force=args.force,
@@ -121,6 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-imu", action="store_true", help="ignore /imu (constant-velocity model)")
     p.add_argument("--no-odometry", action="store_true", help="ignore /odometry")
     p.add_argument("--no-doppler", action="store_true", help="do not use Doppler")
+    p.add_argument("--static", action="store_true",
+                   help="the receiver does not move: zero velocity and a held position (docs/fgo.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.add_argument("-v", "--verbose", action="store_true")

@@ -81,7 +81,9 @@ class RunResult:
 
     ``status`` (E,): see :data:`EPOCH_STATUS`; ``skip_reason`` (E,): see :data:`SKIP_REASONS`
     ("" for epochs with a smoother state); ``resets``: GTSAM failures recovered by a restart
-    from the prediction; ``restarts``: restarts from a fix after an outage; ``clock_jumps``.
+    from the prediction; ``restarts``: restarts from a fix after an outage;
+    ``restarts_diverged``: restarts from a fix after the smoother stayed far from every fix
+    (``FgoConfig.divergence_restart_m``); ``clock_jumps``.
 
     ``wall_s``: processing time (single-point solution + gating + smoothing, not reading or
     writing files); ``timings_s`` splits it (``spp_s``, ``gate_s``) and gives the process CPU
@@ -119,6 +121,7 @@ class RunResult:
     status: NDArray[np.str_] | None = None
     skip_reason: NDArray[np.str_] | None = None
     restarts: int = 0
+    restarts_diverged: int = 0
 
     @property
     def n_epochs(self) -> int:
@@ -329,6 +332,8 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     t_gnss = -math.inf  # last epoch that gave the smoother a GNSS factor
     restart_yaw: float | None = None  # heading to restart with after an outage
     restarts = 0
+    restarts_diverged = 0
+    far_since: float | None = None  # first epoch of the current run of predictions far from the fix
 
     for i in range(n_ep):
         t = float(obs.epoch_t_gps_s[i])
@@ -348,7 +353,16 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
         if est.started:
             pred_state = est.predict(t)
             predicted = est.predicted_state(pred_state)
-        else:
+            if sol.solved[i]:
+                d_h = float(np.linalg.norm((est.frame.to_nav(predicted.p_ecef_m) - est.frame.to_nav(sol.p_ecef_m[i]))[:2]))
+                far_since = (far_since if far_since is not None else t) if d_h > config.divergence_restart_m else None
+                if far_since is not None and t - far_since >= config.divergence_restart_s:
+                    logger.warning("the smoother stayed > %.0f m from the single-point fixes for %.0f s; restarting "
+                                   "it from the fix at t = %.3f", config.divergence_restart_m, t - far_since, t)
+                    restart_yaw, far_since = est.yaw_rad, None
+                    restarts_diverged += 1
+                    est.stop()
+        if not est.started:
             pred_state = None
             predicted = _spp_prediction(sol, i)
         if not sol.solved[i] and predicted.known and len(ge):
@@ -360,7 +374,8 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
             mask = np.ones(len(ge), dtype=bool)
         if pred_state is not None:
             # Before the gate: a receiver clock jump would make every satellite look wrong.
-            jumped = est.check_clock_jump(pred_state, ge.clock_system, ge.pr_corrected_m, ge.sat_p_ecef_m, sol.clk_m[i])
+            jumped = est.check_clock_jump(pred_state, ge.clock_system, ge.pr_corrected_m, ge.sat_p_ecef_m, sol.clk_m[i],
+                                          sol.p_ecef_m[i] if sol.solved[i] else None)
             if jumped is not pred_state:
                 pred_state, predicted = jumped, est.predicted_state(jumped)
         tg = time.perf_counter()
@@ -418,7 +433,8 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     timings = {"spp_s": t_spp, "gate_s": gate_s, "cpu_s": time.process_time() - cpu_start}
     result = _assemble(gate, obs, sol, cand, est, final, k_of_epoch, keep_all, p_nlos, sigma_pred, sigma_used,
                        el_all, az_all, pr_corr_all, wall_s, timings)
-    return _with_status(result, est, k_of_epoch, n_factors, skip_reason, copy_of, restarts)
+    return _with_status(result, est, k_of_epoch, n_factors, skip_reason, copy_of, restarts - restarts_diverged,
+                        restarts_diverged)
 
 
 def _difference_velocity(sol: SppSolution) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -457,7 +473,7 @@ def _ready(est: FgoEstimator, v: NDArray, v_sigma: float, t: float, cfg: FgoConf
     """Start the smoother now? Without an IMU: at the first fix. With one: once moving
     (yaw from the velocity ``v``, ECEF m/s, clearly above its noise ``v_sigma``), or after
     ``max_static_wait_s`` at rest."""
-    if not est.has_imu:
+    if not est.has_imu or cfg.static:
         return True
     if np.all(np.isfinite(v)) and np.linalg.norm(v) >= max(cfg.align_speed_mps, 2 * v_sigma):
         return True
@@ -465,7 +481,7 @@ def _ready(est: FgoEstimator, v: NDArray, v_sigma: float, t: float, cfg: FgoConf
 
 
 def _with_status(result: RunResult, est: FgoEstimator, k_of_epoch: NDArray, n_factors: NDArray,
-                 skip_reason: NDArray, copy_of: NDArray, restarts: int) -> RunResult:
+                 skip_reason: NDArray, copy_of: NDArray, restarts: int, restarts_diverged: int) -> RunResult:
     """The per-epoch status (see :data:`EPOCH_STATUS`); duplicated epochs copy their twin."""
     from dataclasses import replace
 
@@ -486,7 +502,8 @@ def _with_status(result: RunResult, est: FgoEstimator, k_of_epoch: NDArray, n_fa
             a[dup] = a[src]
             per_epoch[name] = a
         status[dup] = "duplicate"
-    return replace(result, **per_epoch, status=status, skip_reason=skip_reason, restarts=restarts)
+    return replace(result, **per_epoch, status=status, skip_reason=skip_reason, restarts=restarts,
+                   restarts_diverged=restarts_diverged)
 
 
 def _epoch_observations(ge: GateEpoch, keep: NDArray, usable: NDArray, sigma: NDArray, cand: _Candidates,

@@ -139,6 +139,17 @@ class FgoConfig:
     once no GNSS factor has been added for longer than this the smoother stops, and restarts
     from the next single-point fix (a MEMS IMU's prediction error grows as ½·b·t², ~20 m
     after 30 s with a 0.05 m/s² bias; the constant-velocity model's similarly with a turn).
+    divergence_restart_m, divergence_restart_s : when the prediction stays farther than this
+    (horizontally) from every single-point fix for longer than this, the smoother has left the
+    data (e.g. a gate that keeps a consistent set of reflections and rejects the direct
+    signals relative to a drifted prediction) and restarts from the fix. 200 m is 3× the
+    worst single-point error on the Berlin drive (67.7 m): a smoother that far from every fix
+    for 10 s is not following the receiver.
+    static : the receiver does not move (a survey point, a reference station): every epoch
+    gets a zero-velocity prior (``static_velocity_sigma_mps``) and a pose tie to the previous
+    epoch (``static_position_sigma_m`` per √s, rotation likewise in rad), so the estimate
+    averages the whole past instead of following each epoch's errors with the
+    constant-velocity model's 2 m/s²/√Hz. With an IMU the smoother then starts at the first fix.
     """
 
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
@@ -159,6 +170,11 @@ class FgoConfig:
     max_static_wait_s: float = 30.0
     level_sigma_rad: float = 0.05
     max_prediction_s: float = 30.0
+    divergence_restart_m: float = 200.0
+    divergence_restart_s: float = 10.0
+    static: bool = False
+    static_velocity_sigma_mps: float = 0.01
+    static_position_sigma_m: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -645,6 +661,9 @@ class FgoEstimator:
         # Pose3 tangent order: rotation (roll, pitch, yaw about body axes), then translation.
         graph.add(gtsam.PriorFactorPose3(keys.pose, state.pose,
                                          gtsam.noiseModel.Diagonal.Sigmas(np.array([tilt, tilt, yaw_sigma, pos, pos, pos]))))
+        if cfg.static:
+            state = EpochState(state.t_gps_s, state.pose, np.zeros(3), state.bias, state.clk_s, state.drift_sps)
+            v_sigma = cfg.static_velocity_sigma_mps
         graph.add(gtsam.PriorFactorVector(keys.velocity, state.v_nav_mps, gtsam.noiseModel.Isotropic.Sigma(3, v_sigma)))
         for j, s in enumerate(self.systems):
             sig = cfg.clock.bias_prior_s if clk_known[j] else 1e3 * cfg.clock.bias_prior_s
@@ -745,7 +764,7 @@ class FgoEstimator:
                                        clk_known, "reset")
 
     def check_clock_jump(self, pred: EpochState, clock_system: NDArray, pr_corrected_m: NDArray,
-                         sat_p_ecef_m: NDArray, spp_clk_m: NDArray) -> EpochState:
+                         sat_p_ecef_m: NDArray, spp_clk_m: NDArray, spp_p_ecef_m: NDArray | None = None) -> EpochState:
         """Detect a receiver clock jump at ``pred.t_gps_s`` and re-initialise the clocks.
 
         The offset per constellation is the single-point clock minus the predicted one where
@@ -758,6 +777,11 @@ class FgoEstimator:
         counter :attr:`clock_jumps` increases. Returns ``pred`` or the corrected prediction.
         Call it before the gate sees the prediction (else a jump looks like every satellite
         being wrong); :meth:`step` calls it itself if it was not called for this epoch.
+        ``spp_p_ecef_m`` (3,), the epoch's single-point antenna position if any: a clock step
+        leaves it where the prediction is, while a prediction that drifted away (an estimate
+        off by kilometres) moves it by as much as the clock offset. So it is a jump only if the
+        fix lies within a tenth of c·offset of the prediction (1 ms: 30 km; real positions
+        agree to metres).
         """
         t = pred.t_gps_s
         self._checked_t = t
@@ -778,6 +802,10 @@ class FgoEstimator:
         known = np.isfinite(offset)
         if not known.any() or float(np.max(np.abs(offset[known]))) <= self.config.clock.jump_threshold_s:
             return pred
+        if spp_p_ecef_m is not None and np.all(np.isfinite(spp_p_ecef_m)):
+            moved_m = float(np.linalg.norm(np.asarray(spp_p_ecef_m) - self.antenna_ecef(pred)[0]))
+            if moved_m > 0.1 * C * float(np.max(np.abs(offset[known]))):
+                return pred
         offset = np.where(known, offset, float(np.median(offset[known])))
         self.clock_jumps += 1
         self._jump_t = t
@@ -849,6 +877,11 @@ class FgoEstimator:
         else:
             graph.add(constant_velocity_factor(prev, keys, dt, self._cv_params))
             graph.add(level_factor(keys, cfg.level_sigma_rad))
+        if cfg.static:
+            graph.add(gtsam.PriorFactorVector(keys.velocity, np.zeros(3),
+                                              gtsam.noiseModel.Isotropic.Sigma(3, cfg.static_velocity_sigma_mps)))
+            graph.add(gtsam.BetweenFactorPose3(prev.pose, keys.pose, gtsam.Pose3(),
+                                               gtsam.noiseModel.Isotropic.Sigma(6, cfg.static_position_sigma_m * math.sqrt(dt))))
         if self.odometry is not None and self._odometry_covers(last.t_gps_s, t):
             graph.add(odometry_factor(prev, keys, self.odometry, last.t_gps_s, t, cfg.motion,
                                       increment=self._pending_odo if self._pending_odo_t == t else None))

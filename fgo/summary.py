@@ -120,6 +120,8 @@ class EpochCounts:
     ``waiting_for_motion`` or not at all when they started it). smoother_resets : GTSAM
     failures recovered locally (restart from the prediction). restarts_after_outage :
     restarts from a fix after more than ``max_prediction_s`` without GNSS factors.
+    restarts_after_divergence : restarts from a fix after the smoother stayed more than
+    ``divergence_restart_m`` from every fix for ``divergence_restart_s``.
     clock_jumps : receiver clock jumps detected (clocks re-initialised).
     """
 
@@ -135,6 +137,7 @@ class EpochCounts:
     epochs_skipped: dict[str, int]
     smoother_resets: int
     restarts_after_outage: int
+    restarts_after_divergence: int
     clock_jumps: int
 
 
@@ -154,7 +157,8 @@ def epoch_counts(result: RunResult) -> EpochCounts:
         epochs_spp=n["spp"], epochs_duplicate=n["duplicate"], epochs_none=n["none"],
         epochs_fgo_any=n["fgo"] + n["predicted"] + n["reset"] + n["restart"],
         epochs_predicted_why=why, epochs_skipped=skipped, smoother_resets=int(result.resets),
-        restarts_after_outage=int(result.restarts), clock_jumps=int(result.clock_jumps))
+        restarts_after_outage=int(result.restarts), restarts_after_divergence=int(result.restarts_diverged),
+        clock_jumps=int(result.clock_jumps))
 
 
 def summarize(result: RunResult, log: GnssLog, *, log_path: str = "", settings: dict[str, Any] | None = None
