@@ -30,7 +30,8 @@ prints them):
 - ``orphans``: worker processes still alive 3 s after their parent was killed;
 - ``stale_temps``: temporaries, journals, staging or lock files left after the repair;
 - ``tracebacks``: trials whose stderr held a Python traceback;
-- ``folders_left``: interrupted (SIGINT/SIGTERM) runs into a new folder that left the folder behind.
+- ``folders_left``: interrupted (SIGINT/SIGTERM) runs into a new folder that left the folder behind;
+- ``internal_errors``: trials that ended in ``internal error`` (exit 2) instead of ``interrupted``.
 """
 
 from __future__ import annotations
@@ -225,6 +226,8 @@ def _one_trial(fx: Fixture, i: int, kind: str, sig: int, phase: str, t_kill_s: f
     found["rc"] = proc.returncode
     found["traceback"] = "Traceback" in err
     lines = [ln for ln in err.splitlines() if ln.strip()]
+    found["stderr_tail"] = lines[-2:]
+    found["internal_error"] = proc.returncode == 2 or any(": internal error: " in ln for ln in lines)
     prog = f"fgo-{tool}"
     clean_signal_exit = True
     if proc.returncode in (130, 143):
@@ -259,7 +262,7 @@ def _one_trial(fx: Fixture, i: int, kind: str, sig: int, phase: str, t_kill_s: f
     found["states"] = states
     found["after"] = after
     found["ok"] = (per_path_ok and whole and not left and not found["traceback"] and clean_signal_exit
-                   and not found["overwrite"] and not found["folder_left"])
+                   and not found["overwrite"] and not found["folder_left"] and not found["internal_error"])
     return found
 
 
@@ -319,7 +322,7 @@ def run_fault_trials(n: int = 30, *, seed: int = 0, workdir: Path | None = None,
     own = workdir is None
     root = Path(tempfile.mkdtemp(prefix="fgo_faults_")) if own else Path(workdir)
     counts = dict(trials=0, old_or_new_ok=0, partial_outputs=0, overwrites=0, orphans=0, stale_temps=0,
-                  tracebacks=0, folders_left=0)
+                  tracebacks=0, folders_left=0, internal_errors=0)
     details = []
     try:
         tools = tuple(sorted({k.split("_")[0] for k in kinds} - {"sim"}))
@@ -352,10 +355,12 @@ def run_fault_trials(n: int = 30, *, seed: int = 0, workdir: Path | None = None,
             counts["stale_temps"] += res["stale"]
             counts["tracebacks"] += int(res["traceback"])
             counts["folders_left"] += int(res["folder_left"])
+            counts["internal_errors"] += int(res["internal_error"])
             details.append(res)
             if verbose:
                 print(f"trial {i:2d}: {res['kind']:<16} {res['signal']:<8} {res['phase']:<5} t={res['t_kill_s']:.2f}s "
-                      f"rc={res['rc']} ok={res['ok']} {res['states']} -> {res['after']}", file=sys.stderr)
+                      f"rc={res['rc']} ok={res['ok']} {res['states']} -> {res['after']} {res['stderr_tail']}",
+                      file=sys.stderr)
     finally:
         if own:
             shutil.rmtree(root, ignore_errors=True)
@@ -371,11 +376,14 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="also write the counts and per-trial details here")
     ap.add_argument("-v", "--verbose", action="store_true", help="one line per trial")
     a = ap.parse_args()
+    # Started as a shell background job, SIGINT is ignored and the commands would inherit that
+    # (and rightly keep it): the SIGINT trials need it delivered.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     t0 = time.perf_counter()
     res = run_fault_trials(a.trials, seed=a.seed, compare_every=a.compare_every, verbose=a.verbose)
     wall = time.perf_counter() - t0
     for k in ("trials", "old_or_new_ok", "partial_outputs", "overwrites", "orphans", "stale_temps", "tracebacks",
-              "folders_left"):
+              "folders_left", "internal_errors"):
         print(f"{k:<16} {res[k]}")
     kinds: dict[str, int] = {}
     for d in res["details"]:

@@ -114,7 +114,13 @@ def _launch(prog: str, module: str, func: str) -> int:
     install_signal_handlers(prog)
     import importlib
 
-    return getattr(importlib.import_module(module), func)()
+    code = getattr(importlib.import_module(module), func)()
+    # The work is over (its outputs committed or removed): a signal during the interpreter's
+    # teardown (seconds with torch and GTSAM loaded, after Python has reset its own handlers
+    # to the default action) must not turn a finished run into a silent death by SIGINT.
+    for s in _SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
+    return code
 
 
 # Console scripts (pyproject ``[project.scripts]``) point here rather than at the commands'
