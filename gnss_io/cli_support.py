@@ -36,6 +36,8 @@ class _SignalState:
     active: bool = False
     raised: int | None = None
     printed: bool = False
+    launched: bool = False          # started through a console script (_launch): keep the handlers
+    previous: dict | None = None    # handlers before ours: restored when an in-process main() returns
 
 
 def _print_interrupted() -> None:
@@ -72,10 +74,22 @@ def install_signal_handlers(prog: str) -> None:
     _SignalState.printed = False
     if threading.current_thread() is not threading.main_thread():
         return  # signal.signal works only in the main thread (e.g. a test calling main())
+    if _SignalState.previous is None:
+        _SignalState.previous = {s: signal.getsignal(s) for s in _SIGNALS}
     for s in _SIGNALS:
-        if signal.getsignal(s) is signal.SIG_IGN:
+        if _SignalState.previous[s] is signal.SIG_IGN:
             continue  # ignored by whoever started us (nohup, a shell's background job): keep it so
         signal.signal(s, _on_signal)
+
+
+def _restore_handlers() -> None:
+    """After an in-process ``main()`` (a test, a notebook): give the caller its handlers back."""
+    if _SignalState.launched or _SignalState.previous is None:
+        return
+    if threading.current_thread() is threading.main_thread():
+        for s, h in _SignalState.previous.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
+    _SignalState.previous = None
 
 
 @contextlib.contextmanager
@@ -111,6 +125,7 @@ def deferred_signals() -> Iterator[None]:
 def _launch(prog: str, module: str, func: str) -> int:
     """Console-script entry: handlers first, then import the command (which may take seconds:
     numpy, GTSAM, torch), then run it. A signal during that import ends with one line."""
+    _SignalState.launched = True
     install_signal_handlers(prog)
     import importlib
 
@@ -198,6 +213,7 @@ def run_cli(prog: str, work: Callable[[], None], *, debug: bool = False, verbose
         return 2
     finally:
         _SignalState.active = False
+        _restore_handlers()
     return 0
 
 
