@@ -374,8 +374,8 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
             mask = np.ones(len(ge), dtype=bool)
         if pred_state is not None:
             # Before the gate: a receiver clock jump would make every satellite look wrong.
-            jumped = est.check_clock_jump(pred_state, ge.clock_system, ge.pr_corrected_m, ge.sat_p_ecef_m, sol.clk_m[i],
-                                          sol.p_ecef_m[i] if sol.solved[i] else None)
+            jumped = est.check_clock_jump(pred_state, ge.clock_system, ge.pr_corrected_m, ge.sat_p_ecef_m,
+                                          _spp_clock_m(sol, i), sol.p_ecef_m[i] if sol.solved[i] else None)
             if jumped is not pred_state:
                 pred_state, predicted = jumped, est.predicted_state(jumped)
         tg = time.perf_counter()
@@ -435,6 +435,13 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
                        el_all, az_all, pr_corr_all, wall_s, timings)
     return _with_status(result, est, k_of_epoch, n_factors, skip_reason, copy_of, restarts - restarts_diverged,
                         restarts_diverged)
+
+
+def _spp_clock_m(sol: SppSolution, i: int) -> NDArray[np.float64]:
+    """The epoch's single-point clocks (S,) m, NaN without a fix: an unsolved epoch's
+    ``clk_m`` holds zeros, which against a u-blox clock (up to ±0.5 ms) would look like a
+    clock jump at every epoch without a fix."""
+    return sol.clk_m[i] if sol.solved[i] else np.full(sol.clk_m.shape[1], np.nan)
 
 
 def _difference_velocity(sol: SppSolution) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -520,7 +527,7 @@ def _epoch_observations(ge: GateEpoch, keep: NDArray, usable: NDArray, sigma: ND
             sat_p_ecef_m=ge.sat_p_ecef_m, doppler_clock_system=ge.clock_system, doppler_hz=dop_all,
             wavelength_m=lam_all, doppler_sat_p_ecef_m=ge.sat_p_ecef_m, sat_v_ecef_mps=ge.sat_v_ecef_mps,
             sat_clk_drift_sps=ge.sat_clk_drift_sps, doppler_sigma_mps=cand.doppler_sigma_mps[sl],
-            spp_clk_m=sol.clk_m[i],
+            spp_clk_m=_spp_clock_m(sol, i),
         )
     k = np.flatnonzero(keep)
     d = np.flatnonzero(d_sel)
@@ -531,7 +538,7 @@ def _epoch_observations(ge: GateEpoch, keep: NDArray, usable: NDArray, sigma: ND
         doppler_clock_system=ge.clock_system[d], doppler_hz=dop_all[d], wavelength_m=lam_all[d],
         doppler_sat_p_ecef_m=ge.sat_p_ecef_m[d], sat_v_ecef_mps=ge.sat_v_ecef_mps[d],
         sat_clk_drift_sps=ge.sat_clk_drift_sps[d], doppler_sigma_mps=cand.doppler_sigma_mps[sl][d],
-        spp_clk_m=sol.clk_m[i],
+        spp_clk_m=_spp_clock_m(sol, i),
     )
 
 

@@ -191,6 +191,27 @@ def test_one_millisecond_clock_jump_is_detected_and_absorbed(drive, reference, g
     assert np.max(np.abs(err[back] - reference(gate)[back])) < RECOVERY_M
 
 
+@pytest.mark.parametrize("imu", [True, False], ids=["imu", "constant_velocity"])
+def test_clock_jump_without_a_single_point_fix(drive, reference, imu):
+    # The jump falls inside 10 s of 3-satellite epochs (GPS only: no fix, so no single-point
+    # clock): it is found from the common-mode residual, exactly once. (Before: the unsolved
+    # epochs' zero clocks were taken as fixes, the jump went unseen, and the run either
+    # aborted with an indeterminate system or ended kilometres off.)
+    log = clock_jump(few_satellites(gps_only(drive), 40.0, 10.0, 3), 45.0)
+    result, s, err = run(log, config=FgoConfig(use_imu=imu))
+    assert s["clock_jumps"] == 1 and s["smoother_resets"] == 0 and s["restarts_after_divergence"] == 0
+    rel = _rel_s(log.obs)
+    assert np.nanmax(err[after(rel, 40.0)]) < 2 * RECOVERY_M
+
+
+def test_large_receiver_clock_is_not_a_jump_at_epochs_without_a_fix(drive):
+    # u-blox clocks sit anywhere within ±0.5 ms (150 km) and drift; a constant 0.3 ms offset
+    # on every pseudorange, with 3-satellite epochs (no fix) in between, is no jump.
+    log = few_satellites(clock_jump(gps_only(drive), 0.0, 3e-4), 40.0, 10.0, 3)
+    _result, s, _err = run(log)
+    assert s["clock_jumps"] == 0 and s["h_rmse_m"] < 5.0
+
+
 def test_without_doppler_the_imu_smoother_still_starts(drive):
     # No Doppler: no single-point velocity; the start heading comes from positions 5 s apart.
     result, s, _err = run(no_doppler(drive))
