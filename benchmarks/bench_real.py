@@ -185,20 +185,33 @@ def _summary_row(rec: str, solution: str, out: Path, code: int, msg: str, wall_s
     return row
 
 
-def _rtklib_row(rec: Recording, data: Path, work: Path, truth) -> Row:
-    from benchmarks.rtklib_peer import ChiSquare, RtklibConfig, run_single_point
+def _rtklib_rows(rec: Recording, data: Path, work: Path, truth) -> list[Row]:
+    """RTKLIB's single point as shipped (elevation-only weights) and with a 35 dB-Hz SNR mask.
+
+    RTKLIB 2.4.3 has no C/N0 term in its weights, so in a street canyon a few reflected
+    low-C/N0 signals pull its fix (Hong Kong GPS: G09 at 28 dB-Hz, +126 m, keeps half weight);
+    fgo-spp down-weights them by C/N0. The SNR mask is RTKLIB's nearest equivalent.
+    """
+    from benchmarks.rtklib_peer import ChiSquare, RtklibConfig, read_rinex, solve_single_point
     from evaluation.metrics import error_stats_m, horizontal_errors_m
 
     t0 = time.perf_counter()
     try:
         obs, navs, systems = rec.rtklib(data, work)
-        sol, _ = run_single_point(obs, navs, RtklibConfig(systems=systems, chi_square=ChiSquare.REPORT))
+        inp = read_rinex(obs, navs)
     except Exception as err:  # the peer is best effort: its failure is a row, not the end of the run
-        return Row(rec.name, "RTKLIB single point", status=f"FAILED: {type(err).__name__}: {err}"[:160])
-    wall = time.perf_counter() - t0
-    stats = error_stats_m(horizontal_errors_m(sol.t_gps_s, sol.p_ecef_m, truth))
-    return Row(rec.name, f"RTKLIB single point ({'+'.join(systems)}, chi2 reported)", epochs=sol.n_epochs,
-               epochs_solved=int(sol.valid.sum()), h_rmse_m=stats.h_rmse_m, h_p95_m=stats.h_p95_m, wall_s=wall)
+        return [Row(rec.name, "RTKLIB single point", status=f"FAILED: {type(err).__name__}: {err}"[:160])]
+    read_s = time.perf_counter() - t0
+    rows = []
+    for mask, label in ((None, ""), (35.0, ", SNR mask 35 dB-Hz")):
+        t1 = time.perf_counter()
+        sol = solve_single_point(inp, RtklibConfig(systems=systems, chi_square=ChiSquare.REPORT,
+                                                   snr_mask_dbhz=mask))
+        stats = error_stats_m(horizontal_errors_m(sol.t_gps_s, sol.p_ecef_m, truth))
+        rows.append(Row(rec.name, f"RTKLIB single point ({'+'.join(systems)}, chi2 reported{label})",
+                        epochs=sol.n_epochs, epochs_solved=int(sol.valid.sum()), h_rmse_m=stats.h_rmse_m,
+                        h_p95_m=stats.h_p95_m, wall_s=read_s + time.perf_counter() - t1))
+    return rows
 
 
 def bench_recording(rec: Recording, data: Path, work: Path, gates: Sequence[str], timeout_s: float,
@@ -232,7 +245,7 @@ def bench_recording(rec: Recording, data: Path, work: Path, gates: Sequence[str]
                                 "--no-viewer", "--no-progress", *rec.fgo_args], timeout_s)
         rows.append(_summary_row(rec.name, f"fgo-run --gate {gate}", out, code, msg, wall))
     if with_rtklib and rec.rtklib is not None and lg.truth is not None:
-        rows.append(_rtklib_row(rec, data, work, lg.truth))
+        rows += _rtklib_rows(rec, data, work, lg.truth)
     return rows, conv
 
 

@@ -100,6 +100,9 @@ class RtklibConfig:
     elevation_mask_deg: float = 10.0
     chi_square: ChiSquare = ChiSquare.REPORT
     max_gdop: float = 30.0  # RTKLIB's default (prcopt_default.maxgdop)
+    #: RTKLIB 2.4.3 weights by elevation only (no C/N0 term); its SNR mask (dB-Hz, all
+    #: elevations, L1) is the closest it comes to fgo-spp's C/N0 weighting. None: no mask.
+    snr_mask_dbhz: float | None = None
 
 
 @dataclass(frozen=True)
@@ -215,6 +218,10 @@ def _prcopt(config: RtklibConfig):
     opt.tropopt = p.TROPOPT_SAAS
     opt.nf = 1
     opt.maxgdop = config.max_gdop
+    if config.snr_mask_dbhz is not None:
+        opt.snrmask.ena[0] = 1
+        for i in range(9):  # one threshold per 10° elevation bin
+            opt.snrmask.mask[0, i] = float(config.snr_mask_dbhz)
     return opt
 
 
@@ -291,7 +298,10 @@ def solve_single_point(inp: RtklibInput, config: RtklibConfig = RtklibConfig(), 
         a, b = int(inp.epoch_start[e]), int(inp.epoch_start[e + 1])
         msg[0] = "\x00"  # pntpos writes a message only on failure
         stat = p.pntpos(data[a].ptr, b - a, nav, opt, sol, azel, ssat.ptr, msg)
-        text = msg.ptr
+        try:
+            text = msg.ptr
+        except UnicodeDecodeError:  # a message buffer RTKLIB left with non-text bytes
+            text = "?"
         messages.append(text)
         converged = stat == 1 or text.startswith(_CHI_SQUARE_MSG) or text.startswith(_GDOP_MSG)
         if not converged:
