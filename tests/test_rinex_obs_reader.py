@@ -367,3 +367,43 @@ def test_truncation_warning_is_one_line(berlin_dir: Path, tmp_path: Path, caplog
         read_rinex_obs(path, allow_truncated=True)
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and "\n" not in warnings[0].getMessage()
+
+
+def test_damaged_files_give_a_table_or_an_input_error(berlin_dir: Path, tmp_path: Path) -> None:
+    """Seeded damage (bytes changed, lines dropped or repeated, cuts) of a real file: every read
+    ends in a table or an InputError of one line, never another exception."""
+    lines = (berlin_dir / "Berlin_Potsdamer_Platz.obs").read_bytes().split(b"\n")
+    epochs = [i for i, ln in enumerate(lines) if ln.startswith(b" 16  6  6")]
+    good = lines[: epochs[30]]
+    rng = np.random.default_rng(7)
+    path = tmp_path / "damaged.obs"
+    outcomes = {"table": 0, "error": 0}
+    for _ in range(120):
+        damaged = list(good)
+        kind = rng.integers(0, 4)
+        i = int(rng.integers(0, len(damaged)))
+        if kind == 0:
+            ln = bytearray(damaged[i] or b" ")
+            ln[int(rng.integers(0, len(ln)))] = int(rng.choice(list(b" 0123456789.-GRx>")))
+            damaged[i] = bytes(ln)
+        elif kind == 1:
+            del damaged[i]
+        elif kind == 2:
+            damaged.insert(i, damaged[int(rng.integers(0, len(damaged)))])
+        text = b"\n".join(damaged) + b"\n"
+        if kind == 3:
+            text = text[: int(rng.integers(0, len(text)))]
+        path.write_bytes(text)
+        try:
+            read_rinex_obs(path)
+            outcomes["table"] += 1
+        except InputError as err:
+            assert "\n" not in str(err)
+            outcomes["error"] += 1
+    assert outcomes["table"] > 0 and outcomes["error"] > 0  # both kinds of damage occurred
+
+
+def test_epochs_without_satellites(tmp_path: Path) -> None:
+    body = (_v2_epoch(1.0, []) + _v2_epoch(2.0, ["G01"]) + _v2_record([_field(2.2e7)]) + _v2_epoch(3.0, []))
+    obs = read_rinex_obs(_write(tmp_path, "empty_epochs.obs", _v2_header(["C1"]) + body))
+    np.testing.assert_array_equal(obs.epoch_t_gps_s, [_t_gps_s(2, 2.0)])

@@ -59,6 +59,7 @@ _SYSTEM_LETTERS = b"GRECJSI"
 _BDT_TO_GPST_S = 14.0
 _POW10 = 10 ** np.arange(19, dtype=np.int64)
 _CHUNK_FIELDS = 1 << 20
+_CHUNK_RECORDS = 50_000
 _NUMBER_CHAR = np.zeros(256, dtype=bool)
 _NUMBER_CHAR[np.frombuffer(b"0123456789 -.", dtype=np.uint8)] = True
 
@@ -133,9 +134,11 @@ def read_rinex_obs(path: Path, *, glonass_slots: dict[str, int] | None = None,
 
     parts = []
     for seg, types in enumerate(walk.segment_types):
-        in_seg = walk.epoch_segment == seg
-        if in_seg.any():
-            parts.append(_decode_segment(grid, hdr, types, walk, np.flatnonzero(in_seg), path))
+        epochs = np.flatnonzero(walk.epoch_segment == seg)
+        # chunks of about _CHUNK_RECORDS satellite records bound the memory of the byte blocks
+        chunk_of = np.cumsum(walk.epoch_nsat[epochs]) // _CHUNK_RECORDS
+        for chunk in np.split(epochs, np.flatnonzero(np.diff(chunk_of)) + 1) if epochs.size else []:
+            parts.append(_decode_segment(grid, hdr, types, walk, chunk, path))
     rows = _Rows.concatenate(parts)
     if rows.pr_m.size == 0:
         raise InputError(f"{path}: no valid pseudoranges")
@@ -204,7 +207,7 @@ def _parse_header(lines: list[bytes], path: Path) -> _Header:
     system = first[40:41] or " "
     end = None
     for i, raw in enumerate(lines):
-        if raw[60:80].rstrip() == b"END OF HEADER":
+        if raw[60:80].rstrip() == b"END OF HEADER" or raw.strip() == b"END OF HEADER":  # some writers misplace it
             end = i
             break
     if end is None:
@@ -349,6 +352,8 @@ def _walk_epochs(lines: list[bytes], hdr: _Header, path: Path, ends_with_newline
         if len(ln) < min_len and i == n_lines - 1 and not ends_with_newline:
             truncated_at = i
             break
+        if flag_b == b" ":
+            flag_b = b"0"  # a blank flag is 0, as RTKLIB reads it
         if not flag_b.isdigit() or int(flag_b) > 6:
             raise InputError(f"{path}: line {i + 1}: not an epoch line (epoch flag {_text(flag_b)!r})")
         flag = int(flag_b)
@@ -372,7 +377,7 @@ def _walk_epochs(lines: list[bytes], hdr: _Header, path: Path, ends_with_newline
                     lines_per_sat = 1 if v3 else -(-len(types.codes("*")) // 5)
             i += 1 + nsat
             continue
-        n_list = 0 if v3 else -(-nsat // 12) - 1  # RINEX 2 satellite-list continuation lines
+        n_list = 0 if v3 else max(0, -(-nsat // 12) - 1)  # RINEX 2 satellite-list continuation lines
         end = i + 1 + n_list + nsat * lines_per_sat
         if end > n_lines:
             truncated_at = i
@@ -529,7 +534,7 @@ def _decode_segment(grid: "_LineGrid", hdr: _Header, types: _ObsTypes, walk: _Wa
     else:
         codes = types.codes("*")
         lines_per_rec = -(-len(codes) // 5)
-        n_list = -(-walk.epoch_nsat // 12) - 1
+        n_list = np.maximum(0, -(-walk.epoch_nsat // 12) - 1)
         # satellite records start after the epoch line and its satellite-list continuation lines
         first_rec_line = walk.epoch_line[epochs] + 1 + n_list[epochs]
         rec_line = np.repeat(first_rec_line, nsat) + k_in_epoch * lines_per_rec
