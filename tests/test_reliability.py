@@ -292,10 +292,10 @@ def _log_variants(ws: Workspace, sim_log: Path) -> None:
     ws.bad[("log", "no_labels")] = d / "unlabelled.mcap"
 
 
-def build_workspace(root: Path, data: Path) -> Workspace:
+def build_workspace(root: Path, data: Path, *, feature_cache: bool = True) -> Workspace:
     """Make every input of the matrix under ``root`` (a few seconds: one 20 s simulated log,
-    one feature-cache entry, cut copies of the real files)."""
-    from gate.cli import eval_main
+    cut copies of the real files and, with ``feature_cache``, one feature-cache entry: only the
+    slow cases use it)."""
     from gnss_io.sim.cli import main as sim_main
 
     ws = Workspace(root=root, data=data)
@@ -432,8 +432,22 @@ def build_workspace(root: Path, data: Path) -> Workspace:
     _log_variants(ws, sim)
     _model_variants(ws)
 
-    # a feature-cache entry of the simulated log (svm's window), then damaged copies of it
-    cache = root / "cache_made"
+    if feature_cache:
+        _feature_cache_variants(ws, sim)
+
+    # a regular file where a folder is expected
+    (inp / "a_file").write_text("not a folder\n")
+    ws.good["a_file"] = inp / "a_file"
+    ws.inputs_snapshot = _snapshot(inp)
+    return ws
+
+
+def _feature_cache_variants(ws: Workspace, sim: Path) -> None:
+    """A feature-cache entry of the simulated log (svm's window), then damaged copies of it."""
+    from gate.cli import eval_main
+
+    inp = ws.root / "inputs"
+    cache = ws.root / "cache_made"
     with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
         _fresh_logging()
         assert eval_main(["--model", "svm", str(sim), "--cache-dir", str(cache), "--no-progress"]) == 0
@@ -447,12 +461,6 @@ def build_workspace(root: Path, data: Path) -> Workspace:
         body = {"cut50": raw[: len(raw) // 2], "garbage": bytes(range(256)) * 8, "empty": b""}[kind]
         (c / entries[0].name).write_bytes(body)
         ws.bad[("feature_cache", kind)] = c
-
-    # a regular file where a folder is expected
-    (inp / "a_file").write_text("not a folder\n")
-    ws.good["a_file"] = inp / "a_file"
-    ws.inputs_snapshot = _snapshot(inp)
-    return ws
 
 
 def changed_inputs(ws: Workspace) -> list[str]:
@@ -915,10 +923,11 @@ CASES = build_cases()
 
 
 @pytest.fixture(scope="session")
-def workspace(tmp_path_factory: pytest.TempPathFactory, shared_data: Path) -> Workspace:
+def workspace(tmp_path_factory: pytest.TempPathFactory, shared_data: Path, request: pytest.FixtureRequest
+              ) -> Workspace:
     root = tmp_path_factory.mktemp("reliability")
     os.environ.setdefault("FGO_CACHE_DIR", str(root / "fgo_cache"))  # no case touches ~/.cache
-    return build_workspace(root, shared_data)
+    return build_workspace(root, shared_data, feature_cache=_run_slow(request.config))
 
 
 def test_matrix_has_every_kind_of_case() -> None:
@@ -952,13 +961,17 @@ def test_bad_input(case: Case, workspace: Workspace, request: pytest.FixtureRequ
 
 
 #: cases run through the installed console scripts: the real process exit code and stderr
+#: (the last three start torch in a fresh process, ~9 s each: slow)
 SUBPROCESS_CASES = ("fgo-convert/imu/mps2_as_g", "fgo-spp/log/crc_mismatch", "fgo-sim/option--duration/nan",
-                    "fgo-run/model/huge_n_steps", "fgo-train/option--epochs/range0", "fgo-eval/model/cut50",
-                    "fgo-compare/gate-arg/p_false_alarm_text", "fgo-report/option--jobs/range0")
+                    "fgo-train/option--epochs/range0", "fgo-report/option--jobs/range0")
+SLOW_SUBPROCESS_CASES = ("fgo-run/model/huge_n_steps", "fgo-eval/model/cut50", "fgo-compare/gate-arg/p_false_alarm_text")
 
 
-@pytest.mark.parametrize("case_id", SUBPROCESS_CASES)
-def test_console_script_exit_code(case_id: str, workspace: Workspace) -> None:
+@pytest.mark.parametrize("case_id", [*SUBPROCESS_CASES,
+                                     *(pytest.param(c, marks=pytest.mark.slow) for c in SLOW_SUBPROCESS_CASES)])
+def test_console_script_exit_code(case_id: str, workspace: Workspace, request: pytest.FixtureRequest) -> None:
+    if case_id in SLOW_SUBPROCESS_CASES and not _run_slow(request.config):
+        pytest.skip("slow case (run with -m slow or FGO_SLOW=1)")
     case = next(c for c in CASES if c.id == case_id)
     exe = Path(sys.executable).parent / case.cmd
     if not exe.exists():
