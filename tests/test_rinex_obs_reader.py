@@ -313,7 +313,7 @@ def test_truncated_file_names_the_last_complete_epoch(berlin_dir: Path, tmp_path
     # explicitly allowed: the complete epochs, the incomplete one dropped
     lines = cut.split(b"\n")
     n_epoch_lines = sum(1 for ln in lines if ln.startswith(b" 16  6  6"))
-    obs = read_rinex_obs(path, allow_truncated=True)
+    obs = read_rinex_obs(path, accept_truncated=True)
     assert obs.n_epochs == n_epoch_lines - 1
 
 
@@ -364,7 +364,7 @@ def test_truncation_warning_is_one_line(berlin_dir: Path, tmp_path: Path, caplog
     path = tmp_path / "cut.obs"
     path.write_bytes(text[:200_000])
     with caplog.at_level(logging.WARNING, logger="gnss_io.readers.rinex_obs"):
-        read_rinex_obs(path, allow_truncated=True)
+        read_rinex_obs(path, accept_truncated=True)
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and "\n" not in warnings[0].getMessage()
 

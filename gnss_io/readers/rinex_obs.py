@@ -88,7 +88,7 @@ class _Header:
 
 
 def read_rinex_obs(path: Path, *, glonass_slots: dict[str, int] | None = None,
-                   allow_truncated: bool = False) -> ObservationTable:
+                   accept_truncated: bool = False) -> ObservationTable:
     """Read a RINEX observation file.
 
     Parameters
@@ -97,7 +97,7 @@ def read_rinex_obs(path: Path, *, glonass_slots: dict[str, int] | None = None,
         gzip/``.Z``/bz2/zip compressed.
     glonass_slots : GLONASS FDMA channel per satellite id (``{"R01": 1, ...}``), e.g. from the
         navigation records; GLONASS carrier frequencies stay NaN for satellites without one.
-    allow_truncated : a file that ends inside an epoch is an error by default; with this, the
+    accept_truncated : a file that ends inside an epoch is an error by default; with this, the
         incomplete last epoch is dropped with one warning and the complete epochs are kept.
 
     Returns
@@ -119,7 +119,7 @@ def read_rinex_obs(path: Path, *, glonass_slots: dict[str, int] | None = None,
     grid = _LineGrid.of(text, len(lines))
     hdr = _parse_header(lines, path)
     v3 = hdr.version >= 3.0
-    walk = _walk_epochs(lines, hdr, path, ends_with_newline, allow_truncated)
+    walk = _walk_epochs(lines, hdr, path, ends_with_newline, accept_truncated)
     if walk.n_epochs == 0:
         raise InputError(f"{path}: RINEX file holds no observation epochs")
 
@@ -144,11 +144,15 @@ def read_rinex_obs(path: Path, *, glonass_slots: dict[str, int] | None = None,
         raise InputError(f"{path}: no valid pseudoranges")
 
     # rows ordered by (epoch, satellite, observation code), duplicates of one satellite in an epoch dropped
-    order = np.lexsort((rows.code_rank, rows.sat_id, rows.epoch))
+    # one int64 key: epoch | system letter, PRN (14 bits) | code rank (9 bits: < 10 x 26 codes); sorts like the strings
+    sat_u8 = rows.sat_id.view(np.uint8).reshape(-1, 3).astype(np.int64)
+    sat_code = sat_u8[:, 0] * 100 + (sat_u8[:, 1] - 48) * 10 + (sat_u8[:, 2] - 48)
+    key = (rows.epoch << 23) | (sat_code << 9) | rows.code_rank
+    order = np.argsort(key, kind="stable")
     rows = rows.take(order)
-    dup = np.zeros(rows.epoch.size, dtype=bool)
-    dup[1:] = ((rows.epoch[1:] == rows.epoch[:-1]) & (rows.sat_id[1:] == rows.sat_id[:-1])
-               & (rows.code_rank[1:] == rows.code_rank[:-1]))
+    key = key[order]
+    dup = np.zeros(key.size, dtype=bool)
+    dup[1:] = key[1:] == key[:-1]
     if dup.any():
         logger.warning("%s: %d repeated satellite records in an epoch ignored (the first is kept)",
                        path.name, int(dup.sum()))
@@ -324,7 +328,7 @@ class _Walk:
 
 
 def _walk_epochs(lines: list[bytes], hdr: _Header, path: Path, ends_with_newline: bool,
-                 allow_truncated: bool) -> _Walk:
+                 accept_truncated: bool) -> _Walk:
     """Follow the record counts of every epoch line (one Python step per epoch, not per observation)."""
     v3 = hdr.version >= 3.0
     n_lines = len(lines)
@@ -402,7 +406,7 @@ def _walk_epochs(lines: list[bytes], hdr: _Header, path: Path, ends_with_newline
                 else "no epoch is complete")
         msg = (f"{path}: file truncated inside the epoch at line {truncated_at + 1} "
                f"({_text(lines[truncated_at][:29]).strip()}); {last}")
-        if not allow_truncated:
+        if not accept_truncated:
             raise InputError(msg)
         logger.warning("%s (incomplete epoch dropped)", msg)
     return _Walk(np.asarray(epoch_line, dtype=np.int64), np.asarray(epoch_nsat, dtype=np.int64),
