@@ -58,7 +58,8 @@ def _best_s(fn: Callable[[], object], repeat: int) -> float:
 def _cut(path: Path, n_epochs: int, out: Path) -> Path:
     """Copy of ``path`` up to its ``n_epochs``-th epoch (RINEX 2 or 3 epoch lines)."""
     text = path.read_bytes()
-    pattern = rb"\n>" if text[:9].strip().startswith(b"3") else rb"\n [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d\.\d{7}  [01]"
+    v2_epoch = rb"\n [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d\.\d{7}  [01]"
+    pattern = v2_epoch if text[:9].strip().startswith(b"2") else rb"\n>"
     starts = [m.start() for m in re.finditer(pattern, text)]
     if n_epochs <= 0 or len(starts) <= n_epochs:
         return path
