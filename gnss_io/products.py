@@ -151,7 +151,10 @@ def recover_folder(folder: Path) -> int:
             # Written to a temporary and renamed, so never torn; unreadable means not ours.
             continue
         for tmp, final in renames:
-            with contextlib.suppress(FileNotFoundError):  # done already (by a concurrent repair)
+            if not tmp.exists():
+                continue  # renamed already (before the kill, or by a concurrent repair)
+            final.parent.mkdir(parents=True, exist_ok=True)
+            with contextlib.suppress(FileNotFoundError):
                 os.replace(tmp, final)
         for d in deletes:
             with contextlib.suppress(FileNotFoundError):
@@ -281,6 +284,7 @@ class OutputSet:
         self._locks: list[_Lock] = []
         self._stages: dict[Path, Path] = {}     # output folder -> its staging folder
         self._patterns: dict[Path, tuple[str, ...]] = {}  # output folder -> products named at write time
+        self._committing = False
         self._open = False
 
     # ----------------------------------------------------------------- declaring
@@ -484,6 +488,8 @@ class OutputSet:
         home = (self._folders[0] if self._folders else self._files[0].parent) if self._finals else None
         if home is None:
             return
+        for _, final in renames:  # products named at write time may live in new sub-folders
+            self._make_folder(final.parent)
         umask = os.umask(0)
         os.umask(umask)
         delay = _fault_delay_s()
@@ -496,6 +502,7 @@ class OutputSet:
             jtmp.write_text(json.dumps(doc))
             _fsync_path(jtmp)
             os.replace(jtmp, journal)  # the commit point
+            self._committing = True  # from here a failure leaves journal + temporaries for recovery
             _fsync_path(home, directory=True)
             for i, (tmp, final) in enumerate(renames):
                 if delay and i:
@@ -511,10 +518,19 @@ class OutputSet:
                 _fsync_path(folder, directory=True)
             journal.unlink()
             _fsync_path(home, directory=True)
+            self._committing = False
         self._temps.clear()
         self._remove_stages()
 
     def _abort(self) -> None:
+        if self._committing:
+            # Past the commit point (an OS error during the renames): the journal and the
+            # complete temporaries stay, the next run into the folder finishes the set.
+            self._committing = False
+            self._temps.clear()
+            self._stages.clear()
+            self._created.clear()
+            return
         for tmp in self._temps.values():
             with contextlib.suppress(OSError):
                 tmp.unlink()

@@ -187,6 +187,16 @@ def test_staged_folder_takes_patterned_products_and_refuses_undeclared_ones(tmp_
         (stage / "report.md").write_text("new report")
     assert sorted(p.name for p in (out / "figures").iterdir()) == ["report_new.png"]  # the old one is not this set's
     assert (out / "report.md").read_text() == "new report" and _hidden(out) == []
+    fresh = tmp_path / "fresh"  # figures/ exists only in the staging folder
+    outs = OutputSet(force=False)
+    outs.folder(fresh, ["report.md"], patterns=["figures/report_*.png"])
+    with outs.writing():
+        stage = outs.staging(fresh)
+        (stage / "figures").mkdir()
+        (stage / "figures" / "report_a.png").write_text("a")
+        (stage / "report.md").write_text("r")
+    assert sorted(p.relative_to(fresh).as_posix() for p in fresh.rglob("*")) == [
+        "figures", "figures/report_a.png", "report.md"]
     outs = OutputSet(force=True)
     outs.folder(out, ["report.md"], patterns=["figures/report_*.png"])
     with pytest.raises(RuntimeError, match="undeclared"):
