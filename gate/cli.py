@@ -233,7 +233,9 @@ def _eval(args: argparse.Namespace) -> None:
         raise InputError(f"--threshold must be in [0, 1], got {args.threshold}")
     model = load_model(args.model)
     _check_inputs(args.test)
-    products = ["metrics.json", "metrics.md"] + (["importance.png"] if args.importance else [])
+    # importance.png always belongs to the set: a run without --importance removes an older one
+    # (with --force) rather than leave it beside metrics it does not describe
+    products = ["metrics.json", "metrics.md", "importance.png"]
     from gnss_io.products import OutputSet
 
     outs = OutputSet(force=args.force)  # checked now, nothing created; written as one set at the end
