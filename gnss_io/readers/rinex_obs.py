@@ -402,7 +402,7 @@ def _walk_epochs(lines: list[bytes], hdr: _Header, path: Path, ends_with_newline
         i = end
     if truncated_at is not None:
         last = (f"the last complete epoch is at line {epoch_line[-1] + 1} "
-                f"({_text(lines[epoch_line[-1]][:29 if not v3 else 29]).strip()})" if epoch_line
+                f"({_text(lines[epoch_line[-1]][:29]).strip()})" if epoch_line
                 else "no epoch is complete")
         msg = (f"{path}: file truncated inside the epoch at line {truncated_at + 1} "
                f"({_text(lines[truncated_at][:29]).strip()}); {last}")
