@@ -320,8 +320,9 @@ def build_workspace(root: Path, data: Path, *, feature_cache: bool = True) -> Wo
     _pos_to_csv(inp / "truth.pos", inp / "truth.csv")
     ws.good["truth_csv"] = inp / "truth.csv"
 
+    ws.good["sp3"] = B / "gbm19001.sp3"
     for name, text in (("obs", True), ("nav", True), ("ubx", False), ("smartloc", True), ("truth_librsf", True),
-                       ("truth_pos", True), ("truth_csv", True), ("imu", True), ("odometry", True)):
+                       ("truth_pos", True), ("truth_csv", True), ("imu", True), ("odometry", True), ("sp3", True)):
         _file_variants(ws, name, ws.good[name], text=text)
 
     # the whole walk stream cut mid-frame (the accepted partial input: enough ephemerides before the cut)
@@ -520,6 +521,8 @@ def _convert_cases() -> list[Case]:
                           lambda w, o, k=kind: ubx(w, o, extra=["--truth", str(w.bad[("truth_csv", k)])])))
         cases.append(Case(f"fgo-convert/imu/{kind}", "fgo-convert",
                           lambda w, o, k=kind: ubx(w, o, extra=["--imu", str(w.bad[("imu", k)])])))
+        cases.append(Case(f"fgo-convert/sp3/{kind}", "fgo-convert",
+                          lambda w, o, k=kind: rinex(w, o, extra=["--sp3", str(w.bad[("sp3", k)])])))
         cases.append(Case(f"fgo-convert/odometry/{kind}", "fgo-convert",
                           lambda w, o, k=kind: rinex(w, o, extra=["--odometry", str(w.bad[("odometry", k)]),
                                                                    "--truth-time-offset", "126641.7"])))
@@ -572,6 +575,9 @@ def _convert_cases() -> list[Case]:
     cases.append(Case("fgo-convert/option--truth-height-offset/out_of_range", "fgo-convert",
                       lambda w, o: ubx(w, o, extra=["--truth", str(w.good["truth_pos"]),
                                                     "--truth-height-offset", "5000"]), "--truth-height-offset"))
+    for i, v in enumerate(("nan,13.4,30", "52.5,13.4", "95,13.4,30")):
+        cases.append(Case(f"fgo-convert/option--truth-static/bad{i}", "fgo-convert",
+                          lambda w, o, v=v: rinex(w, o, extra=["--truth-static", v]), "--truth-static"))
     for opt, values in (("--imu-rpy-deg", ("1,2", "nan,0,0", "a,b,c")), ("--lever", ("0,0", "inf,0,0", "x,y,z")),
                         ("--imu-columns", ("0,1,2", "a,b,c,d,e,f,g"))):
         for i, v in enumerate(values):
@@ -935,7 +941,7 @@ def test_matrix_has_every_kind_of_case() -> None:
     assert len(CASES) >= 352
     assert {c.cmd for c in CASES} == set(ENTRY_POINTS)
     ids = {c.id for c in CASES}
-    for name in ("obs", "nav", "ubx", "smartloc", "truth-librsf", "truth-pos", "truth-csv", "imu", "odometry"):
+    for name in ("obs", "nav", "ubx", "smartloc", "truth-librsf", "truth-pos", "truth-csv", "imu", "odometry", "sp3"):
         for kind in FILE_KINDS:
             assert f"fgo-convert/{name}/{kind}" in ids
     for cmd in ("fgo-spp", "fgo-run", "fgo-train", "fgo-eval", "fgo-compare"):
