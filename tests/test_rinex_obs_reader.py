@@ -408,3 +408,15 @@ def test_epochs_without_satellites(tmp_path: Path) -> None:
     body = (_v2_epoch(1.0, []) + _v2_epoch(2.0, ["G01"]) + _v2_record([_field(2.2e7)]) + _v2_epoch(3.0, []))
     obs = read_rinex_obs(_write(tmp_path, "empty_epochs.obs", _v2_header(["C1"]) + body))
     np.testing.assert_array_equal(obs.epoch_t_gps_s, [_t_gps_s(2, 2.0)])
+
+
+def test_crlf_line_endings_read_like_lf(berlin_dir: Path, tmp_path: Path) -> None:
+    lines = (berlin_dir / "Berlin_Potsdamer_Platz.obs").read_bytes().split(b"\n")
+    epochs = [i for i, ln in enumerate(lines) if ln.startswith(b" 16  6  6")]
+    lf = b"\n".join(lines[: epochs[20]]) + b"\n"
+    a = read_rinex_obs(_write(tmp_path, "lf.obs", lf.decode()))
+    crlf = tmp_path / "crlf.obs"
+    crlf.write_bytes(lf.replace(b"\n", b"\r\n"))
+    b = read_rinex_obs(crlf)
+    for column in ("epoch_t_gps_s", "sat_id", "signal", "pr_m", "cp_cyc", "cn0_dbhz", "lli"):
+        np.testing.assert_array_equal(getattr(b, column), getattr(a, column), err_msg=column)
