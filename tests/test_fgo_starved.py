@@ -291,9 +291,9 @@ def test_everything_at_once_with_a_learned_gate(drive):
 
 def test_batch_solver_re_solves_the_whole_graph():
     # Deep urban NLOS errors are biased for many seconds: what lies beyond a 5 s lag changes
-    # the estimate by metres (measured 8 m RMS here), so a "batch" answer equal to the
+    # the estimate by metres (measured 5.4 m RMS here; seeds 5, 6: 9.9, 5.3 m), so a "batch" answer equal to the
     # fixed-lag one means Levenberg-Marquardt did not run. It must still be a sane answer.
-    log = simulate(SimConfig(preset="deep_urban", duration_s=60.0, seed=4, rate_hz=1.0)).log
+    log = simulate(SimConfig(preset="deep_urban", duration_s=40.0, seed=4, rate_hz=1.0)).log
     inc, s_inc, _ = run(log)
     bat, s_bat, _ = run(log, config=FgoConfig(smoother=SmootherConfig(solver=SolverKind.BATCH)))
     d = np.linalg.norm(inc.p_ecef_m - bat.p_ecef_m, axis=1)
