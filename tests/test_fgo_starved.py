@@ -291,8 +291,9 @@ def test_everything_at_once_with_a_learned_gate(drive):
 
 def test_batch_solver_re_solves_the_whole_graph():
     # Deep urban NLOS errors are biased for many seconds: what lies beyond a 5 s lag changes
-    # the estimate by metres (measured 5.4 m RMS here; seeds 5, 6: 9.9, 5.3 m), so a "batch" answer equal to the
-    # fixed-lag one means Levenberg-Marquardt did not run. It must still be a sane answer.
+    # the estimate by metres (measured 5.4 m RMS here; seeds 5, 6: 9.9, 5.3 m), so a "batch"
+    # answer equal to the fixed-lag one means Levenberg-Marquardt did not run. It must still
+    # be a sane answer (batch / fixed-lag h_rmse measured 0.81, 0.71, 1.24 on seeds 4-6).
     log = simulate(SimConfig(preset="deep_urban", duration_s=40.0, seed=4, rate_hz=1.0)).log
     inc, s_inc, _ = run(log)
     bat, s_bat, _ = run(log, config=FgoConfig(smoother=SmootherConfig(solver=SolverKind.BATCH)))
