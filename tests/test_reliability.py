@@ -806,11 +806,32 @@ def _report_cases() -> list[Case]:
 SLOW_PREFIXES = ("fgo-eval/feature-cache/", "fgo-convert/smartloc-nav/", "fgo-sim/nav/")
 
 
+#: what the error line must say, by case-id pattern, where this helper's readers decide it
+#: (readers of other helpers are held to the generic contract only)
+EXPECTED_WORDS = {
+    r"fgo-convert/(imu|odometry)/cut(10|50|99|mid)$": "cut short",
+    r"fgo-convert/ubx/cut(10|50|99|mid)$": "--accept-truncated",
+    r"fgo-convert/(smartloc)/cut(10|50|99|mid)$": "cut short",
+    r"fgo-[a-z]+/log/crc_mismatch$": "crc",
+    r"fgo-[a-z]+/log/metadata_not_json$": "metadata",
+    r"fgo-[a-z]+/log/absurd_week$": "GPS weeks",
+    r"fgo-[a-z]+/model/nan_coefficients$": "NaN",
+    r"fgo-[a-z]+/model/huge_n_steps$": "n_steps",
+    r"fgo-[a-z]+/model/huge_hidden$": "hidden_size",
+    r"fgo-[a-z]+/model/huge_header$": "header claims",
+    r"fgo-[a-z]+/model/pickle$": "object",
+    r"fgo-[a-z]+/model/(empty|garbage|cut10|cut50|cut99|cutmid)$": "model file",
+    r"fgo-[a-z]+/option-[-a-z]+/(nan|inf)$": "finite",
+}
+
+
 def build_cases() -> list[Case]:
     """Every case of the matrix (ids unique)."""
     cases = (_convert_cases() + _spp_cases() + _sim_cases() + _run_cases() + _train_cases() + _eval_cases()
              + _compare_cases() + _report_cases())
     cases = [replace(c, slow=c.id.startswith(SLOW_PREFIXES)) for c in cases]
+    for pattern, words in EXPECTED_WORDS.items():
+        cases = [replace(c, words=words) if re.search(pattern, c.id) and not c.words else c for c in cases]
     ids = [c.id for c in cases]
     assert len(ids) == len(set(ids)), [i for i in ids if ids.count(i) > 1]
     return cases
