@@ -401,6 +401,14 @@ class LearnedGate:
 
     kind = ""
     needs_labels = False
+    #: ranges of the parameters (``--gate-arg``), checked by :func:`gnss_io.cli_types.check_gate_params`
+    #: before the gate is built: (kind, lo, hi, lo_open, hi_open)
+    _parameter_constraints = {
+        "threshold": ("float", 0.0, 1.0, False, False),
+        "min_sigma_m": ("float", 0.0, None, True, False),
+        "threads": ("int", 1, 256, False, False),
+        "model": ("str",),
+    }
 
     def __init__(self, *, model: str | Path | None = None, threshold: float = 0.5, min_sigma_m: float = 0.5,
                  threads: int = 1):
