@@ -1032,3 +1032,25 @@ def test_stored_onnx_graph_of_other_weights_is_never_run() -> None:
     tampered[0].flat[0] += 1e-3  # one weight differs: the stored graph computes something else
     assert "weights" in stored_graph_problem(est.onnx_epoch_, tampered)
     assert "not an ONNX model" in stored_graph_problem(b"\x08\x07garbage", weights)
+
+
+@pytest.mark.parametrize("conv, text, ok", [
+    ("probability", "0.5", True), ("probability", "0", False), ("probability", "1", False),
+    ("positive_float", "1e-9", True), ("positive_float", "0", False), ("nonneg_float", "0", True),
+    ("nonneg_float", "-0.1", False), ("positive_int", "1", True), ("positive_int", "1.5", False),
+    ("finite_float", "1e308", True), ("finite_float", "1e309", False), ("finite_float", "-inf", False),
+    ("finite_triplet", "1,2,3", True), ("finite_triplet", "1,2,nan", False),
+])
+def test_option_types_at_their_bounds(conv: str, text: str, ok: bool) -> None:
+    """The parser's type helpers accept their boundary values and reject what lies beyond
+    (1e309 overflows to inf in float())."""
+    import argparse
+
+    from gnss_io import cli_types
+
+    fn = getattr(cli_types, conv)
+    if ok:
+        fn(text)
+    else:
+        with pytest.raises(argparse.ArgumentTypeError):
+            fn(text)
