@@ -354,7 +354,8 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
             pred_state = est.predict(t)
             predicted = est.predicted_state(pred_state)
             if sol.solved[i]:
-                d_h = float(np.linalg.norm((est.frame.to_nav(predicted.p_ecef_m) - est.frame.to_nav(sol.p_ecef_m[i]))[:2]))
+                d_nav = est.frame.to_nav(predicted.p_ecef_m) - est.frame.to_nav(sol.p_ecef_m[i])
+                d_h = float(np.linalg.norm(d_nav[:2]))
                 far_since = (far_since if far_since is not None else t) if d_h > config.divergence_restart_m else None
                 if far_since is not None and t - far_since >= config.divergence_restart_s:
                     logger.warning("the smoother stayed > %.0f m from the single-point fixes for %.0f s; restarting "

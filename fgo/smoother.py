@@ -880,8 +880,8 @@ class FgoEstimator:
         if cfg.static:
             graph.add(gtsam.PriorFactorVector(keys.velocity, np.zeros(3),
                                               gtsam.noiseModel.Isotropic.Sigma(3, cfg.static_velocity_sigma_mps)))
-            graph.add(gtsam.BetweenFactorPose3(prev.pose, keys.pose, gtsam.Pose3(),
-                                               gtsam.noiseModel.Isotropic.Sigma(6, cfg.static_position_sigma_m * math.sqrt(dt))))
+            tie = gtsam.noiseModel.Isotropic.Sigma(6, cfg.static_position_sigma_m * math.sqrt(dt))
+            graph.add(gtsam.BetweenFactorPose3(prev.pose, keys.pose, gtsam.Pose3(), tie))
         if self.odometry is not None and self._odometry_covers(last.t_gps_s, t):
             graph.add(odometry_factor(prev, keys, self.odometry, last.t_gps_s, t, cfg.motion,
                                       increment=self._pending_odo if self._pending_odo_t == t else None))

@@ -23,6 +23,7 @@ from fgo.summary import run_errors_m, summarize
 from gate.base import make_gate
 from gnss_io.log import write_log
 from gnss_io.sim.scenario import SimConfig, simulate
+from gnss_io.sim.trajectory import DriveParams
 from gnss_io.types import OBS_COLUMNS, SPEED_OF_LIGHT_MPS, GnssLog, ObservationTable
 
 # Once GNSS is back (5 s after the damage ends, i.e. the smoother has re-converged within its
@@ -89,7 +90,8 @@ def duplicate_epoch(log: GnssLog, i: int) -> GnssLog:
     t = np.insert(o.epoch_t_gps_s, i + 1, o.epoch_t_gps_s[i])
     start = np.insert(o.epoch_start, i + 1, b) + np.r_[np.zeros(i + 2, dtype=np.int64),
                                                         np.full(o.n_epochs - i, b - a, dtype=np.int64)]
-    return replace(log, obs=ObservationTable(t, start.astype(np.int64), **{c: getattr(o, c)[order] for c in OBS_COLUMNS}))
+    cols = {c: getattr(o, c)[order] for c in OBS_COLUMNS}
+    return replace(log, obs=ObservationTable(t, start.astype(np.int64), **cols))
 
 
 def one_epoch_satellite(log: GnssLog, i: int) -> tuple[GnssLog, str]:
@@ -300,3 +302,20 @@ def test_batch_solver_re_solves_the_whole_graph():
     d = np.linalg.norm(inc.p_ecef_m - bat.p_ecef_m, axis=1)
     assert np.sqrt(np.nanmean(d**2)) > 1.0
     assert s_bat["h_rmse_m"] < 1.5 * s_inc["h_rmse_m"]
+
+
+def test_static_receiver_option_holds_the_receiver_still():
+    # A receiver that never moves (as the Hong Kong static recording), no IMU. The default
+    # constant-velocity model follows each epoch's errors (measured speeds up to 0.08 m/s,
+    # 0.9 m spread); --static ties velocity to 0 (sigma 0.01 m/s) and poses to each other.
+    log = simulate(SimConfig(preset="deep_urban", duration_s=40.0, seed=2, rate_hz=1.0,
+                             drive=DriveParams(start_still_s=100.0))).log
+    spread = {}
+    for static in (False, True):
+        result, s, _err = run(log, config=FgoConfig(use_imu=False, static=static))
+        assert s["epochs_fgo"] == s["epochs"]
+        p = result.p_ecef_m - result.p_ecef_m.mean(axis=0)
+        spread[static] = float(np.sqrt(np.mean(np.sum(p**2, axis=1))))
+        if static:
+            assert np.max(np.linalg.norm(result.v_ecef_mps, axis=1)) < 0.01
+    assert spread[True] < 0.6 * spread[False]
