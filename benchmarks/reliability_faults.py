@@ -91,9 +91,16 @@ class Fixture:
     new_sim: bytes            # fgo-sim seed 1 log bytes (what the trial writes)
     wall_s: dict              # "run"/"spp"/"sim" -> wall time of one complete trial run, s
 
-def _sim(out: Path, seed: int, duration_s: float = 20.0, extra: tuple[str, ...] = ()) -> None:
-    r = _run([_cmd("fgo-sim"), "--preset", "urban", "--duration", str(duration_s), "--seed", str(seed),
-              "-o", str(out), "--no-progress", "--force", *extra])
+def _sim(out: Path, seed: int, duration_s: float = 20.0, *, in_process: bool = False) -> None:
+    args = ["--preset", "urban", "--duration", str(duration_s), "--seed", str(seed), "-o", str(out), "--no-progress",
+            "--force"]
+    if in_process:  # the same command without a process start (tests: seconds on a loaded machine)
+        from gnss_io.sim.cli import main
+
+        if main(args) != 0:
+            raise RuntimeError("fgo-sim failed")
+        return
+    r = _run([_cmd("fgo-sim"), *args])
     if r.returncode != 0:
         raise RuntimeError(f"fgo-sim failed: {r.stderr.strip()}")
 
@@ -107,25 +114,37 @@ def _read_set(folder: Path, names: tuple[str, ...]) -> dict:
     return {n: (folder / n).read_bytes() for n in names if (folder / n).is_file()}
 
 
-def make_fixture(root: Path, tools: tuple[str, ...] = ("run", "spp")) -> Fixture:
-    """Simulate the input and write the old and the reference new products (5-15 s)."""
+def make_fixture(root: Path, tools: tuple[str, ...] = ("run", "spp"), *, in_process: bool = False) -> Fixture:
+    """Simulate the input and write the old and the reference new products (5-15 s).
+
+    ``in_process``: run the commands' ``main`` here instead of as processes (faster; the wall
+    times that bound the kill times then lack the process start, so add ~1.5 s each)."""
     root.mkdir(parents=True, exist_ok=True)
     log = root / "urban20.mcap"
+    start_s = 1.5 if in_process else 0.0
     t0 = time.perf_counter()
-    _sim(log, seed=1)
-    wall = {"sim": time.perf_counter() - t0 + 2 * FAULT_DELAY_S}
+    _sim(log, seed=1, in_process=in_process)
+    wall = {"sim": time.perf_counter() - t0 + 2 * FAULT_DELAY_S + start_s}
     old_sets, new_sets = {}, {}
     for tool in tools:
         for sets, args, d in ((old_sets, OLD_ARGS[tool], root / f"{tool}_old"), (new_sets, NEW_ARGS[tool], root / f"{tool}_new")):
             t0 = time.perf_counter()
-            r = _run(_tool_args(tool, log, d, args, force=True))
-            if r.returncode != 0:
-                raise RuntimeError(f"fgo-{tool} failed: {r.stderr.strip()}")
+            argv = _tool_args(tool, log, d, args, force=True)
+            if in_process:
+                from fgo.cli import main as run_main
+                from gnss_io.cli import spp_main
+
+                if (run_main if tool == "run" else spp_main)(argv[1:]) != 0:
+                    raise RuntimeError(f"fgo-{tool} failed")
+            else:
+                r = _run(argv)
+                if r.returncode != 0:
+                    raise RuntimeError(f"fgo-{tool} failed: {r.stderr.strip()}")
             sets[tool] = _read_set(d, FILES[tool])
             # the trial run also sleeps FAULT_DELAY_S before the staging folder and between renames
-            wall[tool] = time.perf_counter() - t0 + (len(FILES[tool]) + 1) * FAULT_DELAY_S
+            wall[tool] = time.perf_counter() - t0 + (len(FILES[tool]) + 1) * FAULT_DELAY_S + start_s
     old_sim = root / "old_sim.mcap"
-    _sim(old_sim, seed=3, duration_s=2.0)
+    _sim(old_sim, seed=3, duration_s=2.0, in_process=in_process)
     return Fixture(root=root, log=log, old_sets=old_sets, new_sets=new_sets, old_sim=old_sim.read_bytes(),
                    new_sim=log.read_bytes(), wall_s=wall)
 

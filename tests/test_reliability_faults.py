@@ -31,7 +31,7 @@ pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="si
 
 @pytest.fixture(scope="module")
 def fx(tmp_path_factory):
-    return make_fixture(tmp_path_factory.mktemp("faults"), tools=("spp",))
+    return make_fixture(tmp_path_factory.mktemp("faults"), tools=("spp",), in_process=True)
 
 
 def _hidden(folder: Path) -> list[str]:
@@ -267,8 +267,9 @@ def test_failing_ubx_conversion_prints_no_progress_bar(tmp_path):
 def compare_log(fx):
     # 70 s at 10 Hz x 3 gates = 2103 epoch-gates: fgo-compare uses its worker processes from 2000.
     log = fx.root / "urban70.mcap"
-    subprocess.run([str(BIN / "fgo-sim"), "--preset", "urban", "--duration", "70", "--seed", "2", "-o", str(log),
-                    "--no-progress"], check=True, capture_output=True)
+    from gnss_io.sim.cli import main
+
+    assert main(["--preset", "urban", "--duration", "70", "--seed", "2", "-o", str(log), "--no-progress"]) == 0
     return log
 
 
