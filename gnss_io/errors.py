@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["FgoError", "InputError", "OutputExistsError", "OutputBusyError", "Interrupted"]
+__all__ = ["FgoError", "InputError", "OutputExistsError", "OutputBusyError", "OutputWriteError", "Interrupted"]
 
 
 class FgoError(Exception):
@@ -19,6 +19,11 @@ class OutputExistsError(FgoError):
 
 class OutputBusyError(OutputExistsError):
     """Another process is writing the same output right now (and ``--force`` was not given)."""
+
+
+class OutputWriteError(FgoError):
+    """An output could not be written (no permission, read-only or full file system); nothing
+    of the old outputs was changed."""
 
 
 class Interrupted(BaseException):

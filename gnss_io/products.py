@@ -64,7 +64,7 @@ import pymap3d
 from numpy.typing import NDArray
 
 from gnss_io.cli_support import deferred_signals
-from gnss_io.errors import InputError, OutputBusyError, OutputExistsError
+from gnss_io.errors import InputError, OutputBusyError, OutputExistsError, OutputWriteError
 from gnss_io.types import gps_week_tow
 
 __all__ = ["OutputSet", "recover_folder", "is_temporary", "TEMP_PATTERN", "JOURNAL_PATTERN", "STAGE_PATTERN",
@@ -76,6 +76,8 @@ TEMP_PATTERN = re.compile(r"^\.(.+)\.(\d+)\.([0-9a-f]{12})\.tmp(\.[^.]+)?$")
 JOURNAL_PATTERN = re.compile(r"^\.fgo-commit\.(\d+)\.([0-9a-f]{12})\.json$")
 #: Staging folders of whole-folder writers: ``.fgo-stage.<pid>.<random>.tmp``.
 STAGE_PATTERN = re.compile(r"^\.fgo-stage\.(\d+)\.([0-9a-f]{12})\.tmp$")
+#: Write probes of the first check (created and removed at once): ``.fgo-probe.<pid>.<random>.tmp``.
+PROBE_PATTERN = re.compile(r"^\.fgo-probe\.(\d+)\.([0-9a-f]{12})\.tmp$")
 _JOURNAL_FORMAT = "fgo-commit-1"
 
 logger = logging.getLogger(__name__)
@@ -90,7 +92,8 @@ def _fault_delay_s() -> float:
 
 def is_temporary(name: str) -> bool:
     """True for a name this module gives to temporaries or journals."""
-    return bool(TEMP_PATTERN.match(name) or JOURNAL_PATTERN.match(name) or STAGE_PATTERN.match(name))
+    return bool(TEMP_PATTERN.match(name) or JOURNAL_PATTERN.match(name) or STAGE_PATTERN.match(name)
+                or PROBE_PATTERN.match(name))
 
 
 def _temp_name(final: Path) -> Path:
@@ -120,8 +123,22 @@ def _check_writable_folder(folder: Path, what: str) -> None:
     base = _nearest_existing(folder)
     if not base.is_dir():
         raise InputError(f"{folder}: cannot create {what}: {base} is not a folder")
+    _probe(base, folder, what)
+
+
+def _probe(base: Path, target: Path, what: str) -> None:
+    """Can we create files in ``base``? ``os.access`` says yes to root everywhere (and knows
+    nothing of read-only mounts), so create and remove an empty probe file."""
     if not os.access(base, os.W_OK | os.X_OK):
-        raise InputError(f"{folder}: cannot write {what}: {base} is not writable")
+        raise InputError(f"{target}: cannot write {what}: {base} is not writable")
+    probe = base / f".fgo-probe.{os.getpid()}.{secrets.token_hex(6)}.tmp"
+    try:
+        fd = os.open(probe, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
+    except OSError as err:
+        raise InputError(f"{target}: cannot write {what} in {base}: {err.strerror}") from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        probe.unlink()
 
 
 def recover_folder(folder: Path) -> int:
@@ -198,6 +215,10 @@ def _remove_stale(folder: Path, names: set[str], *, stages: bool) -> None:
         m = STAGE_PATTERN.match(name)
         if m and stages and not _pid_alive(int(m.group(1))):
             shutil.rmtree(folder / name, ignore_errors=True)
+        m = PROBE_PATTERN.match(name)
+        if m and not _pid_alive(int(m.group(1))):
+            with contextlib.suppress(FileNotFoundError):
+                (folder / name).unlink()
 
 
 def _pid_alive(pid: int) -> bool:
@@ -339,8 +360,8 @@ class OutputSet:
             _check_writable_folder(parent, f"the folder of the {what}")
         elif not parent.is_dir():
             raise InputError(f"{path.parent}: folder for the {what} does not exist")
-        elif not os.access(parent, os.W_OK | os.X_OK):
-            raise InputError(f"{path}: cannot write the {what}: {path.parent} is not writable")
+        else:
+            _probe(parent, path, f"the {what}")
         self._files.append(path.absolute())
         self._finals.append(path.absolute())
         return path
@@ -358,9 +379,13 @@ class OutputSet:
         self._open = True
         committed = False
         try:
-            self._claim()
-            yield self
-            self._commit()
+            try:
+                self._claim()
+                yield self
+                self._commit()
+            except OSError as err:  # permissions, a read-only or full file system: one error line
+                where = err.filename or (self._folders[0] if self._folders else self._files[0])
+                raise OutputWriteError(f"{where}: could not write the outputs: {err.strerror or err}") from err
             committed = True
         finally:
             if not committed:

@@ -215,6 +215,14 @@ def test_failing_runs_create_nothing(tmp_path):
     assert r.stderr.strip().splitlines()[0].startswith("fgo-spp: error: ")
 
 
+def test_unwritable_output_is_one_error_line_before_the_work(fx):
+    # /proc takes no new files, not even from root (for whom os.access always says yes)
+    r = subprocess.run([str(BIN / "fgo-spp"), str(fx.log), "--out", "/proc/fgo_no_such_out"],
+                       capture_output=True, text=True)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 1 and len(lines) == 1 and "cannot write" in lines[0], lines
+
+
 def test_save_to_a_folder_fails_before_the_work(fx, tmp_path):
     (tmp_path / "rec.rrd").mkdir()
     t0 = time.perf_counter()
