@@ -303,16 +303,21 @@ def test_compression_checks_the_name_against_the_content(tmp_path: Path) -> None
 # --------------------------------------------------------------------------- bad input
 
 @pytest.mark.parametrize("fraction", [0.1, 0.5, 0.99])
-def test_truncated_file_names_the_last_complete_epoch(berlin_dir: Path, tmp_path: Path, fraction: float) -> None:
-    text = (berlin_dir / "Berlin_Potsdamer_Platz.obs").read_bytes()
+@pytest.mark.parametrize("recording,epoch_tag", [("berlin_potsdamer_platz/Berlin_Potsdamer_Platz.obs", b" 16  6  6"),
+                                                 (HK_OBS, b"> 2020")])
+def test_truncated_file_names_the_last_complete_epoch(shared_data: Path, tmp_path: Path, fraction: float,
+                                                      recording: str, epoch_tag: bytes) -> None:
+    source = shared_data / recording
+    if not source.is_file():
+        pytest.skip(f"{source} not present")
+    text = source.read_bytes()
     cut = text[: int(len(text) * fraction)]
     path = tmp_path / "cut.obs"
     path.write_bytes(cut)
     with pytest.raises(InputError, match="truncated inside the epoch at line .*the last complete epoch is at line"):
         read_rinex_obs(path)
-    # explicitly allowed: the complete epochs, the incomplete one dropped
-    lines = cut.split(b"\n")
-    n_epoch_lines = sum(1 for ln in lines if ln.startswith(b" 16  6  6"))
+    # explicitly accepted: the complete epochs, the incomplete one dropped
+    n_epoch_lines = sum(1 for ln in cut.split(b"\n") if ln.startswith(epoch_tag))
     obs = read_rinex_obs(path, accept_truncated=True)
     assert obs.n_epochs == n_epoch_lines - 1
 
