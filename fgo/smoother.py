@@ -247,12 +247,15 @@ class EpochObservations:
         GTSAM reports it as an "indeterminate linear system" on a neighbouring key; such rows
         carry no information, so they are dropped here (a no-op on clean data).
         """
+        if self.__dict__.get("_checked_finite"):  # already checked (run_fgo, then step)
+            return self
         pr_ok = (np.isfinite(self.pr_corrected_m) & np.isfinite(self.pr_sigma_m) & (self.pr_sigma_m > 0)
                  & np.isfinite(self.sat_p_ecef_m).all(axis=1))
         d_ok = (np.isfinite(self.doppler_hz) & np.isfinite(self.wavelength_m) & np.isfinite(self.doppler_sigma_mps)
                 & (self.doppler_sigma_mps > 0) & np.isfinite(self.doppler_sat_p_ecef_m).all(axis=1)
                 & np.isfinite(self.sat_v_ecef_mps).all(axis=1) & np.isfinite(self.sat_clk_drift_sps))
         if pr_ok.all() and d_ok.all():
+            object.__setattr__(self, "_checked_finite", True)  # a cache, not state: frozen otherwise
             return self
         pr_names = ("clock_system", "pr_corrected_m", "pr_sigma_m", "sat_p_ecef_m")
         return EpochObservations(**{
