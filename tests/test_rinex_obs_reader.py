@@ -293,6 +293,9 @@ def test_compression_checks_the_name_against_the_content(tmp_path: Path) -> None
     fake.write_bytes(b"plain text\n" * 10)
     with pytest.raises(InputError, match="gzip"):
         read_bytes(fake)
+    renamed = tmp_path / "z.20o.gz"  # already gunzipped by a download tool, name kept
+    renamed.write_bytes(_v3_header({"G": ["C1C"]}).encode() + _GOOD_BODY.encode())
+    assert read_rinex_obs(renamed).pr_m.tolist() == [2.2e7]
     broken = tmp_path / "y.obs.gz"
     packed = gzip.compress(bytes(range(256)) * 64)
     broken.write_bytes(packed[: len(packed) // 2])

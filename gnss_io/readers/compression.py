@@ -11,7 +11,7 @@ Handled, in any nesting the archives use (``.crx.gz``, ``.20d.Z``, ``.rnx.bz2`` 
 
 The content decides; the name is only checked against it, so that a file called ``x.crx.gz``
 that is neither gzip nor Compact RINEX is reported as what it is instead of being parsed as
-text garbage.
+text garbage (plain RINEX under a compressed name is read, with a warning).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from __future__ import annotations
 import bz2
 import gzip
 import io
+import logging
 import re
 import warnings
 import zipfile
@@ -28,6 +29,8 @@ from pathlib import Path
 from gnss_io.errors import InputError
 
 __all__ = ["read_bytes", "decompress_bytes"]
+
+logger = logging.getLogger(__name__)
 
 _GZIP_MAGIC = b"\x1f\x8b"
 _LZW_MAGIC = b"\x1f\x9d"
@@ -94,9 +97,13 @@ def decompress_bytes(data: bytes, *, name: str = "", label: str = "input") -> by
     if _is_compact_rinex(data):
         data = _crx2rnx(data, label)
         seen.append("Hatanaka")
-    for kind in expected:
-        if kind not in seen:
-            raise InputError(f"{label}: the name says {kind} compression but the content is not {kind}")
+    missing = [kind for kind in expected if kind not in seen]
+    if missing:
+        if data[60:80].startswith(b"RINEX VERSION / TYPE"):
+            # e.g. a download tool that already undid the gzip layer but kept the name
+            logger.warning("%s: named as %s compressed but holds plain RINEX; read as such", label, missing[0])
+        else:
+            raise InputError(f"{label}: the name says {missing[0]} compression but the content is not {missing[0]}")
     return data
 
 
