@@ -290,7 +290,7 @@ def test_compressed_files_read_like_the_plain_one(berlin_dir: Path, tmp_path: Pa
 
 def test_compression_checks_the_name_against_the_content(tmp_path: Path) -> None:
     fake = tmp_path / "x.crx.gz"
-    fake.write_bytes(b"plain text\n" * 10)
+    fake.write_bytes(bytes(range(256)) * 4)  # binary, but neither gzip nor Compact RINEX
     with pytest.raises(InputError, match="gzip"):
         read_bytes(fake)
     renamed = tmp_path / "z.20o.gz"  # already gunzipped by a download tool, name kept

@@ -11,7 +11,7 @@ Handled, in any nesting the archives use (``.crx.gz``, ``.20d.Z``, ``.rnx.bz2`` 
 
 The content decides; the name is only checked against it, so that a file called ``x.crx.gz``
 that is neither gzip nor Compact RINEX is reported as what it is instead of being parsed as
-text garbage (plain RINEX under a compressed name is read, with a warning).
+text garbage (plain text under a compressed name is passed on, with a warning).
 """
 
 from __future__ import annotations
@@ -99,12 +99,18 @@ def decompress_bytes(data: bytes, *, name: str = "", label: str = "input") -> by
         seen.append("Hatanaka")
     missing = [kind for kind in expected if kind not in seen]
     if missing:
-        if data[60:80].startswith(b"RINEX VERSION / TYPE"):
-            # e.g. a download tool that already undid the gzip layer but kept the name
-            logger.warning("%s: named as %s compressed but holds plain RINEX; read as such", label, missing[0])
+        if _looks_like_text(data):
+            # e.g. a download tool that already undid the gzip layer but kept the name; the
+            # format's own reader judges the text
+            logger.warning("%s: named as %s compressed but holds plain text; read as such", label, missing[0])
         else:
             raise InputError(f"{label}: the name says {missing[0]} compression but the content is not {missing[0]}")
     return data
+
+
+def _looks_like_text(data: bytes) -> bool:
+    head = data[:1024]
+    return bool(head) and all(32 <= b < 127 or b in (9, 10, 13) for b in head)
 
 
 def _expected_layers(name: str) -> list[str]:
