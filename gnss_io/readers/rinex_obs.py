@@ -407,7 +407,7 @@ def _walk_epochs(lines: list[bytes], hdr: _Header, path: Path, ends_with_newline
         msg = (f"{path}: file truncated inside the epoch at line {truncated_at + 1} "
                f"({_text(lines[truncated_at][:29]).strip()}); {last}")
         if not accept_truncated:
-            raise InputError(msg)
+            raise InputError(f"{msg}; pass --accept-truncated to use the complete epochs")
         logger.warning("%s (incomplete epoch dropped)", msg)
     return _Walk(np.asarray(epoch_line, dtype=np.int64), np.asarray(epoch_nsat, dtype=np.int64),
                  np.asarray(epoch_segment, dtype=np.int64), b"".join(sat_lists), tuple(segment_types))
