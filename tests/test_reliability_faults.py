@@ -207,29 +207,36 @@ def test_staged_folder_takes_patterned_products_and_refuses_undeclared_ones(tmp_
 
 # --------------------------------------------------------------------------- checked before the work
 
-def test_failing_runs_create_nothing(tmp_path):
-    out = tmp_path / "o"
-    r = subprocess.run([str(BIN / "fgo-spp"), str(tmp_path / "missing.mcap"), "--out", str(out)],
-                       capture_output=True, text=True)
-    assert r.returncode == 1 and not out.exists()
-    assert r.stderr.strip().splitlines()[0].startswith("fgo-spp: error: ")
+def _err_lines(capsys) -> list[str]:
+    return capsys.readouterr().err.strip().splitlines()
 
 
-def test_unwritable_output_is_one_error_line_before_the_work(fx):
+def test_failing_runs_create_nothing(tmp_path, capsys):
+    from gnss_io.cli import spp_main
+
+    out = tmp_path / "o" / "deeper"
+    assert spp_main([str(tmp_path / "missing.mcap"), "--out", str(out)]) == 1
+    assert not (tmp_path / "o").exists()
+    assert _err_lines(capsys)[0].startswith("fgo-spp: error: ")
+
+
+def test_unwritable_output_is_one_error_line_before_the_work(fx, capsys):
+    from gnss_io.cli import spp_main
+
     # /proc takes no new files, not even from root (for whom os.access always says yes)
-    r = subprocess.run([str(BIN / "fgo-spp"), str(fx.log), "--out", "/proc/fgo_no_such_out"],
-                       capture_output=True, text=True)
-    lines = r.stderr.strip().splitlines()
-    assert r.returncode == 1 and len(lines) == 1 and "cannot write" in lines[0], lines
+    assert spp_main([str(fx.log), "--out", "/proc/fgo_no_such_out"]) == 1
+    lines = _err_lines(capsys)
+    assert len(lines) == 1 and "cannot write" in lines[0], lines
 
 
-def test_save_to_a_folder_fails_before_the_work(fx, tmp_path):
+def test_save_to_a_folder_fails_before_the_work(fx, tmp_path, capsys):
+    from fgo.cli import main
+
     (tmp_path / "rec.rrd").mkdir()
-    t0 = time.perf_counter()
-    r = subprocess.run([str(BIN / "fgo-run"), "--gate", "passthrough", str(fx.log), "--out", str(tmp_path / "o"),
-                        "--save", str(tmp_path / "rec.rrd")], capture_output=True, text=True)
-    lines = r.stderr.strip().splitlines()
-    assert r.returncode == 1 and len(lines) == 1 and "is a folder" in lines[0], lines
+    assert main(["--gate", "passthrough", str(fx.log), "--out", str(tmp_path / "o"), "--no-progress",
+                 "--save", str(tmp_path / "rec.rrd")]) == 1
+    lines = _err_lines(capsys)
+    assert len(lines) == 1 and "is a folder" in lines[0], lines
     assert not (tmp_path / "o").exists()
 
 
