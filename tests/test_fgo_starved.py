@@ -244,6 +244,20 @@ def test_satellite_seen_for_one_epoch(drive, reference):
     assert np.nanmax(np.abs(err - reference())) < RECOVERY_M
 
 
+def test_constellations_that_appear_and_disappear(drive, reference):
+    # Galileo lost after 30 s, BeiDou only from 50 s, GLONASS missing 20-60 s: the clock keys
+    # of the absent systems stay tied by the clock model (no indeterminate system, no reset).
+    o = drive.obs
+    rel = _rel_s(o)[_epoch_of_row(o)]
+    system = o.sat_id.astype("<U1")
+    gone = (((system == "E") & (rel >= 30.0)) | ((system == "C") & (rel < 50.0))
+            | ((system == "R") & (rel >= 20.0) & (rel < 60.0)))
+    log = replace(drive, obs=o.select(~gone))
+    result, s, err = run(log)
+    assert s["smoother_resets"] == 0 and s["epochs_predicted"] == 0
+    assert np.nanmax(np.abs(err - reference())) < RECOVERY_M
+
+
 def test_gtsam_failure_is_recovered_locally(drive, reference, monkeypatch):
     # An indeterminate system reported by ISAM2 at the 30th update: the smoother restarts
     # there from its prediction and the run goes on.
