@@ -119,20 +119,26 @@ def build_convert_parser() -> argparse.ArgumentParser:
                    help="RINEX navigation file(s): GPS .n, GLONASS .g, mixed .rnx (optional with --sp3; "
                         "give them before the options)")
     _add_side_options(r)
+    r.add_argument("--accept-truncated", action="store_true",
+                   help="observation or navigation files cut short: use their complete epochs/records (one "
+                        "warning each) instead of refusing them")
     u = sub.add_parser("ubx", help="u-blox UBX stream (RXM-RAWX + RXM-SFRBX)",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
     u.add_argument("ubx", type=Path, help="UBX file")
     u.add_argument("--nav", type=Path, action="append", default=[], help="extra RINEX navigation file (repeatable)")
-    u.add_argument("--accept-truncated", action="store_true",
-                   help="a stream cut inside a UBX frame: use the complete messages before the cut (one warning) "
-                        "instead of refusing the file")
     _add_side_options(u)
+    u.add_argument("--accept-truncated", action="store_true",
+                   help="a stream cut inside a UBX frame (or --nav files cut short): use the complete messages "
+                        "before the cut (one warning) instead of refusing the file")
     s = sub.add_parser("smartloc", help="smartLoc RXM-RAWX CSV with NLOS labels and reference",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
     s.add_argument("table", type=Path, help="smartLoc ;-separated RXM-RAWX table")
     s.add_argument("--nav", type=Path, action="append", default=[],
                    help="RINEX navigation file (repeatable; required unless --sp3 is given)")
     _add_side_options(s)
+    s.add_argument("--accept-truncated", action="store_true",
+                   help="navigation files cut short: use their complete records (one warning) instead of "
+                        "refusing them")
     return parser
 
 
@@ -188,11 +194,12 @@ def convert_main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         with console.status(f"reading {args.format} input..."):
             if args.format == "rinex":
-                log = convert.from_rinex(args.obs, args.nav, side)
+                log = convert.from_rinex(args.obs, args.nav, side, accept_truncated=args.accept_truncated)
             elif args.format == "ubx":
                 log = convert.from_ubx(args.ubx, args.nav, side, accept_truncated=args.accept_truncated)
             else:
-                log = convert.from_smartloc(args.table, args.nav, side)
+                log = convert.from_smartloc(args.table, args.nav, side,
+                                              accept_truncated=args.accept_truncated)
         t_read = time.perf_counter() - t0
         with console.status(f"writing {args.out} ({log.obs.n_epochs} epochs)..."):
             write_log(args.out, log, force=args.force)
@@ -252,8 +259,6 @@ def spp_main(argv: list[str] | None = None) -> int:
         from evaluation.metrics import error_stats_m, horizontal_errors_m
         from gnss_io.log import SATELLITE_TOPICS, read_log
         from gnss_io.precise import describe_source, orbit_source
-        import numpy as np
-
         from gnss_io.products import OutputSet, write_columns_csv, write_json, write_trajectory_csv
         from gnss_io.spp import SppConfig, solve_spp
         from gnss_io.types import gps_week_tow

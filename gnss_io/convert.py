@@ -66,16 +66,21 @@ def glonass_slots(ephemerides) -> dict[str, int]:
     return {e.sat_id: e.freq_slot for e in ephemerides if isinstance(e, GlonassEphemeris)}
 
 
-def from_rinex(obs_path: Path, nav_paths: Sequence[Path], side: SideInputs = SideInputs()) -> GnssLog:
+def from_rinex(obs_path: Path, nav_paths: Sequence[Path], side: SideInputs = SideInputs(), *,
+               accept_truncated: bool = False) -> GnssLog:
     """RINEX observation file + navigation files (+ side inputs) -> log.
+
+    ``accept_truncated``: observation or navigation files cut short keep their complete epochs /
+    records (one warning each) instead of being refused.
 
     With precise orbits (``side.sp3``) the navigation files are optional: they then serve the
     ionosphere model, the GLONASS channels, the group delays and the satellites the SP3 lacks.
     """
     if not nav_paths and not side.sp3:
         raise InputError("at least one RINEX navigation file is needed (or precise orbits: --sp3)")
-    ephemerides, iono = read_rinex_nav(list(nav_paths)) if nav_paths else ([], None)
-    obs = read_rinex_obs(obs_path, glonass_slots=glonass_slots(ephemerides))
+    ephemerides, iono = (read_rinex_nav(list(nav_paths), accept_truncated=accept_truncated) if nav_paths
+                         else ([], None))
+    obs = read_rinex_obs(obs_path, glonass_slots=glonass_slots(ephemerides), accept_truncated=accept_truncated)
     info = LogInfo(source="rinex", source_files=tuple(str(Path(p).name) for p in [obs_path, *nav_paths]),
                    receiver=_rinex_receiver(obs_path), leap_seconds=-1)
     log = GnssLog(obs=obs, ephemerides=tuple(ephemerides), iono=iono, info=info)
@@ -95,7 +100,7 @@ def from_ubx(ubx_path: Path, nav_paths: Sequence[Path] = (), side: SideInputs = 
     ephemerides = list(ubx.ephemerides)
     iono = ubx.iono
     if nav_paths:
-        extra, extra_iono = read_rinex_nav(list(nav_paths))
+        extra, extra_iono = read_rinex_nav(list(nav_paths), accept_truncated=accept_truncated)
         ephemerides += list(extra)
         iono = iono or extra_iono
     if not ephemerides and not side.sp3:
@@ -106,12 +111,16 @@ def from_ubx(ubx_path: Path, nav_paths: Sequence[Path] = (), side: SideInputs = 
     return _attach_side(log, side)
 
 
-def from_smartloc(csv_path: Path, nav_paths: Sequence[Path], side: SideInputs = SideInputs()) -> GnssLog:
-    """smartLoc RXM-RAWX table (observations, NLOS labels, reference) + navigation files -> log."""
+def from_smartloc(csv_path: Path, nav_paths: Sequence[Path], side: SideInputs = SideInputs(), *,
+                  accept_truncated: bool = False) -> GnssLog:
+    """smartLoc RXM-RAWX table (observations, NLOS labels, reference) + navigation files -> log.
+
+    ``accept_truncated``: navigation files cut short keep their complete records (one warning)."""
     if not nav_paths and not side.sp3:
         raise InputError("at least one navigation file (--nav) is needed (or precise orbits: --sp3)")
     contents = read_smartloc(csv_path)
-    ephemerides, iono = read_rinex_nav(list(nav_paths)) if nav_paths else ([], None)
+    ephemerides, iono = (read_rinex_nav(list(nav_paths), accept_truncated=accept_truncated) if nav_paths
+                         else ([], None))
     info = LogInfo(source="smartloc", source_files=tuple(str(Path(p).name) for p in [csv_path, *nav_paths]),
                    receiver="u-blox (smartLoc)", leap_seconds=contents.leap_seconds)
     log = GnssLog(obs=contents.obs, ephemerides=tuple(ephemerides), iono=iono, truth=contents.truth,
@@ -169,8 +178,39 @@ def _check_product_overlap(log: GnssLog, t: np.ndarray, names: str, what: str) -
                          "give the product of the observation day")
 
 
+def _check_broadcast_coverage(log: GnssLog, names: str) -> None:
+    """Refuse navigation files that serve no epoch: observations and navigation of different
+    days convert to a log in which nothing can be solved. Warn when most epochs go unsolved.
+
+    An epoch counts as served when at least four of its satellites have a healthy broadcast
+    record within the record's validity (:func:`gnss_io.orbits.select_ephemeris`)."""
+    from gnss_io.orbits import EphemerisTable, select_ephemeris
+
+    obs = log.obs
+    epoch = np.repeat(np.arange(obs.n_epochs), np.diff(obs.epoch_start))
+    sel = select_ephemeris(EphemerisTable.from_records(log.ephemerides), obs.sat_id, obs.epoch_t_gps_s[epoch])
+    _, sat_code = np.unique(obs.sat_id, return_inverse=True)
+    pairs = np.unique(epoch[sel.valid] * (int(sat_code.max()) + 1) + sat_code[sel.valid])
+    n_sat = np.bincount(pairs // (int(sat_code.max()) + 1), minlength=obs.n_epochs)
+    served = int(np.sum(n_sat >= 4))
+    if served == 0:
+        toe = np.array([e.toe_gps_s for e in log.ephemerides])
+        w, s0 = gps_week_tow(float(obs.epoch_t_gps_s[0]))
+        raise InputError(f"{names}: the navigation records (toe GPS week {int(gps_week_tow(float(toe.min()))[0])} "
+                         f"TOW {gps_week_tow(float(toe.min()))[1]:.0f}-{gps_week_tow(float(toe.max()))[1]:.0f}) "
+                         f"serve no observation epoch (week {int(w)} TOW {float(s0):.0f}-"
+                         f"{gps_week_tow(float(obs.epoch_t_gps_s[-1]))[1]:.0f}) with 4 satellites: "
+                         "give the navigation files of the observation day")
+    if served < 0.5 * obs.n_epochs:
+        logger.warning("%s: only %d of %d epochs have 4 or more satellites with a broadcast record; "
+                       "the others cannot be solved (navigation files of another time, or incomplete?)",
+                       names, served, obs.n_epochs)
+
+
 def _attach_side(log: GnssLog, side: SideInputs) -> GnssLog:
     log = _attach_precise(log, side)
+    if log.precise_orbits is None and log.ephemerides:
+        _check_broadcast_coverage(log, ", ".join(log.info.source_files[1:]) or "navigation records")
     week = int(gps_week_tow(float(log.obs.epoch_t_gps_s[0]))[0])
     truth = log.truth
     if side.truth is not None:

@@ -10,9 +10,10 @@ recordings, a 20 s simulated log, variants of the shipped model files) and must 
 
 Documented exceptions, listed in :data:`ACCEPTED_PARTIAL`, are partial inputs that are
 genuinely useful and are accepted with one warning line and exit 0: a UBX stream cut
-mid-frame with ``--accept-truncated`` (the complete, checksummed messages before the cut)
-and a damaged feature-cache entry (derived data: re-extracted from the log, the entry
-rewritten).
+mid-frame with ``--accept-truncated`` (the complete, checksummed messages before the cut),
+a navigation file with one damaged record among good ones (the others are each a complete
+broadcast; the warning counts what was skipped and kept) and a damaged feature-cache entry
+(derived data: re-extracted from the log, the entry rewritten).
 
 A few cases also run through the installed console scripts to prove the real exit code.
 ``benchmarks/bench_reliability.py`` runs the same matrix and prints the counts.
@@ -68,6 +69,10 @@ NUMBER_KINDS = {"nan": "nan", "inf": "inf", "text": "abc"}
 
 #: case ids accepted with one warning line and exit 0 (module docstring), with the words the warning must hold
 ACCEPTED_PARTIAL = {
+    # One damaged record among good ones (a month 13): the others are each a valid broadcast and
+    # are kept, the warning counts the skipped one (issue 10); a file cut short is refused instead.
+    "fgo-convert/nav/bad_date": "1 of 418 records skipped (damaged), 417 kept",
+    "fgo-convert/nav/cut99+accept": "cut short",
     "fgo-convert/ubx/cut50+accept": "cut short",
     "fgo-convert/ubx/cut99+accept": "cut short",
     "fgo-convert/ubx/cutmid+accept": "cut short",
@@ -565,6 +570,8 @@ def _convert_cases() -> list[Case]:
     cases.append(Case("fgo-convert/nav/no_overlap", "fgo-convert",
                       lambda w, o: rinex(w, o, nav=w.bad[("nav", "no_overlap")])))
     cases.append(Case("fgo-convert/nav/bad_date", "fgo-convert", lambda w, o: rinex(w, o, nav=w.bad[("nav", "bad_date")])))
+    cases.append(Case("fgo-convert/nav/cut99+accept", "fgo-convert",
+                      lambda w, o: rinex(w, o, nav=w.bad[("nav", "cut99")], extra=["--accept-truncated"])))
     for k in ("bad_date", "huge_type_count"):
         cases.append(Case(f"fgo-convert/obs/{k}", "fgo-convert", lambda w, o, k=k: rinex(w, o, obs=w.bad[("obs", k)])))
     for opt in ("--truth-time-offset", "--truth-height-offset", "--odometry-time-offset"):

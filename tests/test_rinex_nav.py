@@ -177,15 +177,17 @@ def _truncate(src: Path, dst: Path, n_records: int, lines_per_record: int) -> Pa
 @pytest.mark.parametrize(("src", "lines_per_record"), [
     ("brdc1580.16n", 8), ("brdc1580.16g", 4), (MIXED_NAV, 8),
 ])
-def test_truncated_file_keeps_the_whole_records_and_warns_about_the_cut_one(berlin_dir, tmp_path, caplog, src, lines_per_record):
+def test_truncated_file_is_refused_or_keeps_the_whole_records_on_request(berlin_dir, tmp_path, caplog, src, lines_per_record):
     path = _truncate(berlin_dir / src, tmp_path / f"t_{src}", 20, lines_per_record)
     n_text = sum(_text_record_counts(path, src == MIXED_NAV, "X").values())  # the cut one included
+    with pytest.raises(InputError, match="ends inside a record"):
+        read_rinex_nav([path])
     with caplog.at_level("WARNING", logger="gnss_io.readers.rinex_nav"):
-        records, _ = read_rinex_nav([path])
+        records, _ = read_rinex_nav([path], accept_truncated=True)
     full, _ = read_rinex_nav([berlin_dir / src])
     assert len(records) == n_text - 1
     assert set(records) <= set(full)  # the whole records read exactly as from the full file
-    assert [m for m in caplog.messages if "skipped (damaged)" in m] == [f"{path}: 1 of {n_text} records skipped (damaged)"]
+    assert [m for m in caplog.messages if "skipped (damaged" in m] == [f"{path}: 1 of {n_text} records skipped (damaged; the file ends inside a record: cut short?), {n_text - 1} kept"]
 
 
 def test_a_number_that_is_not_one_skips_only_its_record(berlin_dir, tmp_path, caplog):
@@ -199,7 +201,7 @@ def test_a_number_that_is_not_one_skips_only_its_record(berlin_dir, tmp_path, ca
     full, _ = read_rinex_nav([berlin_dir / MIXED_NAV])
     assert len(records) == len(full) - 1
     n_text = sum(_text_record_counts(berlin_dir / MIXED_NAV, True).values())
-    assert caplog.messages == [f"{path}: 1 of {n_text} records skipped (damaged)"]
+    assert caplog.messages == [f"{path}: 1 of {n_text} records skipped (damaged), {len(full) - 1} kept"]
 
 
 @pytest.mark.parametrize("case", ["garbage_text", "empty_file", "observation_file", "missing_file", "header_only"])

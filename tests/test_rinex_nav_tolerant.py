@@ -176,7 +176,7 @@ def test_damaged_records_among_good_ones_are_skipped_with_one_warning(tmp_path, 
     with caplog.at_level(logging.WARNING, logger=LOGGER):
         records, _ = read_rinex_nav([path])
     assert [r.sat_id for r in records] == ["C01", "E07", "G01"]
-    assert caplog.messages == [f"{path}: 3 of 6 records skipped (damaged)"]
+    assert caplog.messages == [f"{path}: 3 of 6 records skipped (damaged), 3 kept"]
 
 
 def test_a_record_whose_epoch_line_is_damaged_is_counted_and_its_neighbour_kept(tmp_path, caplog):
@@ -186,21 +186,23 @@ def test_a_record_whose_epoch_line_is_damaged_is_counted_and_its_neighbour_kept(
     with caplog.at_level(logging.WARNING, logger=LOGGER):
         records, _ = read_rinex_nav([path])
     assert [r.sat_id for r in records] == ["C01", "G01"]
-    assert caplog.messages == [f"{path}: 1 of 3 records skipped (damaged)"]
+    assert caplog.messages == [f"{path}: 1 of 3 records skipped (damaged), 2 kept"]
 
 
 @pytest.mark.parametrize("cut", [8, 20, 30])  # inside the 1st (cols 4-22) or 2nd number
-def test_a_file_cut_inside_the_last_number_of_its_last_record_warns(tmp_path, caplog, cut):
+def test_a_file_cut_inside_the_last_number_of_its_last_record_is_refused_or_kept_on_request(tmp_path, caplog, cut):
     # Only the transmission time / fit interval line is cut: the orbit is whole, yet the file
     # is truncated, and the cut number (0.26 of 0.266400000000D+06) is not the broadcast one.
     text = "\n".join(_header("3.02", "M") + _record_v3(G01) + _record_v3(C01_D2))
     last = text.rfind("\n") + 1
     path = tmp_path / "cut.rnx"
     path.write_text(text[:last + cut])
+    with pytest.raises(InputError, match="ends inside a record"):
+        read_rinex_nav([path])  # refused by default, like every other input cut short
     with caplog.at_level(logging.WARNING, logger=LOGGER):
-        records, _ = read_rinex_nav([path])
+        records, _ = read_rinex_nav([path], accept_truncated=True)
     assert [r.sat_id for r in records] == ["G01"]
-    assert caplog.messages == [f"{path}: 1 of 2 records skipped (damaged)"]
+    assert caplog.messages == [f"{path}: 1 of 2 records skipped (damaged; the file ends inside a record: cut short?), 1 kept"]
 
 
 def test_a_file_without_a_final_line_end_is_read_whole(tmp_path, caplog):
@@ -423,6 +425,7 @@ def test_a_lost_or_repeated_line_never_shifts_values_into_wrong_fields(tmp_path,
     body = sum(records, [])
     for i in range(len(body)):
         lines = body[:i] + body[i + 1:] if edit == "delete" else body[:i + 1] + body[i:]
-        got, _ = read_rinex_nav([_write(tmp_path / f"{edit}{i}.rnx", header + lines)])
+        # (a line lost from the last record looks like a cut file: accepted here on request)
+        got, _ = read_rinex_nav([_write(tmp_path / f"{edit}{i}.rnx", header + lines)], accept_truncated=True)
         assert set(got) <= set(original), (edit, i)
         assert len(got) >= len(original) - 2, (edit, i)  # at most the edited record and one neighbour

@@ -116,7 +116,8 @@ def gps_minus_utc_s(utc: NDArray[np.datetime64]) -> NDArray[np.int64]:
     return values[np.clip(i, 0, values.size - 1)]
 
 
-def read_rinex_nav(paths: Sequence[Path] | Path) -> tuple[tuple[Ephemeris, ...], KlobucharParams | None]:
+def read_rinex_nav(paths: Sequence[Path] | Path, *, accept_truncated: bool = False
+                   ) -> tuple[tuple[Ephemeris, ...], KlobucharParams | None]:
     """Read broadcast ephemerides from RINEX 2 (``.n``, ``.g``, ``.l``), 3 or 4 navigation files.
 
     Parameters
@@ -124,6 +125,8 @@ def read_rinex_nav(paths: Sequence[Path] | Path) -> tuple[tuple[Ephemeris, ...],
     paths : navigation files, plain or compressed (gzip, ``.Z``, bzip2, zip); records of all
         files are merged and copies of the same broadcast (also when two tools wrote it with
         different digits) are kept once, the first read.
+    accept_truncated : a file that ends inside a record (cut short) is an error by default, as
+        for every other input; with this its complete records are kept, with one warning.
 
     Returns
     -------
@@ -135,8 +138,8 @@ def read_rinex_nav(paths: Sequence[Path] | Path) -> tuple[tuple[Ephemeris, ...],
     ------
     InputError
         A file is missing, not a navigation file, or holds no usable GPS/GLONASS/Galileo/
-        BeiDou/QZSS record. Damaged records among usable ones are skipped with one warning
-        per file instead.
+        BeiDou/QZSS record, or ends inside a record (unless ``accept_truncated``). Damaged
+        records among usable ones are skipped with one warning per file instead.
     """
     if isinstance(paths, (str, Path)):
         paths = [Path(paths)]
@@ -144,7 +147,7 @@ def read_rinex_nav(paths: Sequence[Path] | Path) -> tuple[tuple[Ephemeris, ...],
     iono: KlobucharParams | None = None
     for path in paths:
         path = Path(path)
-        nav = _parse_file(path)
+        nav = _parse_file(path, accept_truncated)
         for rec in nav.records:
             records.setdefault(_dedup_key(rec), rec)
         if iono is None:
@@ -170,7 +173,7 @@ class _FileNav:
     iono: KlobucharParams | None
 
 
-def _parse_file(path: Path) -> _FileNav:
+def _parse_file(path: Path, accept_truncated: bool = False) -> _FileNav:
     # Decompression (gzip/.Z/bzip2/zip) is helper A's shared reader; it raises the
     # InputError for a missing or empty file.
     data = read_bytes(path)
@@ -179,7 +182,8 @@ def _parse_file(path: Path) -> _FileNav:
     header = _parse_header(lines, path)
     v4 = header.version >= 4.0
     blocks, n_orphans = _blocks(lines[header.body_start:], header)
-    if blocks and _ends_inside_a_number(data):
+    cut_short = bool(blocks) and _ends_inside_a_number(data)
+    if cut_short:
         blocks.pop()  # a truncated file: its cut record is damaged even if its orbit lines are whole
         n_orphans += 1
     kepler_rows: list[tuple[str, float, str, list[float]]] = []
@@ -187,13 +191,15 @@ def _parse_file(path: Path) -> _FileNav:
     skipped: collections.Counter = collections.Counter()
     n_damaged = n_orphans
     iono = header.iono
-    for kind, block in blocks:
+    for i_block, (kind, block) in enumerate(blocks):
         extra = _extra_lines(kind, block, header) if block else ""
         if extra == "glued":
             n_damaged += 1  # the glued record; this one is still read from its own lines
         parsed = None if extra == "inside" else _parse_block(kind, block, header)
         if parsed is None:
             n_damaged += 1
+            # A last record with lines missing is what a file cut between two lines looks like.
+            cut_short = cut_short or (i_block == len(blocks) - 1 and _short_block(kind, block, header))
             continue
         what, sat, t_s, message, values = parsed
         if what == "skip":
@@ -218,8 +224,14 @@ def _parse_file(path: Path) -> _FileNav:
             raise InputError(f"{path}: no usable navigation record, {n_bad} of {n_total} damaged (missing "
                              "or unreadable orbit/clock values, or an impossible orbit); truncated or damaged file?")
         raise InputError(f"{path}: no GPS/GLONASS/Galileo/BeiDou/QZSS ephemeris records")
+    if cut_short and not accept_truncated:
+        raise InputError(f"{path}: the file ends inside a record (cut short?) after {len(file_records)} "
+                         "complete records; pass --accept-truncated to use them")
     if n_bad:
-        logger.warning("%s: %d of %d records skipped (damaged)", path, n_bad, n_total)
+        # One line that says how much was kept: the complete records are each a valid broadcast,
+        # so a damaged or cut file still serves the satellites they cover (issue 10).
+        logger.warning("%s: %d of %d records skipped (damaged%s), %d kept", path, n_bad, n_total,
+                       "; the file ends inside a record: cut short?" if cut_short else "", len(file_records))
     logger.debug("%s: %d records", path, len(file_records))
     return _FileNav(file_records, iono)
 
@@ -392,6 +404,20 @@ def _parse_block(kind: str, block: list[str], header: _Header):
     if values is None:
         return None
     return ("eph", sat, t_s, kind.split()[2] if kind else "", values)
+
+
+def _short_block(kind: str, block: list[str], header: _Header) -> bool:
+    """The record has fewer lines than its system's records (ION/STO/EOP records: never)."""
+    if not block:
+        return True
+    if kind:
+        tokens = kind.split()
+        if tokens[0] != "EPH" or len(tokens) < 2:
+            return False
+        system = tokens[1][:1]
+    else:
+        system = header.system if header.version < 3.0 else block[0][:1]
+    return system in _LINES and len(block) < _LINES[system]
 
 
 def _extra_lines(kind: str, block: list[str], header: _Header) -> str:
