@@ -348,7 +348,7 @@ _GOOD_BODY = _v3_epoch(1.0, 1) + "G01" + _field(2.2e7) + "\n"
     (_v3_header({"G": ["C1C", "L1C"]}).replace("G    2 C1C L1C", "G    3 C1C L1C"),
      "3 observation types declared but 2"),
     (_v3_header({"G": ["C1C"]}) + _v3_epoch(2.0, 1) + "G01" + _field(2.2e7) + "\n" + _GOOD_BODY,
-     "epoch times do not increase: line 8 is not later than line 6"),
+     "epoch times go backwards: line 8 is earlier than line 6"),
     (_v3_header({"G": ["C1C"]}) + _v3_epoch(1.0, 1) + "G01    2204x000.000\n", "line 7: garbage in the numeric field"),
     (_v3_header({"G": ["C1C"]}) + _v3_epoch(1.0, 1) + "G01" + _field(2.2e7)[:14] + "x\n", "loss-of-lock"),
     (_v3_header({"G": ["C1C"]}) + _v3_epoch(1.0, 1).replace(" 06 ", " 13 ") + "G01" + _field(2.2e7) + "\n",
@@ -361,6 +361,19 @@ def test_bad_input_is_one_clear_error(tmp_path: Path, text: str, message: str) -
     path = _write(tmp_path, "bad.rnx", text)
     with pytest.raises(InputError, match=message):
         read_rinex_obs(path)
+
+
+def test_a_repeated_epoch_keeps_its_first_copy_with_one_warning(tmp_path: Path, caplog) -> None:
+    # Loggers sometimes write an epoch twice: hard but valid data, not a reason to refuse the file.
+    body = (_v3_epoch(1.0, 1) + "G01" + _field(2.2e7) + "\n" + _v3_epoch(1.0, 1) + "G01" + _field(2.3e7) + "\n"
+            + _v3_epoch(2.0, 1) + "G01" + _field(2.4e7) + "\n")
+    path = _write(tmp_path, "twice.rnx", _v3_header({"G": ["C1C"]}) + body)
+    with caplog.at_level(logging.WARNING, logger="gnss_io.readers.rinex_obs"):
+        table = read_rinex_obs(path)
+    assert table.n_epochs == 2
+    assert table.pr_m.tolist() == [2.2e7, 2.4e7]
+    assert [m for m in caplog.messages if "repeated epochs" in m] == [
+        "twice.rnx: 1 repeated epochs ignored (the first copy is kept; e.g. line 8)"]
 
 
 def test_missing_file(tmp_path: Path) -> None:

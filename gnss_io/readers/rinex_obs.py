@@ -127,10 +127,16 @@ def read_rinex_obs(path: Path, *, glonass_slots: dict[str, int] | None = None,
     if hdr.time_system == "BDT":
         epoch_t = epoch_t + _BDT_TO_GPST_S
     step = np.diff(epoch_t)
-    if np.any(step <= 0):
-        k = int(np.argmax(step <= 0))
-        raise InputError(f"{path}: epoch times do not increase: line {walk.epoch_line[k + 1] + 1} is not later "
+    if np.any(step < 0):
+        k = int(np.argmax(step < 0))
+        raise InputError(f"{path}: epoch times go backwards: line {walk.epoch_line[k + 1] + 1} is earlier "
                          f"than line {walk.epoch_line[k] + 1}")
+    # Some receivers and loggers write an epoch twice; the first copy is kept (hard but valid data).
+    repeated = np.concatenate([[False], step == 0])
+    if repeated.any():
+        k = int(np.argmax(repeated))
+        logger.warning("%s: %d repeated epochs ignored (the first copy is kept; e.g. line %d)", path.name,
+                       int(repeated.sum()), walk.epoch_line[k] + 1)
 
     parts = []
     for seg, types in enumerate(walk.segment_types):
@@ -140,6 +146,8 @@ def read_rinex_obs(path: Path, *, glonass_slots: dict[str, int] | None = None,
         for chunk in np.split(epochs, np.flatnonzero(np.diff(chunk_of)) + 1) if epochs.size else []:
             parts.append(_decode_segment(grid, hdr, types, walk, chunk, path))
     rows = _Rows.concatenate(parts)
+    if repeated.any():
+        rows = rows.take(np.flatnonzero(~repeated[rows.epoch]))
     if rows.pr_m.size == 0:
         raise InputError(f"{path}: no valid pseudoranges")
 
