@@ -180,7 +180,9 @@ def run_pipeline(cfg: RunConfig) -> dict:
     tab = Table(title=f"fgo-run {cfg.log_path.name} --gate {gate.name}")
     tab.add_column("metric")
     tab.add_column("value", justify="right")
-    for k in ("epochs", "epochs_fgo", "n_obs", "n_excluded", "wall_s", "epochs_per_s", "realtime_factor",
+    hard = [k for k in ("epochs_predicted", "epochs_restart", "epochs_duplicate", "epochs_none", "clock_jumps")
+            if summary.get(k)]
+    for k in ("epochs", "epochs_fgo", *hard, "n_obs", "n_excluded", "wall_s", "epochs_per_s", "realtime_factor",
               "h_rmse_m", "h_p50_m", "h_p95_m", "h_max_m", "diverged", "resets"):
         if k in summary:
             v = summary[k]
