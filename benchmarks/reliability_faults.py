@@ -75,6 +75,12 @@ def _cmd(name: str) -> str:
     return str(BIN / name)
 
 
+def _default_sigint() -> None:
+    # In the child before exec: a caller started as a shell background job ignores SIGINT and
+    # the commands would inherit (and rightly keep) that; the SIGINT trials need it delivered.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _run(args: list[str], **kw) -> subprocess.CompletedProcess:
     return subprocess.run(args, capture_output=True, text=True, **kw)
 
@@ -222,7 +228,7 @@ def _one_trial(fx: Fixture, i: int, kind: str, sig: int, phase: str, t_kill_s: f
             for n, b in fx.old_sets[tool].items():
                 (out / n).write_bytes(b)
         proc = subprocess.Popen(_tool_args(tool, fx.log, out, NEW_ARGS[tool], force), stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, text=True, env=env)
+                                stderr=subprocess.PIPE, text=True, env=env, preexec_fn=_default_sigint)
         names = FILES[tool]
         watch, old, new = out, (fx.old_sets[tool] if had_old else {}), fx.new_sets[tool]
     else:  # sim_force: one MCAP log over an older one
@@ -231,7 +237,7 @@ def _one_trial(fx: Fixture, i: int, kind: str, sig: int, phase: str, t_kill_s: f
         had_old, force = True, True
         proc = subprocess.Popen([_cmd("fgo-sim"), "--preset", "urban", "--duration", "20", "--seed", "1", "-o",
                                  str(out), "--no-progress", "--force"], stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, text=True, env=env)
+                                stderr=subprocess.PIPE, text=True, env=env, preexec_fn=_default_sigint)
         watch, names, old, new = work, (out.name,), {out.name: fx.old_sim}, {out.name: fx.new_sim}
     t0 = time.perf_counter()
     if phase == "write":
@@ -292,7 +298,7 @@ def compare_orphan_trial(log: Path, out: Path, sig: int, *, gates: str = "passth
     ``log`` must be big enough for fgo-compare to use workers (≥ 2000 epochs × gates)."""
     proc = subprocess.Popen([_cmd("fgo-compare"), str(log), "--gates", gates, "--jobs", "2",
                              "--out", str(out), "--force"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=_default_sigint)
     kids: list[int] = []
     t_end = time.perf_counter() + wait_children_s
     while time.perf_counter() < t_end and proc.poll() is None:
@@ -395,9 +401,6 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="also write the counts and per-trial details here")
     ap.add_argument("-v", "--verbose", action="store_true", help="one line per trial")
     a = ap.parse_args()
-    # Started as a shell background job, SIGINT is ignored and the commands would inherit that
-    # (and rightly keep it): the SIGINT trials need it delivered.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
     t0 = time.perf_counter()
     res = run_fault_trials(a.trials, seed=a.seed, compare_every=a.compare_every, verbose=a.verbose)
     wall = time.perf_counter() - t0
