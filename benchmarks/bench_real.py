@@ -174,10 +174,11 @@ def _summary_row(rec: str, solution: str, out: Path, code: int, msg: str, wall_s
     s = json.loads((out / "summary.json").read_text())
     n = s.get("epochs")
     solved = s.get("epochs_solved", None)
-    if solved is None:  # fgo-run: every epoch with an estimate (smoothed, predicted or single point)
-        solved = sum(int(v) for k, v in s.items() if k in ("epochs_fgo", "epochs_spp", "epochs_predicted"))
-    keep = ("epochs_fgo", "epochs_spp", "epochs_predicted", "epochs_skipped", "smoother_resets", "resets",
-            "clock_jumps", "diverged", "n_excluded", "n_obs")
+    if solved is None:  # fgo-run: every epoch with an estimate (any smoother state, or single point)
+        solved = int(s.get("epochs_fgo_any", s.get("epochs_fgo", 0))) + int(s.get("epochs_spp", 0))
+    keep = ("epochs_predicted", "epochs_reset", "epochs_restart", "epochs_spp", "epochs_duplicate", "epochs_none",
+            "smoother_resets", "restarts_after_outage", "restarts_after_divergence", "clock_jumps", "diverged",
+            "n_excluded", "n_obs")
     row = Row(rec, solution, epochs=n, epochs_solved=solved, h_rmse_m=s.get("h_rmse_m"), h_p95_m=s.get("h_p95_m"),
               wall_s=wall_s, details={k: s[k] for k in keep if k in s})
     if msg and "warning" in msg.lower():

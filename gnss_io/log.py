@@ -133,11 +133,13 @@ def _write_contents(writer: Writer, log: GnssLog) -> None:
 
     obs = log.obs
     week, tow = gps_week_tow(obs.epoch_t_gps_s)
-    for i in range(obs.n_epochs):
-        a, b = int(obs.epoch_start[i]), int(obs.epoch_start[i + 1])
-        msg = m.GnssEpoch(gps_week=int(week[i]), gps_tow_s=float(tow[i]),
-                          **{c: getattr(obs, c)[a:b].tolist() for c in OBS_COLUMNS})
-        ns = log_time_ns(float(obs.epoch_t_gps_s[i]))
+    # Columns as Python lists once; per epoch only list slices (no per-epoch numpy round trips).
+    columns = {c: getattr(obs, c).tolist() for c in OBS_COLUMNS}
+    starts = obs.epoch_start.tolist()
+    for i, (w, s, t) in enumerate(zip(week.tolist(), tow.tolist(), obs.epoch_t_gps_s.tolist())):
+        a, b = starts[i], starts[i + 1]
+        msg = m.GnssEpoch(gps_week=int(w), gps_tow_s=s, **{c: v[a:b] for c, v in columns.items()})
+        ns = log_time_ns(t)
         writer.write_message(TOPICS["obs"], msg, log_time=ns, publish_time=ns)
 
     if log.imu is not None:
@@ -156,10 +158,12 @@ def _write_contents(writer: Writer, log: GnssLog) -> None:
 
 def _ephemeris_to_msg(rec: Ephemeris):
     m = messages()
+    # Flat records of numbers and strings: a shallow field read (asdict deep-copies every value,
+    # which was a fifth of writing a log).
+    d = {f.name: getattr(rec, f.name) for f in fields(rec)}
     if isinstance(rec, KeplerEphemeris):
-        return m.Ephemeris(kepler=m.KeplerEphemeris(**asdict(rec)))
+        return m.Ephemeris(kepler=m.KeplerEphemeris(**d))
     if isinstance(rec, GlonassEphemeris):
-        d = asdict(rec)
         return m.Ephemeris(glonass=m.GlonassEphemeris(**{k: list(v) if isinstance(v, tuple) else v
                                                           for k, v in d.items()}))
     raise TypeError(f"not an ephemeris record: {type(rec).__name__}")
@@ -210,15 +214,15 @@ def _write_truth(writer: Writer, truth: TruthSamples) -> None:
 
     m = messages()
     lat, lon, h = pymap3d.ecef2geodetic(truth.p_ecef_m[:, 0], truth.p_ecef_m[:, 1], truth.p_ecef_m[:, 2])
-    for i in range(len(truth)):
-        t = float(truth.t_gps_s[i])
+    rows = zip(truth.t_gps_s.tolist(), np.asarray(lat).tolist(), np.asarray(lon).tolist(), np.asarray(h).tolist(),
+               truth.p_ecef_m.tolist(), truth.v_ecef_mps.tolist(), truth.q_enu_body_wxyz.tolist())
+    for t, la, lo, hh, p, v, q in rows:
         ns = log_time_ns(t)
-        fix = LocationFix(frame_id="wgs84", latitude=float(lat[i]), longitude=float(lon[i]), altitude=float(h[i]))
+        fix = LocationFix(frame_id="wgs84", latitude=la, longitude=lo, altitude=hh)
         fix.timestamp.FromNanoseconds(ns)
         writer.write_message(TOPICS["truth_fix"], fix, log_time=ns, publish_time=ns)
-        state = m.TruthState(t_gps_s=t, p_ecef_m=truth.p_ecef_m[i].tolist(), v_ecef_mps=truth.v_ecef_mps[i].tolist(),
-                             q_enu_body_wxyz=truth.q_enu_body_wxyz[i].tolist())
-        writer.write_message(TOPICS["truth"], state, log_time=ns, publish_time=ns)
+        writer.write_message(TOPICS["truth"], m.TruthState(t_gps_s=t, p_ecef_m=p, v_ecef_mps=v, q_enu_body_wxyz=q),
+                             log_time=ns, publish_time=ns)
 
 
 def _write_labels(writer: Writer, labels: NlosLabels) -> None:

@@ -5,6 +5,7 @@ clear InputError for each kind of bad input."""
 from __future__ import annotations
 
 import bz2
+import dataclasses
 import gzip
 import logging
 import re
@@ -119,6 +120,17 @@ def test_berlin_rinex2_equals_the_georinex_reader(berlin_dir: Path) -> None:
     _assert_same_table(new, ref, lli_bands=("1", "2", "5"))
 
 
+def _beidou_b1i_as_rinex303(table: ObservationTable) -> ObservationTable:
+    """georinex keeps RINEX 3.02's band-1 name for BeiDou B1I ("1I"); the reader renames it to
+    3.03's "2I" (band 1 is B1C from 3.03 on), so B1I gets its own carrier, 1561.098 MHz."""
+    b1 = (table.system == "C") & (table.signal.astype("<U1") == "1")
+    signal = table.signal.copy()
+    signal[b1] = np.char.add("2", np.array([s[1:] for s in signal[b1]], dtype="<U2"))
+    freq_hz = table.freq_hz.copy()
+    freq_hz[b1] = 1561.098e6
+    return dataclasses.replace(table, signal=signal, freq_hz=freq_hz)
+
+
 def test_hk_rinex302_equals_the_georinex_reader(shared_data: Path, tmp_path: Path) -> None:
     path = shared_data / HK_OBS
     if not path.is_file():
@@ -128,8 +140,9 @@ def test_hk_rinex302_equals_the_georinex_reader(shared_data: Path, tmp_path: Pat
     starts = [m.start() for m in re.finditer(rb"\n>", text)][:N_HK_REFERENCE_EPOCHS + 1]
     cut.write_bytes(text[: starts[-1] + 1])
     new = read_rinex_obs(cut)
-    ref = read_rinex_obs_georinex(cut)
+    ref = _beidou_b1i_as_rinex303(read_rinex_obs_georinex(cut))
     assert new.n_epochs == N_HK_REFERENCE_EPOCHS
+    assert set(new.signal[new.system == "C"]) == {"2I", "7I"}
     assert {"G", "R", "E", "J", "C"} <= set(np.unique(new.system))
     # the old reader kept georinex's microsecond-truncated times for this file (its epoch-line
     # pattern wanted zero-padded months): up to 1 µs off, the new one has the line's own value

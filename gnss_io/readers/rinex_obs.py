@@ -579,6 +579,10 @@ def _decode_segment(grid: "_LineGrid", hdr: _Header, types: _ObsTypes, walk: _Wa
         for c in pr_codes:
             signal, (lc, dc, sc) = _companions(c, v3)
             idx = [codes.index(x) if x in codes else -1 for x in (c, lc, dc, sc)]
+            if system == "C" and hdr.version < 3.03 and signal[0] == "1":
+                # RINEX 3.00-3.02 call BeiDou B1I (1561.098 MHz) band 1 ("C1I"); from 3.03 on it is
+                # band 2 ("C2I") and band 1 is B1C at 1575.42 MHz. One name downstream: 3.03's.
+                signal = "2" + signal[1:]
             plan.append((c, signal, idx))
             wanted.extend(i for i in idx if i >= 0)
         wanted = sorted(set(wanted))
