@@ -46,7 +46,7 @@ _CONVERT_EXAMPLES = """examples:
   # precise orbits instead of (or next to) broadcast ones: SP3 (+ RINEX clock files, optional);
   # navigation files are then optional and serve the ionosphere, GLONASS channels, group delays
   fgo-convert rinex $D/Berlin_Potsdamer_Platz.obs --sp3 $D/gbm19001.sp3 -o berlin_sp3.mcap
-  fgo-convert rinex $D/Berlin_Potsdamer_Platz.obs $D/brdc1580.16n $D/brdc1580.16g --sp3 $D/gbm19001.sp3 \
+  fgo-convert rinex $D/Berlin_Potsdamer_Platz.obs $D/brdc1580.16n $D/brdc1580.16g --sp3 $D/gbm19001.sp3 \\
       [--clk igs19001.clk] -o berlin_sp3_iono.mcap
 
   # smartLoc RXM-RAWX table with NLOS labels
