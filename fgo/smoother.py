@@ -621,6 +621,11 @@ class FgoEstimator:
     def stop(self) -> None:
         """End the current smoother segment (its estimates are kept); :meth:`start` begins
         the next one. Used when an outage outlasts ``FgoConfig.max_prediction_s``."""
+        self._flush_keeping_predictions()
+        self._close_segment()
+
+    def _flush_keeping_predictions(self) -> None:
+        """Flush the pending epochs; if GTSAM fails there, they keep their predictions."""
         try:
             self.flush()
         except SmootherFailure as err:
@@ -628,7 +633,6 @@ class FgoEstimator:
             for k, st, _keys in self._pending.states:
                 self.online.setdefault(k, st)
         self._pending = _Pending()
-        self._close_segment()
 
     def _begin_checked(self, state: EpochState, obs: EpochObservations, yaw_sigma: float, v_sigma: float,
                        clk_known: NDArray[np.bool_], reason: str) -> EpochState:
@@ -953,13 +957,7 @@ class FgoEstimator:
 
     def finish(self) -> dict[int, EpochState]:
         """End the run: returns the final estimate per smoother epoch (smoothed or batch)."""
-        try:
-            self.flush()
-        except SmootherFailure as err:
-            logger.warning("%s; keeping predictions for the last epochs", err)
-            for k, st, _keys in self._pending.states:
-                self.online.setdefault(k, st)
-            self._pending = _Pending()
+        self._flush_keeping_predictions()
         self._close_segment()
         for k, st in self.online.items():  # epochs lost to a failed update keep their prediction
             self.smoothed.setdefault(k, st)
