@@ -14,7 +14,7 @@ from argparse import Namespace
 from pathlib import Path
 
 from gnss_io.cli_support import install_signal_handlers, parse_value, run_cli
-from gnss_io.cli_types import FgoArgumentParser, UsageError, check_gate_params, float_in, int_in, nonneg_float, positive_float
+from gnss_io.cli_types import FgoArgumentParser, UsageError, check_gate_params, int_in
 from gnss_io.errors import InputError
 
 __all__ = ["compare_main", "report_main", "build_compare_parser", "build_report_parser", "compare_config"]
@@ -53,22 +53,11 @@ figures/report_*.png. --work holds the simulated logs, feature cache and trained
 
 
 def _add_smoother_options(p: argparse.ArgumentParser) -> None:
-    # Same names and defaults as fgo-run, so fgo-compare builds the identical FgoConfig
-    # (fgo.cli.RunConfig.from_args does the conversion for both).
-    g = p.add_argument_group("smoother (as fgo-run)")
-    g.add_argument("--lag", type=positive_float, default=5.0, metavar="S", help="fixed-lag window, s (default %(default)s)")
-    g.add_argument("--solver", choices=("incremental", "ifl", "batch"), default="incremental")
-    g.add_argument("--update-every", type=nonneg_float, default=0.5, metavar="S",
-                   help="smoother update interval, s (default %(default)s)")
-    g.add_argument("--robust", choices=("none", "huber", "cauchy"), default="none")
-    g.add_argument("--robust-k", type=positive_float, default=None, metavar="K")
-    g.add_argument("--weighting", choices=("model", "predicted"), default="model")
-    g.add_argument("--pr-sigma", type=positive_float, default=3.0, metavar="M",
-                   help="zenith pseudorange sigma of the noise model, m (default %(default)s)")
-    g.add_argument("--elevation-mask-deg", type=float_in(-90.0, 90.0, hi_open=True), default=10.0)
-    g.add_argument("--no-imu", action="store_true")
-    g.add_argument("--no-odometry", action="store_true")
-    g.add_argument("--no-doppler", action="store_true")
+    # fgo-run's own definition (names, defaults, help), so fgo-compare builds the identical
+    # FgoConfig (fgo.cli.RunConfig.from_args does the conversion for both).
+    from fgo.cli import add_smoother_options
+
+    add_smoother_options(p.add_argument_group("smoother (as fgo-run)"))
 
 
 def build_compare_parser() -> argparse.ArgumentParser:
@@ -92,7 +81,7 @@ def build_compare_parser() -> argparse.ArgumentParser:
                         "default %(default)s)")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     _add_smoother_options(p)
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="log progress details (INFO) to stderr")
     p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
     return p
 
@@ -116,7 +105,7 @@ def _gate_params(args: Namespace) -> dict[str, dict[str, object]]:
 
 
 _SMOOTHER_DESTS = ("lag", "solver", "update_every", "robust", "robust_k", "weighting", "pr_sigma",
-                   "elevation_mask_deg", "no_imu", "no_odometry", "no_doppler")
+                   "elevation_mask_deg", "no_imu", "no_odometry", "no_doppler", "static")
 
 
 def compare_config(args: Namespace):
@@ -198,7 +187,7 @@ def build_report_parser() -> argparse.ArgumentParser:
                    help="real data folder (default $FGO_SHARED_DATA or ../shared/data next to the repository)")
     p.add_argument("--jobs", type=int_in(1, 2), default=2, metavar="N", help="worker processes (at most 2)")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="log progress details (INFO) to stderr")
     p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
     return p
 

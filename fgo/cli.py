@@ -102,6 +102,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, metavar="DIR", help="write trajectory.csv, excluded.csv, summary.json here")
     p.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the Rerun recording to this file")
     p.add_argument("--no-viewer", action="store_true", help="without --save: do not spawn a Rerun viewer")
+    add_smoother_options(p)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    p.add_argument("-v", "--verbose", action="store_true", help="log progress details (INFO) to stderr")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    return p
+
+
+def add_smoother_options(p) -> None:
+    """The smoother's options, on ``fgo-run``'s parser and on ``fgo-compare``'s (one definition, so
+    both commands build the same :class:`~fgo.smoother.FgoConfig` from the same defaults)."""
     p.add_argument("--lag", type=positive_float, default=5.0, metavar="S", help="fixed-lag window, s (default %(default)s)")
     p.add_argument("--solver", choices=("incremental", "ifl", "batch"), default="incremental",
                    help="incremental: fixed-lag on ISAM2 (default); ifl: gtsam.IncrementalFixedLagSmoother; "
@@ -117,17 +128,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pr-sigma", type=positive_float, default=3.0, metavar="M",
                    help="pseudorange sigma at zenith and high C/N0 when the receiver reports none, m "
                         "(default %(default)s; grows as 1/sin(el) and with low C/N0)")
-    p.add_argument("--elevation-mask-deg", type=float_in(-90.0, 90.0, hi_open=True), default=10.0)
+    p.add_argument("--elevation-mask-deg", type=float_in(-90.0, 90.0, hi_open=True), default=10.0, metavar="DEG",
+                   help="satellites below this elevation are not used (default %(default)s)")
     p.add_argument("--no-imu", action="store_true", help="ignore /imu (constant-velocity model)")
     p.add_argument("--no-odometry", action="store_true", help="ignore /odometry")
     p.add_argument("--no-doppler", action="store_true", help="do not use Doppler")
     p.add_argument("--static", action="store_true",
                    help="the receiver does not move: zero velocity and a held position (docs/fgo.md)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--force", action="store_true", help="overwrite existing outputs")
-    p.add_argument("-v", "--verbose", action="store_true")
-    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
-    return p
 
 
 def run_pipeline(cfg: RunConfig) -> dict:

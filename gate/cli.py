@@ -64,7 +64,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.add_argument("--threads", type=int_in(1, 256), default=2, metavar="N", help="CPU threads (default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="log progress details (INFO) to stderr")
     p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
 
 

@@ -88,8 +88,10 @@ def _add_side_options(p: argparse.ArgumentParser) -> None:
                    help="0-based columns of time, accelerometer and gyroscope (default %(default)s)")
     p.add_argument("--imu-time", choices=("unix_gps", "gps", "unix_utc"), default="unix_gps",
                    help="IMU time scale: GPST seconds since 1970 (default), since 1980-01-06, or Unix UTC")
-    p.add_argument("--imu-accel-unit", choices=("g", "mps2"), default="g")
-    p.add_argument("--imu-gyro-unit", choices=("radps", "degps"), default="radps")
+    p.add_argument("--imu-accel-unit", choices=("g", "mps2"), default="g",
+                   help="accelerometer unit of the IMU CSV: g or m/s² (default %(default)s; checked against gravity)")
+    p.add_argument("--imu-gyro-unit", choices=("radps", "degps"), default="radps",
+                   help="gyroscope unit of the IMU CSV: rad/s or deg/s (default %(default)s)")
     p.add_argument("--imu-rpy-deg", type=finite_triplet, default="0,0,0", metavar="R,P,Y",
                    help="IMU roll,pitch,yaw (deg) relative to a forward-right-down body (rtklibexplorer convention)")
     p.add_argument("--lever", type=finite_triplet, default="0,0,0", metavar="X,Y,Z",
@@ -102,7 +104,7 @@ def _add_side_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clk", type=Path, nargs="+", action="extend", default=[], metavar="FILE",
                    help="RINEX clock files (30 s / 5 s satellite clocks, AS records); preferred over the SP3 "
                         "clocks where they cover a satellite (needs --sp3)")
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="log progress details (INFO) to stderr")
     p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
 
 
@@ -235,13 +237,15 @@ def build_spp_parser() -> argparse.ArgumentParser:
                                 epilog=_SPP_EXAMPLES)
     p.add_argument("log", type=Path, help="fgo MCAP log (fgo-convert / fgo-sim output)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--elevation-mask-deg", type=float_in(-90.0, 90.0, hi_open=True), default=10.0)
-    p.add_argument("--cn0-mask-dbhz", type=float_in(0.0, 100.0), default=0.0)
+    p.add_argument("--elevation-mask-deg", type=float_in(-90.0, 90.0, hi_open=True), default=10.0, metavar="DEG",
+                   help="satellites below this elevation are not used (default %(default)s)")
+    p.add_argument("--cn0-mask-dbhz", type=float_in(0.0, 100.0), default=0.0, metavar="DBHZ",
+                   help="observations below this C/N0 are not used (default %(default)s: none)")
     p.add_argument("--systems", default="GREJC", help="constellation letters to use (default %(default)s)")
     p.add_argument("--no-iono", action="store_true", help="do not apply the Klobuchar ionosphere")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs in --out")
-    p.add_argument("-v", "--verbose", action="store_true")
-    p.add_argument("--debug", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="log progress details (INFO) to stderr")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
     return p
 
 

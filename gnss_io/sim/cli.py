@@ -85,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="constellations: any of G (GPS), E (Galileo), C (BeiDou), R (GLONASS) (default %(default)s)")
     parser.add_argument("--force", action="store_true", help="overwrite an existing output")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("-v", "--verbose", action="store_true")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details (INFO) to stderr")
     parser.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
     return parser
 
