@@ -51,6 +51,11 @@ _CONVERT_EXAMPLES = """examples:
 
   # smartLoc RXM-RAWX table with NLOS labels
   fgo-convert smartloc $D/nlos_labels_rxm_rawx_first60s.csv --nav $D/brdc1580.16n --nav $D/brdc1580.16g -o labels.mcap
+
+  # Android GnssLogger log, Decimeter Challenge satellites and reference (or --nav for any phone log;
+  # --truth also takes the phone's NMEA file)
+  A=../shared/data/android_gnsslogger/gsdc2023_pixel7pro
+  fgo-convert android $A/gnss_log.txt --gsdc-satellites $A/device_gnss.csv --truth $A/ground_truth.csv -o phone.mcap
 """
 
 
@@ -113,7 +118,7 @@ def build_convert_parser() -> argparse.ArgumentParser:
         prog="fgo-convert", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Convert receiver files into one fgo MCAP log (see docs/log_format.md).",
         epilog=_CONVERT_EXAMPLES)
-    sub = parser.add_subparsers(dest="format", required=True, metavar="{rinex,ubx,smartloc}")
+    sub = parser.add_subparsers(dest="format", required=True, metavar="{rinex,ubx,smartloc,android}")
     r = sub.add_parser("rinex", help="RINEX 2.11/3.x observation + navigation files",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
     r.add_argument("obs", type=Path, help="RINEX observation file")
@@ -141,6 +146,20 @@ def build_convert_parser() -> argparse.ArgumentParser:
     s.add_argument("--accept-truncated", action="store_true",
                    help="navigation files cut short: use their complete records (one warning) instead of "
                         "refusing them")
+    a = sub.add_parser("android", help="Android GnssLogger text log (Raw rows: pseudoranges from receiver and "
+                                       "satellite times, Doppler, C/N0, carrier phase)",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
+    a.add_argument("txt", type=Path, help="GnssLogger .txt log (with '# Raw,...' header and Raw rows)")
+    a.add_argument("--nav", type=Path, action="append", default=[],
+                   help="RINEX navigation file of the log's day (repeatable); or --sp3, or --gsdc-satellites")
+    a.add_argument("--gsdc-satellites", type=Path, default=None, metavar="DEVICE_GNSS_CSV",
+                   help="Smartphone Decimeter Challenge device_gnss.csv of the same drive: the organisers' "
+                        "satellite positions, clocks, inter-signal biases and ionosphere as the satellite source "
+                        "(band-1 signals; without --nav/--sp3)")
+    _add_side_options(a)
+    a.add_argument("--accept-truncated", action="store_true",
+                   help="a log whose last line is cut short (or --nav files cut short): keep the complete rows/"
+                        "records (one warning) instead of refusing the file")
     return parser
 
 
@@ -199,6 +218,9 @@ def convert_main(argv: list[str] | None = None) -> int:
                 log = convert.from_rinex(args.obs, args.nav, side, accept_truncated=args.accept_truncated)
             elif args.format == "ubx":
                 log = convert.from_ubx(args.ubx, args.nav, side, accept_truncated=args.accept_truncated)
+            elif args.format == "android":
+                log = convert.from_android(args.txt, args.nav, side, gsdc_satellites=args.gsdc_satellites,
+                                           accept_truncated=args.accept_truncated)
             else:
                 log = convert.from_smartloc(args.table, args.nav, side,
                                               accept_truncated=args.accept_truncated)

@@ -23,7 +23,7 @@ from gnss_io.readers.smartloc import read_smartloc
 from gnss_io.readers.truth import TruthColumns, TruthFormat, read_truth, static_truth
 from gnss_io.types import GlonassEphemeris, GnssLog, ImuMounting, LogInfo, gps_week_tow
 
-__all__ = ["SideInputs", "from_rinex", "from_ubx", "from_smartloc", "glonass_slots"]
+__all__ = ["SideInputs", "from_rinex", "from_ubx", "from_smartloc", "from_android", "glonass_slots"]
 
 logger = logging.getLogger(__name__)
 
@@ -126,6 +126,57 @@ def from_smartloc(csv_path: Path, nav_paths: Sequence[Path], side: SideInputs = 
     log = GnssLog(obs=contents.obs, ephemerides=tuple(ephemerides), iono=iono, truth=contents.truth,
                   labels=contents.labels, info=info)
     return _attach_side(log, side)
+
+
+def from_android(txt_path: Path, nav_paths: Sequence[Path] = (), side: SideInputs = SideInputs(), *,
+                 gsdc_satellites: Path | None = None, accept_truncated: bool = False) -> GnssLog:
+    """Android GnssLogger text log (``Raw`` rows) + a satellite source (+ side inputs) -> log.
+
+    Pseudoranges are formed from the receiver and satellite times
+    (:func:`gnss_io.readers.android.read_android_raw`). Satellites come from RINEX navigation
+    files (``nav_paths``), precise orbits (``side.sp3``) or a Smartphone Decimeter Challenge
+    ``device_gnss.csv`` (``gsdc_satellites``: the organisers' satellite states, stored as precise
+    orbits, with their ionosphere and inter-signal bias in the band-1 clocks, see
+    :func:`gnss_io.readers.android.read_gsdc_satellites`). A Decimeter Challenge
+    ``ground_truth.csv`` or the phone's NMEA file as ``side.truth`` is read by
+    :func:`gnss_io.readers.android.read_android_truth`, other references by ``read_truth``.
+    ``accept_truncated``: a log or navigation file cut short keeps its complete rows/records."""
+    from gnss_io.readers.android import (is_android_truth, read_android_raw, read_android_truth,
+                                         read_gsdc_satellites)
+
+    if gsdc_satellites is not None and (nav_paths or side.sp3):
+        raise InputError("--gsdc-satellites is a complete satellite source (its clocks hold the organisers' "
+                         "ionosphere): give it without --nav/--sp3")
+    if gsdc_satellites is None and not nav_paths and not side.sp3:
+        raise InputError("Android logs need satellite orbits: give --nav RINEX navigation file(s), --sp3, "
+                         "or --gsdc-satellites device_gnss.csv")
+    ephemerides, iono = (read_rinex_nav(list(nav_paths), accept_truncated=accept_truncated) if nav_paths
+                         else ([], None))
+    raw = read_android_raw(txt_path, accept_truncated=accept_truncated)
+    files = [txt_path, *nav_paths] + ([gsdc_satellites] if gsdc_satellites is not None else [])
+    info = LogInfo(source="android", source_files=tuple(str(Path(p).name) for p in files),
+                   receiver=raw.receiver or "Android (GnssLogger)", leap_seconds=raw.leap_seconds)
+    orbits = (read_gsdc_satellites(gsdc_satellites, raw.obs, leap_seconds=raw.leap_seconds)
+              if gsdc_satellites is not None else None)
+    if orbits is not None:
+        # Readers of the log must know these clocks are band-1 specific and hold the ionosphere.
+        info = replace(info, extra={**dict(info.extra), "satellite_source": "gsdc"})
+    log = GnssLog(obs=raw.obs, ephemerides=tuple(ephemerides), iono=iono, info=info, precise_orbits=orbits)
+    phone_truth = side.truth is not None and side.truth_format == TruthFormat.AUTO and is_android_truth(side.truth)
+    if not phone_truth:
+        return _attach_side(log, side)
+    if side.truth_static_llh is not None:
+        raise InputError("--truth and --truth-static: give one reference, not both")
+    if side.truth_time_offset_s:
+        raise InputError(f"{side.truth}: --truth-time-offset is for relative-time references; this one has UTC times")
+    log = _attach_side(log, replace(side, truth=None))
+    truth = read_android_truth(side.truth, leap_seconds=raw.leap_seconds,
+                               height_offset_m=side.truth_height_offset_m)
+    _check_overlap(log, truth.t_gps_s, side.truth, "reference")
+    extra = dict(log.info.extra)
+    extra.setdefault("truth_point", "antenna")
+    return replace(log, truth=truth, info=replace(log.info, source_files=log.info.source_files
+                                                  + (Path(side.truth).name,), extra=extra))
 
 
 def _attach_precise(log: GnssLog, side: SideInputs) -> GnssLog:
