@@ -260,12 +260,12 @@ def test_columns_are_found_by_name(pixel6: Path, tmp_path: Path) -> None:
     hdr = next(ln for ln in src if ln.startswith("# Raw,")).rstrip("\n").split(",")
     a, b = hdr.index("ReceivedSvTimeNanos"), hdr.index("Cn0DbHz")
 
-    def swap(ln: str, prefix: str) -> str:
+    def swap(ln: str) -> str:
         f = ln.rstrip("\n").split(",")
         f[a], f[b] = f[b], f[a]
         return ",".join(f) + "\n"
 
-    out = [swap(ln, "# Raw,") if ln.startswith(("# Raw,", "Raw,")) else ln for ln in src]
+    out = [swap(ln) if ln.startswith(("# Raw,", "Raw,")) else ln for ln in src]
     (tmp_path / "swapped.txt").write_text("".join(out))
     x, y = read_android_raw(pixel6 / "pixel6.txt").obs, read_android_raw(tmp_path / "swapped.txt").obs
     assert np.array_equal(x.pr_m, y.pr_m) and np.array_equal(x.cn0_dbhz, y.cn0_dbhz)
