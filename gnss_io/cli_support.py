@@ -174,6 +174,10 @@ def fgo_report() -> int:
     return _launch("fgo-report", "evaluation.cli", "report_main")
 
 
+def fgo_export() -> int:
+    return _launch("fgo-export", "evaluation.export_cli", "main")
+
+
 def run_cli(prog: str, work: Callable[[], None], *, debug: bool = False, verbose: bool = False) -> int:
     """Run ``work``; return the process exit code."""
     import logging  # here, not at the top: this module runs before everything else, keep it light

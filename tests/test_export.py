@@ -301,3 +301,44 @@ def test_unknown_status_is_one_error_line(fgo_like_run, tmp_path, capsys):
     text = (fgo_like_run / "trajectory.csv").read_text().replace(",predicted,", ",coasting,")
     (tmp_path / "trajectory.csv").write_text(text)
     _one_error(capsys, [str(tmp_path)], "'coasting'")
+
+
+# In a child process: pyrtklib's getsol() crashed the interpreter (segmentation fault) on its
+# second call here, so the buffer is read through solbuf_t.data instead, and a crash of the
+# wrapper must not take pytest down.
+_RTKLIB_READSOL = """
+import json, sys
+import pyrtklib as p
+sb = p.solbuf_t()
+ok = p.readsol([sys.argv[1]], 1, sb)
+d = sb.data
+print(json.dumps({"ok": ok, "rows": [list(d[i].rr)[:3] + [d[i].time.time + d[i].time.sec, d[i].stat, d[i].ns]
+                                     for i in range(sb.n)]}))
+"""
+
+
+def test_rtklib_itself_reads_the_pos(spp_run):
+    """RTKLIB's own ``readsol`` (through pyrtklib, a dev dependency) takes every line."""
+    import json
+    import subprocess
+    import sys
+
+    pytest.importorskip("pyrtklib")
+    t, p = _reference(spp_run / "trajectory.csv")
+    res = subprocess.run([sys.executable, "-c", _RTKLIB_READSOL, str(spp_run / "trajectory.pos")],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    got = json.loads(res.stdout)
+    rows = np.array(got["rows"])
+    assert got["ok"] == 1 and len(rows) == len(t)
+    assert np.linalg.norm(rows[:, :3] - p, axis=1).max() < TOL_M
+    # gtime_t of a GPST .pos counts GPST calendar seconds from 1970-01-01 (no leap seconds)
+    gps_epoch_unix_s = (dt.datetime(1980, 1, 6) - dt.datetime(1970, 1, 1)).total_seconds()
+    assert np.abs(rows[:, 3] - gps_epoch_unix_s - t).max() < TOL_S
+    assert set(rows[:, 4]) == {5} and rows[:, 5].min() >= 4  # Q single; satellites used
+
+
+def test_every_option_has_help_text():
+    from evaluation.export_cli import build_parser
+
+    assert [a.dest for a in build_parser()._actions if not a.help] == []
