@@ -342,3 +342,17 @@ def test_every_option_has_help_text():
     from evaluation.export_cli import build_parser
 
     assert [a.dest for a in build_parser()._actions if not a.help] == []
+
+
+def test_console_script_exit_code_and_one_line(tmp_path):
+    """Through the installed ``fgo-export`` (gnss_io.cli_support launcher): the real exit code."""
+    import shutil
+    import subprocess
+    import sys
+
+    exe = shutil.which("fgo-export", path=str(Path(sys.executable).parent))
+    if exe is None:
+        pytest.skip("fgo-export not installed in this environment (pip install -e .)")
+    res = subprocess.run([exe, str(tmp_path / "missing")], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 1
+    assert res.stderr.strip().splitlines() == [f"fgo-export: error: {tmp_path / 'missing'}: no such file or folder"]
