@@ -17,6 +17,7 @@ PARSERS = {
     "fgo-eval": ("gate.cli", "build_eval_parser"),
     "fgo-compare": ("evaluation.cli", "build_compare_parser"),
     "fgo-report": ("evaluation.cli", "build_report_parser"),
+    "fgo-export": ("evaluation.export_cli", "build_parser"),
 }
 
 
