@@ -27,6 +27,7 @@ _COMPARE_EXAMPLES = """examples:
   fgo-compare deep.mcap --gates passthrough,raim,oracle --out cmp_rules --jobs 1
   fgo-compare deep.mcap --gates passthrough,attn_lstm --model attn_lstm=my_attn.npz --out cmp_mine
   fgo-compare berlin_labels.mcap --gates passthrough,raim,oracle --gate-arg raim:p_false_alarm=1e-4 --out cmp_b
+  fgo-compare deep.mcap --gates passthrough,examples.custom_gate:MyGate --out cmp_plugin   # from the repo root
 
 gates: without --gates the default list (passthrough,raim,svm,xgboost,lstm,attn_lstm) runs, and
 default gates that cannot run here (a learned gate without its model file) are skipped with a
@@ -67,8 +68,9 @@ def build_compare_parser() -> argparse.ArgumentParser:
                     "divergence, exclusions (and their precision/recall against labels), side by side in "
                     "tables, plots and one Rerun recording.", epilog=_COMPARE_EXAMPLES)
     p.add_argument("log", type=Path, help="fgo MCAP log (fgo-convert / fgo-sim output)")
-    p.add_argument("--gates", metavar="A,B,...", help="comma-separated gate names (default: "
-                   "passthrough,raim,svm,xgboost,lstm,attn_lstm)")
+    p.add_argument("--gates", metavar="A,B,...", help="comma-separated gate names or plugins "
+                   "(package.module:Class, importable from the current directory or PYTHONPATH; "
+                   "default: passthrough,raim,svm,xgboost,lstm,attn_lstm)")
     p.add_argument("--model", action="append", default=[], metavar="GATE=PATH",
                    help="model file of a learned gate (repeatable)")
     p.add_argument("--gate-arg", action="append", default=[], metavar="GATE:KEY=VALUE",
@@ -96,10 +98,11 @@ def _gate_params(args: Namespace) -> dict[str, dict[str, object]]:
             raise InputError(f"{path}: model file not found (--model {gate}=...)")
         params.setdefault(gate.strip(), {})["model"] = Path(path)
     for item in args.gate_arg:
-        gate, sep, kv = item.partition(":")
-        if not sep or "=" not in kv or not gate.strip():
+        # GATE may itself hold a colon (package.module:Class): the key follows the last one before "="
+        head, eq, v = item.partition("=")
+        gate, sep, k = head.rpartition(":")
+        if not eq or not sep or not gate.strip() or not k.strip():
             raise InputError(f"--gate-arg: expected GATE:KEY=VALUE, got {item!r}")
-        k, v = kv.split("=", 1)
         params.setdefault(gate.strip(), {})[k.strip()] = parse_value(v.strip())
     return {g: check_gate_params(g, kv) for g, kv in params.items()}
 

@@ -49,7 +49,7 @@ from fgo.run import RunResult, align_labels, run_fgo
 from fgo.smoother import FgoConfig
 from fgo.summary import (DIVERGENCE_MIN_DURATION_S, DIVERGENCE_THRESHOLD_M, OUTPUT_FILES, divergence, run_errors_m,
                          summarize, write_outputs)
-from gate.base import available_gates, make_gate
+from gate.base import available_gates, is_known_gate, make_gate
 from gate.evaluate import classification_metrics
 from gnss_io.errors import FgoError, InputError
 from gnss_io.products import write_json
@@ -188,8 +188,10 @@ def resolve_gates(names: Sequence[str], *, explicit: bool, params: dict[str, dic
         in ``names``, and (``explicit``) for gates that cannot be built here.
     """
     params = dict(params or {})
-    known = available_gates()
-    unknown = [n for n in names if n not in known]
+    # module:Class texts count as known (building them says what is wrong); the learned gates'
+    # module is only imported when a name needs it
+    unknown = [n for n in names if not is_known_gate(n)]
+    known = available_gates() if unknown else ()
     if unknown:
         raise InputError(f"unknown gate{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; "
                          f"known gates: {', '.join(known)}")
@@ -200,6 +202,7 @@ def resolve_gates(names: Sequence[str], *, explicit: bool, params: dict[str, dic
     has_labels = log is not None and log.labels is not None and len(log.labels) > 0
     specs: list[GateSpec] = []
     bad: list[tuple[str, str]] = []
+    taken = set(names)
     for n in names:
         spec = GateSpec(n, tuple(sorted(params.get(n, {}).items())))
         try:
@@ -207,6 +210,10 @@ def resolve_gates(names: Sequence[str], *, explicit: bool, params: dict[str, dic
         except FgoError as err:
             bad.append((n, str(err)))
             continue
+        own = getattr(gate, "name", n)
+        if isinstance(own, str) and own != n and own not in taken:  # a plugin's own name labels its run
+            spec = with_label(spec, own)
+            taken.add(own)
         if log is not None and getattr(gate, "needs_labels", False) and not has_labels:
             bad.append((n, "needs NLOS labels (/labels/nlos) and the log has none"))
             continue

@@ -23,6 +23,7 @@ _EXAMPLES = """examples:
   fgo-run --gate passthrough --robust cauchy berlin.mcap --out out/berlin_cauchy --no-viewer
   fgo-run --gate oracle deep_urban.mcap --out out/deep_oracle --solver batch --no-viewer
   fgo-run --gate attn_lstm --model my_models/attn_lstm.npz --weighting predicted deep.mcap --out out/deep_attn
+  fgo-run --gate examples.custom_gate:MyGate deep.mcap --out out/deep_mine --no-viewer   # from the repository root
 
 outputs (in --out):
   trajectory.csv  per epoch: time, antenna lat/lon/h and ECEF, body ECEF, velocity ENU, clocks,
@@ -95,7 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "(docs/fgo.md).", epilog=_EXAMPLES)
     p.add_argument("log", type=Path, help="fgo MCAP log (fgo-convert / fgo-sim output)")
     p.add_argument("--gate", required=True, metavar="NAME",
-                   help="observation gate: passthrough, raim, oracle, or a learned gate (attn_lstm, lstm, svm, xgboost)")
+                   help="observation gate: passthrough, raim, oracle, a learned gate (attn_lstm, lstm, svm, xgboost), "
+                        "an installed plugin (entry point group fgo.gates) or package.module:Class (imported from "
+                        "the current directory or PYTHONPATH: code you choose to run; docs/python_api.md)")
     p.add_argument("--model", metavar="PATH", help="model file (or shipped model name) of a learned gate")
     p.add_argument("--gate-arg", action="append", default=[], metavar="KEY=VALUE",
                    help="gate parameter, e.g. p_false_alarm=1e-4 for raim (repeatable)")
