@@ -112,6 +112,12 @@ def _hk_rtk(d: Path, work: Path):
     return d / "hk_tst_static_2020" / "2020_06_03_TST_03.obs", _hk_navs(d), ("G", "R", "E", "C", "J")
 
 
+def _gsdc(d: Path, out: Path) -> list[str]:
+    a = d / "android_gnsslogger" / "gsdc2023_pixel7pro"
+    return ["android", str(a / "gnss_log.txt"), "--gsdc-satellites", str(a / "device_gnss.csv"),
+            "--truth", str(a / "ground_truth.csv"), "-o", str(out)]
+
+
 RECORDINGS = (
     Recording("berlin", "berlin_potsdamer_platz", "car, deep urban, RINEX 2.11 G+R, odometry",
               _berlin, _berlin_rtk),
@@ -120,12 +126,14 @@ RECORDINGS = (
     Recording("walk", "walk_0827", "hand-held u-blox UBX + IMU, backyard", _walk, _walk_rtk),
     Recording("hk_tst_static", "hk_tst_static_2020", "static F9P, street canyon, RINEX 3.02 G+R+E+C+J",
               _hk, _hk_rtk),
+    Recording("gsdc2023_pixel7pro", "android_gnsslogger", "Pixel 7 Pro GnssLogger, 5 epochs, organisers' satellites",
+              _gsdc),
 )
 
-#: Recordings in the shared folder that no command reads yet, and why (shown in the table).
+#: Recordings in the shared folder that no command can solve, and why (shown in the table).
 UNSUPPORTED = {
-    "android_gnsslogger": "GnssLogger text logs need the Android importer (issue 13); "
-                          "pixel6.23o has no navigation file for its day",
+    "android_gnsslogger/pixel6_2023-11-07": "no navigation file for its day (the GnssLogger text and RINEX "
+                                            "convert; nothing to compute satellites from)",
 }
 
 
