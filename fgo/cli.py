@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 import sys
 import time
 from dataclasses import dataclass, field
@@ -34,6 +35,17 @@ outputs (in --out):
                   with a reference in the log, h_rmse_m, h_p50_m, h_p95_m, h_max_m, diverged
                   (horizontal error > 30 m for more than 3 s; see docs/fgo.md)
 """
+
+
+#: the Rerun recording's name in the default output folder
+DEFAULT_RECORDING = "recording.rrd"
+
+
+def default_output_dir(log_path: Path, gate: str) -> Path:
+    """``<log folder>/<log name>_<gate>/``: where ``fgo-run`` writes when given neither ``--out``
+    nor ``--save`` (a plugin's ``module:Class`` becomes ``module_Class``)."""
+    safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", gate).strip("_") or "gate"
+    return Path(log_path).parent / f"{Path(log_path).stem}_{safe}"
 
 
 @dataclass(frozen=True)
@@ -84,8 +96,14 @@ class RunConfig:
                     "use_imu": not args.no_imu, "use_odometry": not args.no_odometry,
                     "use_doppler": not args.no_doppler, "static": args.static,
                     "gate_params": {k: str(v) for k, v in params}}
-        return RunConfig(log_path=args.log, gate=args.gate, gate_params=tuple(params), out_dir=args.out,
-                         save_rrd=args.save, viewer=not args.no_viewer, force=args.force,
+        out_dir, save_rrd = args.out, args.save
+        if out_dir is None and save_rrd is None:
+            # Nothing asked for: the results and a recording go beside the log, never lost to a
+            # missing display (a viewer cannot open on a headless machine).
+            out_dir = default_output_dir(args.log, args.gate)
+            save_rrd = out_dir / DEFAULT_RECORDING
+        return RunConfig(log_path=args.log, gate=args.gate, gate_params=tuple(params), out_dir=out_dir,
+                         save_rrd=save_rrd, viewer=not args.no_viewer, force=args.force,
                          progress=not args.no_progress, fgo=fgo, settings=settings)
 
 
@@ -102,7 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", metavar="PATH", help="model file (or shipped model name) of a learned gate")
     p.add_argument("--gate-arg", action="append", default=[], metavar="KEY=VALUE",
                    help="gate parameter, e.g. p_false_alarm=1e-4 for raim (repeatable)")
-    p.add_argument("--out", type=Path, metavar="DIR", help="write trajectory.csv, excluded.csv, summary.json here")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="write trajectory.csv, excluded.csv, summary.json here (default, when neither --out nor "
+                        "--save is given: LOGNAME_GATE/ beside the log, with the recording as recording.rrd)")
     p.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the Rerun recording to this file")
     p.add_argument("--no-viewer", action="store_true", help="without --save: do not spawn a Rerun viewer")
     add_smoother_options(p)
@@ -152,7 +172,7 @@ def run_pipeline(cfg: RunConfig) -> dict:
     from gnss_io.log import read_log
     from gnss_io.products import OutputSet
 
-    console = Console(stderr=True)
+    console = Console(stderr=True, soft_wrap=True)  # a line stays one line in a pipe or a log file
     # Outputs checked now (nothing created), claimed and written as one set at the end.
     outs = OutputSet(force=cfg.force)
     out = outs.folder(cfg.out_dir, OUTPUT_FILES) if cfg.out_dir is not None else None
@@ -201,7 +221,8 @@ def run_pipeline(cfg: RunConfig) -> dict:
     if out is not None:
         console.print(f"wrote {out}/trajectory.csv, excluded.csv, summary.json")
     if cfg.save_rrd is not None:
-        console.print(f"wrote {cfg.save_rrd}")
+        viewer = Path(sys.executable).parent / "rerun"  # installed with rerun-sdk, beside this Python
+        console.print(f"wrote {cfg.save_rrd} (open it: {viewer if viewer.exists() else 'rerun'} {cfg.save_rrd})")
     return summary
 
 

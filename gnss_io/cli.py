@@ -211,7 +211,7 @@ def convert_main(argv: list[str] | None = None) -> int:
 
         check_output_path(args.out, force=args.force)
         side = _side_inputs(args)
-        console = Console(stderr=True)
+        console = Console(stderr=True, soft_wrap=True)  # a line stays one line in a pipe or a log file
         t0 = time.perf_counter()
         with console.status(f"reading {args.format} input..."):
             if args.format == "rinex":
@@ -295,7 +295,7 @@ def spp_main(argv: list[str] | None = None) -> int:
         # Checked now (nothing created), claimed and written as one set at the end (gnss_io.products).
         outs = OutputSet(force=args.force)
         out = outs.folder(args.out, ["trajectory.csv", "residuals.csv", "summary.json"])
-        console = Console(stderr=True)
+        console = Console(stderr=True, soft_wrap=True)  # a line stays one line in a pipe or a log file
         t0 = time.perf_counter()
         log = read_log(args.log, topics=("obs", *SATELLITE_TOPICS, "truth"))
         read_s = time.perf_counter() - t0

@@ -146,3 +146,24 @@ def test_divergence_definition(errors, diverged, longest):
     t = 1000.0 + np.arange(len(errors), dtype=float)  # 1 Hz
     d = divergence(t, np.array(errors, dtype=float))
     assert d.diverged is diverged and d.longest_s == pytest.approx(longest)
+
+
+def test_without_out_or_save_results_and_recording_go_beside_the_log(open_sky_log, tmp_path, capsys):
+    # Issue 13: the headline command used to print a table, warn about a missing display and save nothing.
+    log = tmp_path / "drive.mcap"
+    write_log(log, open_sky_log)
+    assert main(["--gate", "passthrough", str(log), "--no-progress"]) == 0
+    out = tmp_path / "drive_passthrough"
+    assert sorted(p.name for p in out.iterdir()) == ["excluded.csv", "recording.rrd", "summary.json", "trajectory.csv"]
+    assert str(out / "recording.rrd") in capsys.readouterr().err
+    before = (out / "trajectory.csv").read_bytes()
+    assert main(["--gate", "passthrough", str(log), "--no-progress"]) == 1  # never overwritten without --force
+    assert "--force" in capsys.readouterr().err
+    assert (out / "trajectory.csv").read_bytes() == before
+
+
+def test_default_output_folder_names_log_and_gate():
+    from fgo.cli import default_output_dir
+
+    assert default_output_dir(Path("/d/berlin.mcap"), "attn_lstm") == Path("/d/berlin_attn_lstm")
+    assert default_output_dir(Path("berlin.mcap"), "examples.custom_gate:MyGate") == Path("berlin_examples.custom_gate_MyGate")
