@@ -77,6 +77,9 @@ def build_compare_parser() -> argparse.ArgumentParser:
                    help="gate parameter, e.g. raim:p_false_alarm=1e-4 (repeatable)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the side-by-side Rerun recording here")
+    p.add_argument("--mcap-out", type=Path, metavar="FILE.mcap",
+                   help="also write the log with one topic /estimate/<gate label> per gate (foxglove.LocationFix, "
+                        "WGS-84, for Foxglove's map beside /ground_truth; covariance type UNKNOWN: none exported yet)")
     p.add_argument("--jobs", type=int_in(1, 64), default=2, metavar="N",
                    help="worker processes (at most 2; 1 runs in this process, and so do comparisons of fewer "
                         "than 2000 epochs x gates, where starting workers costs more than it saves; "
@@ -150,6 +153,8 @@ def _compare(args: Namespace) -> None:
     out = outs.folder(args.out, comparison_products(s.key for s in specs))
     if args.save is not None:
         outs.file(args.save, what="Rerun recording (--save)")
+    if args.mcap_out is not None:
+        outs.file(args.mcap_out, what="MCAP log with estimates (--mcap-out)")
     t0 = time.perf_counter()
 
     def done(run) -> None:
@@ -166,11 +171,17 @@ def _compare(args: Namespace) -> None:
             from evaluation.compare_view import log_comparison
 
             log_comparison(comp, log, save=outs.path(args.save))
+        if args.mcap_out is not None:
+            from gnss_io.log import write_log_with_estimates
+
+            write_log_with_estimates(outs.path(args.mcap_out), log,
+                                     {r.key: (r.result.t_gps_s, r.result.p_ecef_m) for r in comp.runs})
     print(comparison_table_md(comp), end="")
     for n, why in skipped:
         print(f"skipped {n}: {why}")
     print(f"fgo-compare: wrote {out}/comparison.json, comparison.md, error_over_time.png, error_cdf.png"
-          + (f" and {args.save}" if args.save is not None else "") + f" ({time.perf_counter() - t0:.1f} s)",
+          + (f" and {args.save}" if args.save is not None else "")
+          + (f" and {args.mcap_out}" if args.mcap_out is not None else "") + f" ({time.perf_counter() - t0:.1f} s)",
           file=sys.stderr)
 
 

@@ -57,6 +57,7 @@ class RunConfig:
     gate_params: tuple[tuple[str, object], ...] = ()
     out_dir: Path | None = None
     save_rrd: Path | None = None
+    mcap_out: Path | None = None
     viewer: bool = True
     force: bool = False
     progress: bool = True
@@ -103,7 +104,7 @@ class RunConfig:
             out_dir = default_output_dir(args.log, args.gate)
             save_rrd = out_dir / DEFAULT_RECORDING
         return RunConfig(log_path=args.log, gate=args.gate, gate_params=tuple(params), out_dir=out_dir,
-                         save_rrd=save_rrd, viewer=not args.no_viewer, force=args.force,
+                         save_rrd=save_rrd, mcap_out=args.mcap_out, viewer=not args.no_viewer, force=args.force,
                          progress=not args.no_progress, fgo=fgo, settings=settings)
 
 
@@ -125,6 +126,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "--save is given: LOGNAME_GATE/ beside the log, with the recording as recording.rrd)")
     p.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the Rerun recording to this file")
     p.add_argument("--no-viewer", action="store_true", help="without --save: do not spawn a Rerun viewer")
+    p.add_argument("--mcap-out", type=Path, metavar="FILE.mcap",
+                   help="also write the log with the estimated trajectory as topic /estimate/<gate> "
+                        "(foxglove.LocationFix, WGS-84, beside /ground_truth in Foxglove's map; covariance "
+                        "type UNKNOWN: the smoother exports none yet); does not replace the default output folder")
     add_smoother_options(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
@@ -178,6 +183,8 @@ def run_pipeline(cfg: RunConfig) -> dict:
     out = outs.folder(cfg.out_dir, OUTPUT_FILES) if cfg.out_dir is not None else None
     if cfg.save_rrd is not None:
         outs.file(cfg.save_rrd, what="Rerun recording (--save)")
+    if cfg.mcap_out is not None:
+        outs.file(cfg.mcap_out, what="MCAP log with estimates (--mcap-out)")
     gate = make_gate(cfg.gate, **dict(cfg.gate_params))
     t0 = time.perf_counter()
     log = read_log(cfg.log_path)
@@ -192,10 +199,14 @@ def run_pipeline(cfg: RunConfig) -> dict:
                          progress=lambda done, total: bar.update(task, completed=done))
     summary = summarize(result, log, log_path=str(cfg.log_path), settings=cfg.settings)
     summary["read_s"] = read_s
-    if out is not None or cfg.save_rrd is not None:
+    if out is not None or cfg.save_rrd is not None or cfg.mcap_out is not None:
         with outs.writing():
             if out is not None:
                 write_outputs(outs.staging(out), result, log, summary)
+            if cfg.mcap_out is not None:
+                from gnss_io.log import write_log_with_estimates
+
+                write_log_with_estimates(outs.path(cfg.mcap_out), log, {gate.name: (result.t_gps_s, result.p_ecef_m)})
             if cfg.save_rrd is not None:
                 from evaluation.rerun_view import log_run
 
@@ -223,6 +234,8 @@ def run_pipeline(cfg: RunConfig) -> dict:
     if cfg.save_rrd is not None:
         viewer = Path(sys.executable).parent / "rerun"  # installed with rerun-sdk, beside this Python
         console.print(f"wrote {cfg.save_rrd} (open it: {viewer if viewer.exists() else 'rerun'} {cfg.save_rrd})")
+    if cfg.mcap_out is not None:
+        console.print(f"wrote {cfg.mcap_out} (the log plus /estimate/{gate.name}, foxglove.LocationFix)")
     return summary
 
 

@@ -62,7 +62,7 @@ from gnss_io.types import (
 )
 
 __all__ = ["TOPICS", "SATELLITE_TOPICS", "IMU_BATCH", "write_log", "read_log", "iter_epochs", "log_time_ns",
-           "check_output_path"]
+           "check_output_path", "write_log_with_estimates", "ESTIMATE_TOPIC_PREFIX"]
 
 logger = logging.getLogger(__name__)
 
@@ -114,6 +114,57 @@ def write_log(path: Path, log: GnssLog, *, force: bool = False) -> None:
             writer = Writer(f)
             _write_contents(writer, log)
             writer.finish()
+
+
+#: ``/estimate/<label>``: one estimated trajectory (:func:`write_log_with_estimates`)
+ESTIMATE_TOPIC_PREFIX = "/estimate/"
+
+
+def write_log_with_estimates(path: Path, log: GnssLog, estimates: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    """Write ``log`` (every topic and the metadata, as :func:`write_log`) plus one
+    ``/estimate/<label>`` topic of ``foxglove.LocationFix`` per estimated trajectory.
+
+    Parameters
+    ----------
+    path : Path
+        File to create (opened exclusively: callers pass ``OutputSet.path(final)``, which makes
+        the write atomic and the overwrite check ``--force``'s).
+    log : GnssLog
+        The log the estimates were computed from (re-encoded; :func:`read_log` reads the result).
+    estimates : dict[str, tuple[ndarray, ndarray]]
+        Topic label (a gate name) -> ``(t_gps_s (E,), p_ecef_m (E, 3))``: GPS seconds since
+        1980-01-06 and antenna positions in ECEF (m). Rows with a NaN position are skipped.
+
+    Notes
+    -----
+    Each message: ``frame_id`` "wgs84", ``timestamp`` and MCAP log time = the epoch's GPS time
+    (:func:`log_time_ns`, as ``/ground_truth``), WGS-84 latitude/longitude (deg) and ellipsoidal
+    altitude (m). ``position_covariance_type`` is UNKNOWN (0) with a zero covariance: the
+    smoother does not export marginal covariances yet.
+    """
+    from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
+
+    if log.obs.n_epochs == 0:
+        raise InputError(f"{path}: refusing to write a log without observation epochs")
+    with open(path, "xb") as f:
+        writer = Writer(f)
+        _write_contents(writer, log)
+        for label, (t_gps_s, p_ecef_m) in estimates.items():
+            t = np.asarray(t_gps_s, dtype=np.float64)
+            p = np.asarray(p_ecef_m, dtype=np.float64).reshape(-1, 3)
+            if t.shape != (p.shape[0],):
+                raise ValueError(f"estimate {label!r}: {t.shape[0]} times for {p.shape[0]} positions")
+            ok = np.isfinite(p).all(axis=1) & np.isfinite(t)
+            lat, lon, h = pymap3d.ecef2geodetic(p[ok, 0], p[ok, 1], p[ok, 2])
+            topic = ESTIMATE_TOPIC_PREFIX + label
+            for ti, la, lo, hh in zip(t[ok].tolist(), np.atleast_1d(lat).tolist(), np.atleast_1d(lon).tolist(),
+                                      np.atleast_1d(h).tolist()):
+                ns = log_time_ns(ti)
+                fix = LocationFix(frame_id="wgs84", latitude=la, longitude=lo, altitude=hh,
+                                  position_covariance_type=LocationFix.UNKNOWN)
+                fix.timestamp.FromNanoseconds(ns)
+                writer.write_message(topic, fix, log_time=ns, publish_time=ns)
+        writer.finish()
 
 
 def _write_contents(writer: Writer, log: GnssLog) -> None:
