@@ -494,7 +494,7 @@ def log_to_rinex(log: GnssLog, out_dir: Path, stem: str) -> tuple[Path, Path]:
     GPS − UTC comes from the log, else from the leap-second table at the first epoch.
     """
     from gnss_io.convert import glonass_slots
-    from gnss_io.readers.rinex_nav import gps_minus_utc_s
+    from gnss_io.types import gps_minus_utc_s
     from gnss_io.rinex_export import write_rinex3_obs
 
     out_dir = Path(out_dir)

@@ -21,7 +21,7 @@ Conventions, stated in each file where the format allows:
   so a viewer shows the track higher than a sea-level height by the geoid undulation N (GGA says
   so with a geoid separation of 0, which makes altitude + separation the ellipsoidal height).
 - Times: ``.pos`` in GPST; GPX, KML and NMEA in UTC, from GPS time minus the leap seconds in
-  force at the date (:func:`gnss_io.readers.rinex_nav.gps_minus_utc_s`).
+  force at the date (:func:`gnss_io.types.gps_minus_utc_s`).
 - Digits: lat/lon 1e-9 deg (0.1 mm), NMEA minutes 1e-7 (0.2 mm), heights 0.1 mm, times 1 ms;
   so every format holds the CSV positions to well under 1 mm.
 - Rows without a position (empty cells, ``status`` none) are left out of every format, and so
@@ -41,9 +41,8 @@ import pymap3d
 from numpy.typing import NDArray
 
 from gnss_io.errors import InputError
-from gnss_io.readers.rinex_nav import gps_minus_utc_s
 from gnss_io.readers.truth import H_MAX_M, H_MIN_M
-from gnss_io.types import SECONDS_PER_WEEK
+from gnss_io.types import SECONDS_PER_WEEK, gps_minus_utc_s
 
 __all__ = ["ExportFormat", "EXPORT_FORMATS", "ExportTrack", "read_trajectory", "gps_to_utc",
            "write_kml", "write_gpx", "write_nmea", "write_pos", "write_export", "parse_formats",

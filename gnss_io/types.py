@@ -26,6 +26,7 @@ __all__ = [
     "SPEED_OF_LIGHT_MPS",
     "GPS_UNIX_OFFSET_S",
     "gps_seconds",
+    "gps_minus_utc_s",
     "gps_week_tow",
     "Epoch",
     "ObservationTable",
@@ -57,6 +58,21 @@ StrArray = NDArray[np.str_]
 def gps_seconds(week: int | NDArray, tow_s: float | NDArray) -> float | FloatArray:
     """GPS week and time of week (s) -> seconds since the GPS epoch."""
     return np.asarray(week, dtype=np.float64) * SECONDS_PER_WEEK + np.asarray(tow_s, dtype=np.float64)
+
+
+#: GPS − UTC leap seconds, (first UTC day in force, seconds). IERS Bulletin C; none since 2017.
+_LEAP_TABLE = (
+    ("1999-01-01", 13), ("2006-01-01", 14), ("2009-01-01", 15),
+    ("2012-07-01", 16), ("2015-07-01", 17), ("2017-01-01", 18),
+)
+
+
+def gps_minus_utc_s(utc: NDArray[np.datetime64]) -> NDArray[np.int64]:
+    """GPS − UTC in whole seconds for UTC instants (table from 1999 on), shape like ``utc``."""
+    starts = np.array([np.datetime64(d, "ns") for d, _ in _LEAP_TABLE])
+    values = np.array([v for _, v in _LEAP_TABLE], dtype=np.int64)
+    i = np.searchsorted(starts, np.asarray(utc, dtype="datetime64[ns]"), side="right") - 1
+    return values[np.clip(i, 0, values.size - 1)]
 
 
 def gps_week_tow(t_gps_s: float | NDArray) -> tuple[NDArray, NDArray]:

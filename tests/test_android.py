@@ -292,3 +292,23 @@ def test_galileo_100ms_ambiguous_rows_give_the_same_ranges(pixel6: Path, tmp_pat
     e1 = (x.system == "E") & (x.signal == "1C")
     assert e1.sum() > 50 and x.n_obs == y.n_obs
     np.testing.assert_allclose(y.pr_m[e1], x.pr_m[e1], rtol=0, atol=1e-6)
+
+
+def test_without_a_leapsecond_column_the_logs_own_date_decides(pixel6: Path, tmp_path: Path) -> None:
+    log = pixel6 / "pixel6.txt"
+    # pixel6.txt leaves LeapSecond empty: 2023 gives 18 s. The same rows moved back 364 whole weeks
+    # (times of week unchanged) fall in late 2016, when GPS - UTC was 17 s, not today's 18.
+    assert read_android_raw(log).leap_seconds == 18
+    names = next(ln for ln in log.read_text().splitlines() if ln.startswith("# Raw,"))[2:].split(",")
+    k = names.index("FullBiasNanos")
+    weeks_ns = 364 * 604800 * 10**9
+    lines = []
+    for ln in log.read_text().splitlines():
+        if ln.startswith("Raw,"):
+            f = ln.split(",")
+            f[k] = str(int(f[k]) + weeks_ns)  # FullBiasNanos is negative: GPS time = TimeNanos - FullBiasNanos
+            ln = ",".join(f)
+        lines.append(ln)
+    moved = tmp_path / "pixel6_2016.txt"
+    moved.write_text("\n".join(lines) + "\n")
+    assert read_android_raw(moved).leap_seconds == 17

@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 
 from gnss_io.errors import InputError
 from gnss_io.signals import GLONASS_L1_BASE_HZ, GLONASS_L1_STEP_HZ, carrier_frequency_hz
-from gnss_io.types import SPEED_OF_LIGHT_MPS, ObservationTable
+from gnss_io.types import SPEED_OF_LIGHT_MPS, ObservationTable, gps_minus_utc_s
 
 __all__ = ["AndroidRaw", "read_android_raw", "android_signals", "DEFAULT_LEAP_SECONDS"]
 
@@ -92,7 +92,7 @@ class AndroidRaw:
     ----------
     obs : observations grouped into epochs by ``TimeNanos``; epoch time = the receive time in
         GPS seconds (receiver clock corrected by FullBiasNanos + BiasNanos, as GnssLogger's RINEX).
-    leap_seconds : GPS − UTC used for GLONASS (the log's LeapSecond, else :data:`DEFAULT_LEAP_SECONDS`).
+    leap_seconds : GPS − UTC used for GLONASS (the log's LeapSecond, else the table's at the log's date).
     receiver : ``Manufacturer Model (Platform N, GnssLogger version)`` from the header, or "".
     n_dropped : rows dropped (time not known for the needed period, no code lock, unsupported
         constellation, impossible pseudorange).
@@ -127,7 +127,8 @@ def read_android_raw(path: Path, *, accept_truncated: bool = False,
     path : GnssLogger ``.txt`` log (comment header with ``# Raw,...`` column names).
     accept_truncated : a last line cut short (fewer fields than the header, no final newline)
         is an error by default; with this it is dropped with a warning.
-    leap_seconds : GPS − UTC, s, for GLONASS; default the log's LeapSecond column, else 18.
+    leap_seconds : GPS − UTC, s, for GLONASS; default the log's LeapSecond column, else the leap seconds
+        in force at the log's GPS time (:func:`gnss_io.types.gps_minus_utc_s`).
 
     Returns
     -------
@@ -209,7 +210,10 @@ def read_android_raw(path: Path, *, accept_truncated: bool = False,
 
     if leap_seconds is None:
         ls_ok = ints.get("LeapSecond_ok")
-        leap_seconds = int(ints["LeapSecond"][ls_ok][0]) if ls_ok is not None and ls_ok.any() else DEFAULT_LEAP_SECONDS
+        if ls_ok is not None and ls_ok.any():
+            leap_seconds = int(ints["LeapSecond"][ls_ok][0])
+        else:  # the leap seconds in force at the log's own date, not a constant of today's
+            leap_seconds = _leap_seconds_at(ints)
     code_type = (np.array([f[col["CodeType"]].strip() for f in good_rows]) if "CodeType" in col
                  else np.full(n, "", dtype="<U1"))
     obs, n_dropped = _observations(path, ints, fcol, code_type, leap_seconds)
@@ -385,6 +389,19 @@ def _ecef_acceleration(p: NDArray[np.float64], v: NDArray[np.float64]) -> NDArra
     w = np.array([0.0, 0.0, _OMEGA_EARTH_RADPS])
     r = np.linalg.norm(p, axis=1, keepdims=True)
     return -_MU_EARTH_M3PS2 * p / r**3 - 2.0 * np.cross(w, v) - np.cross(w, np.cross(w, p))
+
+
+def _leap_seconds_at(ints: dict[str, NDArray[np.int64]]) -> int:
+    """GPS − UTC at the first row whose GPS time is known (TimeNanos − FullBiasNanos), else
+    :data:`DEFAULT_LEAP_SECONDS`. Looked up at the GPS instant: one second off only within
+    seconds of a leap second."""
+    ok = ints["TimeNanos_ok"] & ints["FullBiasNanos_ok"]
+    if not ok.any():
+        return DEFAULT_LEAP_SECONDS
+    k = int(np.argmax(ok))
+    t_gps_ns = int(ints["TimeNanos"][k] - ints["FullBiasNanos"][k])
+    gpst = np.datetime64("1980-01-06T00:00:00", "ns") + np.timedelta64(t_gps_ns, "ns")
+    return int(gps_minus_utc_s(np.array([gpst]))[0])
 
 
 def read_gsdc_satellites(path: Path, obs: ObservationTable, *, leap_seconds: int = DEFAULT_LEAP_SECONDS):

@@ -26,7 +26,7 @@ Vendor conventions are converted once, here:
 - every reference time becomes GPS seconds since 1980-01-06: GPS/QZSS/Galileo toc from the
   record epoch (GST is steered to GPST, the RINEX Galileo week is GPS-aligned), BeiDou
   BDT = GPST − 14 s with BDT week 0 = GPS week 1356, GLONASS tb from UTC by adding the
-  leap seconds (header ``LEAP SECONDS`` or the table below);
+  leap seconds (header ``LEAP SECONDS`` or :func:`gnss_io.types.gps_minus_utc_s`);
 - toe is built from the record's week and toe-of-week and moved by whole weeks to lie within
   half a week of toc (a record broadcast across a week boundary has its week number tied to
   toe in some writers and to toc in others);
@@ -64,9 +64,10 @@ from gnss_io.types import (
     GlonassEphemeris,
     KeplerEphemeris,
     KlobucharParams,
+    gps_minus_utc_s,
 )
 
-__all__ = ["read_rinex_nav", "gps_minus_utc_s"]
+__all__ = ["read_rinex_nav"]
 
 logger = logging.getLogger(__name__)
 
@@ -74,12 +75,6 @@ _GPS_EPOCH = np.datetime64("1980-01-06T00:00:00", "ns")
 _GPS_EPOCH_DT = dt.datetime(1980, 1, 6)
 _BDT_OFFSET_S = 14.0
 _BDT_WEEK0 = 1356
-
-#: GPS − UTC leap seconds, (first UTC day in force, seconds). IERS Bulletin C; none since 2017.
-_LEAP_TABLE = (
-    ("1999-01-01", 13), ("2006-01-01", 14), ("2009-01-01", 15),
-    ("2012-07-01", 16), ("2015-07-01", 17), ("2017-01-01", 18),
-)
 
 _FIELD = 19          # characters per number
 _KEPLER = ("G", "J", "E", "C")
@@ -106,14 +101,6 @@ _V3_RECORD_START = re.compile(r"[GRECJSI][ \d]\d [ \d]{3}\d ")
 # Plausibility bounds: catch records that a truncated or damaged file left zero-filled.
 _SQRT_A_RANGE = (4000.0, 7500.0)   # √m: GPS 5153, Galileo 5440, BDS MEO 5282, GEO/IGSO/QZSS 6493
 _GLONASS_RADIUS_M = (24.0e6, 27.0e6)  # GLONASS orbit radius 25.5e6 m, e < 0.01
-
-
-def gps_minus_utc_s(utc: NDArray[np.datetime64]) -> NDArray[np.int64]:
-    """GPS − UTC in whole seconds for UTC instants (table from 1999 on), shape like ``utc``."""
-    starts = np.array([np.datetime64(d, "ns") for d, _ in _LEAP_TABLE])
-    values = np.array([v for _, v in _LEAP_TABLE], dtype=np.int64)
-    i = np.searchsorted(starts, np.asarray(utc, dtype="datetime64[ns]"), side="right") - 1
-    return values[np.clip(i, 0, values.size - 1)]
 
 
 def read_rinex_nav(paths: Sequence[Path] | Path, *, accept_truncated: bool = False
