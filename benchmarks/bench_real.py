@@ -202,7 +202,7 @@ def _rtklib_rows(rec: Recording, data: Path, work: Path, truth) -> list[Row]:
     fgo-spp down-weights them by C/N0. The SNR mask is RTKLIB's nearest equivalent.
     """
     from benchmarks.rtklib_peer import ChiSquare, RtklibConfig, read_rinex, solve_single_point
-    from evaluation.metrics import error_stats_m, horizontal_errors_m
+    from gnss_io.metrics import error_stats_m, horizontal_errors_m
 
     t0 = time.perf_counter()
     try:

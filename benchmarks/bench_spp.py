@@ -14,7 +14,7 @@ For the Berlin drive (RINEX) and the walk (UBX) it measures, best of ``--repeat`
   (RTKLIB's UBX -> RINEX decoder);
 
 and the horizontal error of every solution against the reference, matched in GPS time with
-:mod:`evaluation.metrics`. Settings: single point, broadcast ephemerides, Klobuchar,
+:mod:`gnss_io.metrics`. Settings: single point, broadcast ephemerides, Klobuchar,
 Saastamoinen, 10° mask, GPS + GLONASS (the walk has no GLONASS, so also GPS + Galileo).
 See benchmarks/README.md for what the RTKLIB rows mean.
 """
@@ -47,7 +47,7 @@ from benchmarks.rtklib_peer import (
     run_postpos,
     solve_single_point,
 )
-from evaluation.metrics import error_stats_m, horizontal_errors_m
+from gnss_io.metrics import error_stats_m, horizontal_errors_m
 from gnss_io.cli import convert_main
 from gnss_io.log import read_log
 from gnss_io.orbits import EphemerisTable

@@ -52,7 +52,7 @@ def _products(log, antenna_ecef_at_epoch):
     if antenna_ecef_at_epoch is not None:
         p_rx = antenna_ecef_at_epoch[ep]
         ok = cand & np.all(np.isfinite(p_rx), axis=1)
-        rho = sol.pr_corrected_m - geometric_range_m(sol.sat_p_ecef_m, p_rx)
+        rho = sol.pr_corrected_m - geometric_range_m(rx_ecef_m=p_rx, sat_ecef_m=sol.sat_p_ecef_m)
         # per epoch and system remove the median (the receiver clock), robust to NLOS
         key = ep * 4 + np.searchsorted(np.array(["C", "E", "G", "R"]), log.obs.system)
         for k in np.unique(key[ok]):

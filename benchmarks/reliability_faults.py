@@ -15,7 +15,7 @@ without ``--force`` over an old set (which must stay untouched). Some trials kil
 After each kill the trial checks every final path against the bytes of the old set and of a
 complete reference run (``summary.json``, which holds wall-clock times, by its identity: gate,
 epochs, observations, exclusions, h_rmse), then does what the next run into the folder does
-first (:meth:`gnss_io.products.OutputSet.folder`: finish a killed commit, drop stale
+first (:meth:`plumbing.products.OutputSet.folder`: finish a killed commit, drop stale
 temporaries) and checks the set again as a whole.
 
 Counts returned by :func:`run_fault_trials` (``helper F2's benchmarks/bench_reliability.py``
@@ -52,8 +52,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from gnss_io.errors import OutputExistsError  # noqa: E402
-from gnss_io.products import OutputSet, is_temporary  # noqa: E402
+from plumbing.errors import OutputExistsError  # noqa: E402
+from plumbing.products import OutputSet, is_temporary  # noqa: E402
 
 BIN = Path(sys.executable).parent
 RUN_FILES = ("trajectory.csv", "excluded.csv", "summary.json")

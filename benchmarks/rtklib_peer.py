@@ -37,7 +37,7 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.types import (
     GPS_UNIX_OFFSET_S,
     SECONDS_PER_WEEK,

@@ -13,9 +13,10 @@ import time
 from argparse import Namespace
 from pathlib import Path
 
-from gnss_io.cli_support import install_signal_handlers, parse_value, run_cli
-from gnss_io.cli_types import FgoArgumentParser, UsageError, check_gate_params, int_in
-from gnss_io.errors import InputError
+from plumbing.cli_support import install_signal_handlers, parse_value, run_cli
+from gate.params import check_gate_params
+from plumbing.cli_types import FgoArgumentParser, UsageError, int_in
+from plumbing.errors import InputError
 
 __all__ = ["compare_main", "report_main", "build_compare_parser", "build_report_parser", "compare_config"]
 
@@ -136,7 +137,7 @@ def _compare(args: Namespace) -> None:
     from evaluation.compare import (DEFAULT_GATES, compare_gates, comparison_products, comparison_table_md,
                                     parse_gate_list, resolve_gates, write_comparison)
     from gnss_io.log import read_log
-    from gnss_io.products import OutputSet
+    from plumbing.products import OutputSet
 
     if args.jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {args.jobs}")
@@ -211,10 +212,10 @@ def _report(args: Namespace, argv: list[str] | None) -> None:
 
     if args.jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {args.jobs}")
-    from gnss_io.products import OutputSet
+    from plumbing.products import OutputSet
 
     # The report is built in a staging folder inside --out and committed as one set at the end:
-    # a failed or killed report leaves the previous one whole (gnss_io.products).
+    # a failed or killed report leaves the previous one whole (plumbing.products).
     outs = OutputSet(force=args.force)
     out = outs.folder(args.out, REPORT_PRODUCTS, patterns=["figures/report_*.png"])
     cfg = ReportConfig.quick_config() if args.quick else ReportConfig.full_config()

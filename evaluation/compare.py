@@ -51,8 +51,8 @@ from fgo.summary import (DIVERGENCE_MIN_DURATION_S, DIVERGENCE_THRESHOLD_M, OUTP
                          summarize, write_outputs)
 from gate.base import available_gates, is_known_gate, make_gate
 from gate.evaluate import classification_metrics
-from gnss_io.errors import FgoError, InputError
-from gnss_io.products import write_json
+from plumbing.errors import FgoError, InputError
+from plumbing.products import write_json
 from gnss_io.types import GnssLog
 
 __all__ = [

@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 from evaluation.compare import Comparison, entity_name
 from evaluation.plots import gate_color
 from evaluation.rerun_view import enu_m, lat_lon_deg, time_column
-from gnss_io.errors import FgoError
+from plumbing.errors import FgoError
 from gnss_io.types import GnssLog
 
 __all__ = ["comparison_blueprint", "log_comparison", "gate_entities"]

@@ -1,7 +1,7 @@
 """A trajectory as files other tools open: KML, GPX 1.1, NMEA 0183 (GGA + RMC), RTKLIB ``.pos``.
 
 The input is the ``trajectory.csv`` that ``fgo-run`` and ``fgo-spp`` write
-(:func:`gnss_io.products.write_trajectory_csv`): GPS week and time of week, geodetic and ECEF
+(:func:`gnss_io.trajectory_csv.write_trajectory_csv`): GPS week and time of week, geodetic and ECEF
 position, and per command some of ``status``/``source``, the ENU (``ve_mps``...) or ECEF
 (``vx_ecef_mps``...) velocity, the satellites used (``n_kept``/``n_used``) and, where a run
 writes them, position sigmas ``sdn_m``/``sde_m``/``sdu_m``. :func:`read_trajectory` turns it
@@ -40,7 +40,7 @@ import numpy as np
 import pymap3d
 from numpy.typing import NDArray
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.readers.truth import H_MAX_M, H_MIN_M
 from gnss_io.types import SECONDS_PER_WEEK, gps_minus_utc_s
 

@@ -6,8 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from gnss_io.cli_support import install_signal_handlers, run_cli
-from gnss_io.cli_types import FgoArgumentParser, UsageError
+from plumbing.cli_support import install_signal_handlers, run_cli
+from plumbing.cli_types import FgoArgumentParser, UsageError
 
 __all__ = ["main", "build_parser"]
 
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def work() -> None:
         from evaluation.export import parse_formats, read_trajectory, write_export
-        from gnss_io.products import OutputSet
+        from plumbing.products import OutputSet
 
         formats = parse_formats(args.format)
         # The input first: a typo in its path is the likelier mistake, and nothing is created.

@@ -44,8 +44,8 @@ import numpy as np
 
 from evaluation.compare import (MAX_JOBS, GateSpec, WorkerCrash, comparison_table_md, compare_many, entity_name,
                                 parallel_map, worker_pool)
-from gnss_io.errors import FgoError, InputError
-from gnss_io.products import write_json
+from plumbing.errors import FgoError, InputError
+from plumbing.products import write_json
 
 __all__ = [
     "DriveSet",

@@ -27,7 +27,7 @@ import numpy as np
 import pymap3d
 from numpy.typing import NDArray
 
-from gnss_io.errors import FgoError
+from plumbing.errors import FgoError
 
 __all__ = ["log_run", "blueprint", "time_column", "lat_lon_deg", "enu_m"]
 

@@ -14,8 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
-from gate.base import GateEpoch, PredictedState
-from gnss_io.types import GateDecision
+from gate.base import GateDecision, GateEpoch, PredictedState
 
 
 class MyGate:

@@ -17,12 +17,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from evaluation.metrics import error_stats_m
+from gnss_io.metrics import error_stats_m
 from fgo.run import run_fgo
 from fgo.smoother import FgoConfig
 from fgo.summary import run_errors_m, summarize
 from gate.base import make_gate
-from gnss_io.errors import FgoError
+from plumbing.errors import FgoError
 from gnss_io.log import read_log
 from gnss_io.sim.scenario import SimConfig, simulate
 

@@ -10,9 +10,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from gnss_io.cli_support import install_signal_handlers, parse_value, run_cli
-from gnss_io.cli_types import FgoArgumentParser, UsageError, check_gate_params, float_in, nonneg_float, positive_float
-from gnss_io.errors import InputError
+from plumbing.cli_support import install_signal_handlers, parse_value, run_cli
+from gate.params import check_gate_params
+from plumbing.cli_types import FgoArgumentParser, UsageError, float_in, nonneg_float, positive_float
+from plumbing.errors import InputError
 
 __all__ = ["main", "build_parser", "RunConfig", "run_pipeline"]
 
@@ -175,7 +176,7 @@ def run_pipeline(cfg: RunConfig) -> dict:
     from fgo.summary import OUTPUT_FILES, run_errors_m, summarize, write_outputs
     from gate.base import make_gate
     from gnss_io.log import read_log
-    from gnss_io.products import OutputSet
+    from plumbing.products import OutputSet
 
     console = Console(stderr=True, soft_wrap=True)  # a line stays one line in a pipe or a log file
     # Outputs checked now (nothing created), claimed and written as one set at the end.

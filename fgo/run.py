@@ -31,7 +31,7 @@ from fgo.noise import Weighting, doppler_sigma_mps, pseudorange_sigma_m
 from fgo.smoother import EpochObservations, EpochState, FgoConfig, FgoEstimator
 from gate.base import GateEpoch, ObservationGate, PredictedState, PredictionSource, check_decision
 from gnss_io.corrections import elevation_azimuth_rad, geometric_range_m, klobuchar_delay_m, saastamoinen_delay_m
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.precise import orbit_source
 from gnss_io.spp import SppConfig, SppSolution, solve_spp
 from gnss_io.types import SPEED_OF_LIGHT_MPS, GnssLog, NlosLabels, ObservationTable
@@ -253,7 +253,7 @@ def _regeometry(ge: GateEpoch, p_ecef_m: NDArray, obs_pr_m: NDArray, iono, cfg: 
     """Elevation, azimuth and atmosphere at ``p_ecef_m`` (epochs whose SPP did not solve)."""
     from dataclasses import replace
 
-    el, az = elevation_azimuth_rad(p_ecef_m, ge.sat_p_ecef_m)
+    el, az = elevation_azimuth_rad(rx_ecef_m=p_ecef_m, sat_ecef_m=ge.sat_p_ecef_m)
     lat, lon, h = pymap3d.ecef2geodetic(p_ecef_m[0], p_ecef_m[1], p_ecef_m[2], deg=False)
     i_m = klobuchar_delay_m(iono, lat, lon, el, az, ge.t_gps_s, ge.epoch.freq_hz)
     t_m = saastamoinen_delay_m(lat, h, el)
@@ -582,7 +582,7 @@ def _assemble(gate, obs, sol, cand, est, final, k_of_epoch, keep, p_nlos, sigma_
     for j, s_ in enumerate(sol.systems):
         sel = cand.clock_system == s_
         clk_obs[sel] = clk[e[sel], j]
-    residual = pr_corr - geometric_range_m(sol.sat_p_ecef_m[cand.row], p[e]) - clk_obs
+    residual = pr_corr - geometric_range_m(rx_ecef_m=p[e], sat_ecef_m=sol.sat_p_ecef_m[cand.row]) - clk_obs
     n_cand = np.diff(cand.start)
     n_kept = np.bincount(cand.epoch[keep], minlength=n_ep)
     origin = est.frame.origin_ecef_m if est.frame is not None else np.full(3, np.nan)

@@ -53,9 +53,9 @@ from fgo.factors import (
 )
 from fgo.keys import CLOCK_SYMBOLS, STATE_SYMBOLS, ZERO_BIAS_KEY, ZERO_CLOCK_KEY, EpochKeys
 from fgo.noise import ClockNoise, ImuNoise, MotionNoise, ObservationNoise
-from gate.base import PredictedState, PredictionSource
+from epochs.types import PredictedState, PredictionSource
 from gnss_io.corrections import geometric_range_m
-from gnss_io.errors import FgoError
+from plumbing.errors import FgoError
 from gnss_io.types import SPEED_OF_LIGHT_MPS, ImuSamples, OdometrySamples
 
 __all__ = [
@@ -801,7 +801,7 @@ class FgoEstimator:
             for j, s in enumerate(self.systems):
                 clk_of_row[clock_system == s] = pred.clk_s[j]
             with np.errstate(invalid="ignore"):
-                res_s = (np.asarray(pr_corrected_m) - geometric_range_m(sat_p_ecef_m, p_ant)) / C - clk_of_row
+                res_s = (np.asarray(pr_corrected_m) - geometric_range_m(rx_ecef_m=p_ant, sat_ecef_m=sat_p_ecef_m)) / C - clk_of_row
             for j, s in enumerate(self.systems):
                 sel = (clock_system == s) & np.isfinite(res_s)
                 if not np.isfinite(offset[j]) and sel.any():

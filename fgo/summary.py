@@ -16,9 +16,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from evaluation.metrics import error_stats_m, horizontal_errors_m
+from gnss_io.metrics import error_stats_m, horizontal_errors_m
 from fgo.run import RunResult
-from gnss_io.products import write_columns_csv, write_json, write_trajectory_csv
+from gnss_io.trajectory_csv import write_trajectory_csv
+from plumbing.products import write_columns_csv, write_json
 from gnss_io.types import GnssLog, gps_week_tow
 
 __all__ = [

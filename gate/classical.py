@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gate.features import N_FEATURES, FeatureScaler
-from gnss_io.errors import FgoError, InputError
+from plumbing.errors import FgoError, InputError
 
 __all__ = ["SvmClassifier", "XgbClassifier", "rbf_decision_function"]
 

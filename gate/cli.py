@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gnss_io.cli_support import install_signal_handlers, run_cli
-from gnss_io.cli_types import FgoArgumentParser, UsageError, float_in, int_in, positive_float, probability
-from gnss_io.errors import InputError
+from plumbing.cli_support import install_signal_handlers, run_cli
+from plumbing.cli_types import FgoArgumentParser, UsageError, float_in, int_in, positive_float, probability
+from plumbing.errors import InputError
 
 __all__ = ["train_main", "eval_main", "build_train_parser", "build_eval_parser"]
 
@@ -191,7 +191,7 @@ def _train(args: argparse.Namespace) -> None:
     _check_inputs(args.train + args.val)
     out = args.out if args.out.suffix == ".npz" else args.out.with_name(args.out.name + ".npz")
     png = out.with_name(out.stem + "_loss.png")
-    from gnss_io.products import OutputSet
+    from plumbing.products import OutputSet
 
     # Checked now, nothing created; model and loss plot are written as one set at the end.
     outs = OutputSet(force=args.force)
@@ -236,7 +236,7 @@ def _eval(args: argparse.Namespace) -> None:
     # importance.png always belongs to the set: a run without --importance removes an older one
     # (with --force) rather than leave it beside metrics it does not describe
     products = ["metrics.json", "metrics.md", "importance.png"]
-    from gnss_io.products import OutputSet
+    from plumbing.products import OutputSet
 
     outs = OutputSet(force=args.force)  # checked now, nothing created; written as one set at the end
     out_dir = outs.folder(args.out, products) if args.out else None

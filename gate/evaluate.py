@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gate.features import FEATURE_NAMES, FeatureSet
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 
 __all__ = ["METRIC_KEYS", "classification_metrics", "evaluate_model", "metrics_table", "permutation_importance",
            "plot_importance", "EvalResult"]

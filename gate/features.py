@@ -63,7 +63,7 @@ from typing import Iterable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.types import GnssLog, NlosLabels
 
 __all__ = [

@@ -37,8 +37,8 @@ from gate.classical import SvmClassifier, XgbClassifier
 from gate.features import FEATURE_NAMES, FEATURE_VERSION, EpochFeatureBuilder, FeatureConfig, FeatureSet
 from gate.nets import AttnLstmClassifier, LstmClassifier
 from gnss_io import __version__ as TOOLKIT_VERSION
-from gnss_io.errors import FgoError, InputError, OutputExistsError
-from gnss_io.types import GateDecision
+from plumbing.errors import FgoError, InputError, OutputExistsError
+from epochs.types import GateDecision
 
 __all__ = [
     "MODEL_KINDS",
@@ -401,7 +401,7 @@ class LearnedGate:
 
     kind = ""
     needs_labels = False
-    #: ranges of the parameters (``--gate-arg``), checked by :func:`gnss_io.cli_types.check_gate_params`
+    #: ranges of the parameters (``--gate-arg``), checked by :func:`gate.params.check_gate_params`
     #: before the gate is built: (kind, lo, hi, lo_open, hi_open)
     _parameter_constraints = {
         "threshold": ("float", 0.0, 1.0, False, False),

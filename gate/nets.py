@@ -50,7 +50,7 @@ from numpy.typing import NDArray
 from torch import nn
 
 from gate.features import N_FEATURES, FeatureScaler, pack_groups
-from gnss_io.errors import FgoError, InputError
+from plumbing.errors import FgoError, InputError
 
 __all__ = ["AttnLstmNet", "LstmNet", "AttnLstmClassifier", "LstmClassifier", "NetEstimator", "mlp"]
 

@@ -13,8 +13,8 @@ from scipy.special import chdtri
 
 from gate.base import GateEpoch, PredictedState, PredictionSource, register_gate
 from gnss_io.corrections import geometric_range_m
-from gnss_io.errors import FgoError
-from gnss_io.types import GateDecision
+from plumbing.errors import FgoError
+from epochs.types import GateDecision
 
 __all__ = ["PassthroughGate", "RaimGate", "OracleGate", "raim_exclusion"]
 
@@ -182,7 +182,7 @@ def _wls(sat_p, pr, sigma, clock_system, systems, p, prior_p, prior_sigma, itera
     w = 1.0 / sigma**2
     clk = np.zeros(n_sys)
     for _ in range(iterations):
-        rng = geometric_range_m(sat_p, p)
+        rng = geometric_range_m(rx_ecef_m=p, sat_ecef_m=sat_p)
         los = (sat_p - p) / np.linalg.norm(sat_p - p, axis=1)[:, None]
         r = pr - rng - onehot @ clk
         H = np.hstack([-los, onehot])
@@ -198,7 +198,7 @@ def _wls(sat_p, pr, sigma, clock_system, systems, p, prior_p, prior_sigma, itera
             break
         p = p + dx[:3]
         clk = clk + dx[3:]
-    rng = geometric_range_m(sat_p, p)
+    rng = geometric_range_m(rx_ecef_m=p, sat_ecef_m=sat_p)
     los = (sat_p - p) / np.linalg.norm(sat_p - p, axis=1)[:, None]
     r = pr - rng - onehot @ clk
     H = np.hstack([-los, onehot])

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from gate.evaluate import classification_metrics
 from gate.features import FeatureSet
 from gate.learned import NlosModel, make_estimator
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 
 __all__ = ["TrainReport", "time_block_split", "train_model", "plot_loss_curves"]
 

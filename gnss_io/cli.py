@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gnss_io.cli_support import install_signal_handlers, parse_triplet, run_cli
-from gnss_io.cli_types import FgoArgumentParser, UsageError, finite_float, finite_triplet, float_in
-from gnss_io.errors import InputError
+from plumbing.cli_support import install_signal_handlers, parse_triplet, run_cli
+from plumbing.cli_types import FgoArgumentParser, UsageError, finite_float, finite_triplet, float_in
+from plumbing.errors import InputError
 from gnss_io.readers.imu import ImuCsvFormat
 from gnss_io.readers.truth import TRUTH_FORMATS, TruthFormat, parse_truth_columns
 
@@ -282,17 +282,18 @@ def spp_main(argv: list[str] | None = None) -> int:
         from rich.console import Console
         from rich.table import Table
 
-        from evaluation.metrics import error_stats_m, horizontal_errors_m
+        from gnss_io.metrics import error_stats_m, horizontal_errors_m
         from gnss_io.log import SATELLITE_TOPICS, read_log
         from gnss_io.precise import describe_source, orbit_source
-        from gnss_io.products import OutputSet, write_columns_csv, write_json, write_trajectory_csv
+        from gnss_io.trajectory_csv import write_trajectory_csv
+        from plumbing.products import OutputSet, write_columns_csv, write_json
         from gnss_io.spp import SppConfig, solve_spp
         from gnss_io.types import gps_week_tow
 
         systems = tuple(args.systems.upper())
         if not systems or set(systems) - set("GREJC"):
             raise InputError(f"--systems: letters from GREJC expected, got {args.systems!r}")
-        # Checked now (nothing created), claimed and written as one set at the end (gnss_io.products).
+        # Checked now (nothing created), claimed and written as one set at the end (plumbing.products).
         outs = OutputSet(force=args.force)
         out = outs.folder(args.out, ["trajectory.csv", "residuals.csv", "summary.json"])
         console = Console(stderr=True, soft_wrap=True)  # a line stays one line in a pipe or a log file

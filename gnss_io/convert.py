@@ -14,7 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.readers.imu import ImuCsvFormat, mounting_from_rpy, read_imu_csv
 from gnss_io.readers.odometry import read_librsf_odometry
 from gnss_io.readers.rinex_nav import read_rinex_nav

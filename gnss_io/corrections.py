@@ -2,8 +2,8 @@
 
 Sign conventions (one place): the modelled pseudorange is
 
-    ρ = geometric_range_m(p_sat, p_rx) + c·(dt_rx − dt_sat) + iono + tropo,
-    geometric_range_m = |p_sat − p_rx| + sagnac_m(p_sat, p_rx),
+    ρ = geometric_range_m(rx_ecef_m=p_rx, sat_ecef_m=p_sat) + c·(dt_rx − dt_sat) + iono + tropo,
+    geometric_range_m = |p_sat − p_rx| + sagnac_m(rx_ecef_m=p_rx, sat_ecef_m=p_sat),
 
 with the satellite at transmit time and the receiver at receive time, both in ECEF *of their
 own epochs* (what :mod:`gnss_io.orbits` returns). ``sagnac_m`` is the Earth rotation during
@@ -52,31 +52,31 @@ KLOBUCHAR_DEFAULT = KlobucharParams(
 )
 
 
-def elevation_azimuth_rad(p_rx_ecef_m: ArrayLike, p_sat_ecef_m: ArrayLike) -> tuple[FloatArray, FloatArray]:
+def elevation_azimuth_rad(*, rx_ecef_m: ArrayLike, sat_ecef_m: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Elevation and azimuth of satellites seen from receivers (WGS 84 ellipsoid normal).
 
     Parameters
     ----------
-    p_rx_ecef_m : (N, 3) or (3,) receiver ECEF position, m (one receiver for all rows if (3,)).
-    p_sat_ecef_m : (N, 3) satellite ECEF positions, m.
+    rx_ecef_m : (N, 3) or (3,) receiver ECEF position, m (one receiver for all rows if (3,)).
+    sat_ecef_m : (N, 3) satellite ECEF positions, m.
 
     Returns
     -------
     el_rad : (N,) elevation in [−π/2, π/2].
     az_rad : (N,) azimuth in [0, 2π), clockwise from north.
     """
-    p_sat = np.atleast_2d(np.asarray(p_sat_ecef_m, dtype=np.float64))
-    p_rx = np.broadcast_to(np.asarray(p_rx_ecef_m, dtype=np.float64), p_sat.shape)
+    p_sat = np.atleast_2d(np.asarray(sat_ecef_m, dtype=np.float64))
+    p_rx = np.broadcast_to(np.asarray(rx_ecef_m, dtype=np.float64), p_sat.shape)
     lat0, lon0, _h0 = pymap3d.ecef2geodetic(p_rx[:, 0], p_rx[:, 1], p_rx[:, 2], deg=False)
-    return elevation_azimuth_at_rad(p_rx, lat0, lon0, p_sat)
+    return elevation_azimuth_at_rad(rx_ecef_m=p_rx, lat0_rad=lat0, lon0_rad=lon0, sat_ecef_m=p_sat)
 
 
-def elevation_azimuth_at_rad(p_rx_ecef_m: ArrayLike, lat0_rad: ArrayLike, lon0_rad: ArrayLike,
-                             p_sat_ecef_m: ArrayLike) -> tuple[FloatArray, FloatArray]:
+def elevation_azimuth_at_rad(*, rx_ecef_m: ArrayLike, lat0_rad: ArrayLike, lon0_rad: ArrayLike,
+                             sat_ecef_m: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """:func:`elevation_azimuth_rad` for receivers whose geodetic latitude/longitude (rad) are
     already known: skips the iterative ECEF→geodetic step (batch solvers reuse it per epoch)."""
-    p_sat = np.atleast_2d(np.asarray(p_sat_ecef_m, dtype=np.float64))
-    d = p_sat - np.asarray(p_rx_ecef_m, dtype=np.float64)
+    p_sat = np.atleast_2d(np.asarray(sat_ecef_m, dtype=np.float64))
+    d = p_sat - np.asarray(rx_ecef_m, dtype=np.float64)
     # deg=False: pymap3d then takes lat0/lon0 in radians.
     e, n, u = pymap3d.uvw2enu(d[:, 0], d[:, 1], d[:, 2], lat0_rad, lon0_rad, deg=False)
     el = np.arctan2(u, np.hypot(e, n))
@@ -85,23 +85,23 @@ def elevation_azimuth_at_rad(p_rx_ecef_m: ArrayLike, lat0_rad: ArrayLike, lon0_r
     return np.asarray(el, dtype=np.float64), np.asarray(az, dtype=np.float64)
 
 
-def sagnac_m(p_sat_ecef_m: ArrayLike, p_rx_ecef_m: ArrayLike) -> FloatArray:
+def sagnac_m(*, rx_ecef_m: ArrayLike, sat_ecef_m: ArrayLike) -> FloatArray:
     """Earth-rotation (Sagnac) range term ω_E/c·(x_s·y_r − y_s·x_r), m, shape (N,).
 
     The receiver turns with the Earth while the signal flies; add this to |p_sat − p_rx|
     (satellite at transmit time, receiver at receive time, each in ECEF of its own epoch).
     Inputs (N, 3), or (3,) for one receiver. At most ~40 m for a satellite on the horizon.
     """
-    s = np.asarray(p_sat_ecef_m, dtype=np.float64)
-    r = np.asarray(p_rx_ecef_m, dtype=np.float64)
+    s = np.asarray(sat_ecef_m, dtype=np.float64)
+    r = np.asarray(rx_ecef_m, dtype=np.float64)
     return OMEGA_E_WGS84_RADPS / SPEED_OF_LIGHT_MPS * (s[..., 0] * r[..., 1] - s[..., 1] * r[..., 0])
 
 
-def geometric_range_m(p_sat_ecef_m: ArrayLike, p_rx_ecef_m: ArrayLike) -> FloatArray:
+def geometric_range_m(*, rx_ecef_m: ArrayLike, sat_ecef_m: ArrayLike) -> FloatArray:
     """Range |p_sat − p_rx| + Sagnac term, m, shape (N,); inputs (N, 3), or (3,) for the receiver."""
-    s = np.asarray(p_sat_ecef_m, dtype=np.float64)
-    r = np.asarray(p_rx_ecef_m, dtype=np.float64)
-    return np.linalg.norm(s - r, axis=-1) + sagnac_m(s, r)
+    s = np.asarray(sat_ecef_m, dtype=np.float64)
+    r = np.asarray(rx_ecef_m, dtype=np.float64)
+    return np.linalg.norm(s - r, axis=-1) + sagnac_m(rx_ecef_m=r, sat_ecef_m=s)
 
 
 def klobuchar_delay_m(

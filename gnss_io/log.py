@@ -37,8 +37,8 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.writer import Writer
 
-from gnss_io.errors import InputError
-from gnss_io.products import OutputSet
+from plumbing.errors import InputError
+from plumbing.products import OutputSet
 from gnss_io.log_schema import SCHEMA_VERSION, messages
 from gnss_io.types import (
     GPS_UNIX_OFFSET_S,

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.orbits import EphemerisTable, SatelliteSource, SatelliteStates, satellite_states, transmit_states
 from gnss_io.types import SPEED_OF_LIGHT_MPS, GnssLog, PreciseClocks, PreciseOrbits
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.types import ObservationTable
 
 __all__ = ["write_rinex3_obs"]

@@ -26,7 +26,7 @@ import pymap3d
 from numpy.typing import NDArray
 
 from gnss_io.corrections import elevation_azimuth_at_rad, klobuchar_delay_m, saastamoinen_delay_m, sagnac_m
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.orbits import SatelliteSource, SatelliteStates
 from gnss_io.signals import applies_broadcast_group_delay, primary_signal_mask
 from gnss_io.types import SPEED_OF_LIGHT_MPS, KlobucharParams, ObservationTable
@@ -183,7 +183,7 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
         rng = np.linalg.norm(diff, axis=2)
         rng_safe = np.where(rng > 0, rng, 1.0)
         los = diff / rng_safe[..., None]
-        pred = rng + sagnac_m(p_sat, p_rx[:, None, :]) + np.einsum("esj,ej->es", onehot, x[:, 3:]) + iono_pad + tropo_pad
+        pred = rng + sagnac_m(rx_ecef_m=p_rx[:, None, :], sat_ecef_m=p_sat) + np.einsum("esj,ej->es", onehot, x[:, 3:]) + iono_pad + tropo_pad
         res = np.where(use, pr - pred, 0.0)
         sigma = np.where(geometry_known[:, None],
                          observation_sigma_m(el, cn0_pad, sigma_zenith_m=config.sigma_zenith_m,
@@ -201,7 +201,7 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
                                                             config, np.ones(n_ep, dtype=bool))
     use = cand_pad & (el >= np.deg2rad(config.elevation_mask_deg))
     rng = np.linalg.norm(p_sat - p_rx[:, None, :], axis=2)
-    pred = rng + sagnac_m(p_sat, p_rx[:, None, :]) + np.einsum("esj,ej->es", onehot, x[:, 3:]) + iono_pad + tropo_pad
+    pred = rng + sagnac_m(rx_ecef_m=p_rx[:, None, :], sat_ecef_m=p_sat) + np.einsum("esj,ej->es", onehot, x[:, 3:]) + iono_pad + tropo_pad
     res_pad = pr - pred
     n_used = use.sum(axis=1)
     sys_present = (onehot * use[..., None]).sum(axis=1) > 0
@@ -273,7 +273,7 @@ def _geometry_and_corrections(p_rx, p_sat, cand, freq, t_epoch, iono, config, ro
     # one (iterative) ECEF->geodetic conversion per epoch, not per observation
     lat_e, lon_e, h_e = pymap3d.ecef2geodetic(p_rx[:, 0], p_rx[:, 1], p_rx[:, 2], deg=False)
     lat, lon, h = lat_e[k], lon_e[k], h_e[k]
-    e, a = elevation_azimuth_at_rad(p_rx[k], lat, lon, p_sat[k, s])
+    e, a = elevation_azimuth_at_rad(rx_ecef_m=p_rx[k], lat0_rad=lat, lon0_rad=lon, sat_ecef_m=p_sat[k, s])
     el[k, s], az[k, s] = e, a
     if config.use_ionosphere and iono is not None:
         iono_d[k, s] = klobuchar_delay_m(iono, lat, lon, e, a, t_epoch[k], freq[k, s])

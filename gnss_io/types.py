@@ -43,7 +43,6 @@ __all__ = [
     "NlosLabels",
     "LogInfo",
     "GnssLog",
-    "GateDecision",
 ]
 
 SECONDS_PER_WEEK = 604800.0
@@ -451,21 +450,6 @@ class GnssLog:
     #: precise orbits/clocks (``--sp3``) and clocks (``--clk``) covering the observations
     precise_orbits: PreciseOrbits | None = None
     precise_clocks: PreciseClocks | None = None
-
-
-# --------------------------------------------------------------------------- gate output
-
-@dataclass(frozen=True)
-class GateDecision:
-    """A gate's verdict on one epoch, arrays aligned with the epoch's observations ``(n,)``.
-
-    ``keep``: use the observation. ``p_nlos``: probability of NLOS reception (or None).
-    ``sigma_m``: predicted pseudorange error magnitude, metres (or None).
-    """
-
-    keep: NDArray[np.bool_]
-    p_nlos: FloatArray | None = None
-    sigma_m: FloatArray | None = None
 
 
 def dataclass_arrays_equal(a: object, b: object) -> bool:

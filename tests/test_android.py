@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from gnss_io.cli import convert_main
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.readers.android import read_android_raw
 from gnss_io.readers.rinex_obs import read_rinex_obs
 from gnss_io.types import SPEED_OF_LIGHT_MPS

@@ -13,7 +13,7 @@ from evaluation.cli import compare_main
 from evaluation.compare import (GateSpec, WorkerCrash, compare_gates, exclusion_scores,
                                 parallel_map, parse_gate_list, resolve_gates)
 from fgo.summary import divergence
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.log import read_log, write_log
 
 RULE_GATES = ("passthrough", "raim", "oracle")

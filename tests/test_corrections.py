@@ -60,7 +60,7 @@ def test_elevation_azimuth_edge_cases(rx, aer):
     east, north, up = _enu_axes(lat, lon)
     direction = np.cos(el_true) * (np.sin(az_true) * east + np.cos(az_true) * north) + np.sin(el_true) * up
     p_rx = _geodetic_to_ecef_m(lat, lon, h)
-    el, az = elevation_azimuth_rad(p_rx, (p_rx + 2.02e7 * direction)[None, :])
+    el, az = elevation_azimuth_rad(rx_ecef_m=p_rx, sat_ecef_m=(p_rx + 2.02e7 * direction)[None, :])
     assert el.shape == az.shape == (1,)
     assert el[0] == pytest.approx(el_true, abs=ANGLE_ATOL_RAD)
     if aer[1] is not None:
@@ -72,8 +72,8 @@ def test_elevation_azimuth_one_receiver_many_satellites_equals_row_by_row():
     rng = np.random.default_rng(7)
     p_rx = _geodetic_to_ecef_m(np.deg2rad(52.5), np.deg2rad(13.4), 50.0)
     p_sat = rng.normal(size=(20, 3)) * 1.5e7 + p_rx
-    el, az = elevation_azimuth_rad(p_rx, p_sat)
-    el_rows, az_rows = elevation_azimuth_rad(np.tile(p_rx, (20, 1)), p_sat)
+    el, az = elevation_azimuth_rad(rx_ecef_m=p_rx, sat_ecef_m=p_sat)
+    el_rows, az_rows = elevation_azimuth_rad(rx_ecef_m=np.tile(p_rx, (20, 1)), sat_ecef_m=p_sat)
     assert np.array_equal(el, el_rows) and np.array_equal(az, az_rows)
 
 
@@ -90,13 +90,13 @@ def test_range_with_sagnac_equals_gtsam_pseudorange_factor_error(berlin_dir: Pat
     p_rx = np.array([float(x) for x in first[2:5]])
     sats = np.array([f"G{i:02d}" for i in range(1, 33)])
     states = satellite_states(table, sats, np.full(sats.size, gps_seconds(1900, 126641.7)))
-    el, _ = elevation_azimuth_rad(p_rx, states.p_ecef_m)
+    el, _ = elevation_azimuth_rad(rx_ecef_m=p_rx, sat_ecef_m=states.p_ecef_m)
     ok = states.valid & (el > 0)
     p_sat, clk_sat = states.p_ecef_m[ok], states.clk_s[ok]
     rng = np.random.default_rng(42)
     dt_rx_s = 3.2e-4
-    rho = geometric_range_m(p_sat, p_rx) + rng.normal(0.0, 30.0, ok.sum())  # any pseudorange
-    ours = geometric_range_m(p_sat, p_rx) + SPEED_OF_LIGHT_MPS * (dt_rx_s - clk_sat) - rho
+    rho = geometric_range_m(rx_ecef_m=p_rx, sat_ecef_m=p_sat) + rng.normal(0.0, 30.0, ok.sum())  # any pseudorange
+    ours = geometric_range_m(rx_ecef_m=p_rx, sat_ecef_m=p_sat) + SPEED_OF_LIGHT_MPS * (dt_rx_s - clk_sat) - rho
 
     values = gtsam.Values()
     values.insert(0, gtsam.Point3(*p_rx))
@@ -107,7 +107,7 @@ def test_range_with_sagnac_equals_gtsam_pseudorange_factor_error(berlin_dir: Pat
         for r, p, c in zip(rho, p_sat, clk_sat)
     ])
     # The Sagnac term is metres here, so a sign or frame mismatch could not hide below 1 mm.
-    assert np.max(np.abs(sagnac_m(p_sat, p_rx))) > 1.0
+    assert np.max(np.abs(sagnac_m(rx_ecef_m=p_rx, sat_ecef_m=p_sat))) > 1.0
     assert np.max(np.abs(theirs - ours)) < 1e-3
 
 

@@ -24,7 +24,7 @@ import pynmea2
 import pytest
 
 from evaluation.export_cli import main as export_main
-from gnss_io.products import write_trajectory_csv
+from gnss_io.trajectory_csv import write_trajectory_csv
 from gnss_io.readers.truth import read_truth
 from gnss_io.types import SECONDS_PER_WEEK
 
@@ -345,7 +345,7 @@ def test_every_option_has_help_text():
 
 
 def test_console_script_exit_code_and_one_line(tmp_path):
-    """Through the installed ``fgo-export`` (gnss_io.cli_support launcher): the real exit code."""
+    """Through the installed ``fgo-export`` (plumbing.cli_support launcher): the real exit code."""
     import shutil
     import subprocess
     import sys

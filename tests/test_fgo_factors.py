@@ -50,7 +50,7 @@ def test_pseudorange_factor_is_zero_for_a_consistent_measurement(frame):
     lever = np.array([0.3, 0.0, 0.9])
     antenna = frame.to_ecef(pose.translation() + pose.rotation().matrix() @ lever)
     dt_rx = 2.0e-4
-    rho = geometric_range_m(sat, antenna) + C * dt_rx
+    rho = geometric_range_m(rx_ecef_m=antenna, sat_ecef_m=sat) + C * dt_rx
     graph = gtsam.NonlinearFactorGraph()
     k = EpochKeys(0)
     add_pseudorange_factors(graph, k.pose, [k.clock("G")] * 2, rho, sat, np.ones(2), lever, frame, ObservationNoise())

@@ -13,7 +13,7 @@ from fgo.cli import main
 from fgo.run import align_labels, run_fgo
 from fgo.smoother import FgoConfig
 from fgo.summary import divergence, run_errors_m, truth_point
-from evaluation.metrics import error_stats_m
+from gnss_io.metrics import error_stats_m
 from gate.base import make_gate
 from gnss_io.log import write_log
 from gnss_io.sim.scenario import SimConfig, simulate

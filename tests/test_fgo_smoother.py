@@ -73,7 +73,7 @@ class Scenario:
         ant = self.frame.to_ecef(self.pose(t).translation())
         clk = CLK0_S + DRIFT_SPS * dt
         n = sat.shape[0]
-        pr = geometric_range_m(sat, ant) + C * clk + (self.rng.normal(0, SIGMA_PR_M, n) if with_noise else 0.0)
+        pr = geometric_range_m(rx_ecef_m=ant, sat_ecef_m=sat) + C * clk + (self.rng.normal(0, SIGMA_PR_M, n) if with_noise else 0.0)
         # Doppler from GTSAM's model at the true state: with D = 0 the factor error is the modelled range rate.
         rr = np.empty(n)
         keys0, keys1 = EpochKeys(0), EpochKeys(1)

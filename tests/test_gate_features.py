@@ -18,7 +18,7 @@ from gate.features import (
     pack_groups,
 )
 from gate.train import time_block_split
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.log import write_log
 from gnss_io.sim.scenario import SimConfig, simulate
 from gnss_io.types import NlosLabels

@@ -24,7 +24,7 @@ from gate.learned import (
     save_model,
 )
 from gate.nets import AttnLstmClassifier, AttnLstmNet, LstmClassifier
-from gnss_io.errors import FgoError, InputError, OutputExistsError
+from plumbing.errors import FgoError, InputError, OutputExistsError
 from gnss_io.sim.scenario import SimConfig, simulate
 from gnss_io.types import Epoch
 

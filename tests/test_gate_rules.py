@@ -14,8 +14,9 @@ import pytest
 from gate.base import GateEpoch, PredictedState, PredictionSource, available_gates, check_decision, make_gate
 from gate.rules import raim_exclusion
 from gnss_io.corrections import geometric_range_m
-from gnss_io.errors import FgoError
-from gnss_io.types import Epoch, GateDecision
+from plumbing.errors import FgoError
+from gate.base import GateDecision
+from gnss_io.types import Epoch
 
 RX_LLA = (52.5, 13.37, 40.0)
 ORBIT_RADIUS_M = 26_560e3
@@ -39,7 +40,7 @@ def _epoch(n: int, rng: np.random.Generator, *, sigma_m: float = 2.0, fault_m: d
     p_rx = np.array(pymap3d.geodetic2ecef(*RX_LLA))
     sat = _sky(n, rng)
     clk = np.array([3.0e4 if s == "G" else 3.0e4 + 25.0 for s in (systems * n)[:n]])
-    pr = geometric_range_m(sat, p_rx) + clk + rng.normal(0, sigma_m, n)
+    pr = geometric_range_m(rx_ecef_m=p_rx, sat_ecef_m=sat) + clk + rng.normal(0, sigma_m, n)
     for i, f in (fault_m or {}).items():
         pr[i] += f
     sys_ = np.array(list((systems * n)[:n]), dtype="<U1")

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gnss_io.errors import InputError, OutputExistsError
+from plumbing.errors import InputError, OutputExistsError
 from gnss_io.log import TOPICS, iter_epochs, read_log, write_log
 from gnss_io.types import (
     Epoch, GlonassEphemeris, GnssLog, ImuMounting, ImuSamples, KeplerEphemeris, KlobucharParams,

@@ -257,7 +257,7 @@ def test_transmit_states_recover_the_transmit_time_of_simulated_pseudoranges(tab
     t_tx_true = np.full(sats.size, gps_seconds(WEEK, TOW_START_S))
     truth = satellite_states(table_rinex2, sats, t_tx_true)
     ok = truth.valid
-    rng_m = geometric_range_m(truth.p_ecef_m[ok], p_rx)
+    rng_m = geometric_range_m(rx_ecef_m=p_rx, sat_ecef_m=truth.p_ecef_m[ok])
     t_rx = t_tx_true[ok] + rng_m / SPEED_OF_LIGHT_MPS
     pr = rng_m - SPEED_OF_LIGHT_MPS * truth.clk_s[ok]
     states = transmit_states(table_rinex2, sats[ok], t_rx, pr)
@@ -311,7 +311,7 @@ def test_sp3_interpolation_reproduces_nodes_and_converges_between_them(sp3):
 
 
 def test_sp3_reader_rejects_non_sp3_and_missing_files(berlin_dir, tmp_path):
-    from gnss_io.errors import InputError
+    from plumbing.errors import InputError
 
     for path in (berlin_dir / "brdc1580.16n", tmp_path / "missing.sp3"):
         with pytest.raises(InputError, match=path.name):

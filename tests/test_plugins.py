@@ -28,7 +28,7 @@ from fgo.cli import main as run_main
 from fgo.run import run_fgo
 from fgo.smoother import FgoConfig
 from gate.base import available_gates, make_gate
-from gnss_io.errors import FgoError
+from plumbing.errors import FgoError
 from gnss_io.log import read_log, write_log
 
 REPO = Path(__file__).resolve().parents[1]
@@ -146,7 +146,7 @@ def installed_plugin(tmp_path, monkeypatch):
     """A fake installed distribution offering ``drop_galileo`` through the ``fgo.gates`` group."""
     (tmp_path / "fgo_fake_plugin.py").write_text(textwrap.dedent("""
         import numpy as np
-        from gnss_io.types import GateDecision
+        from gate.base import GateDecision
 
         class DropGalileo:
             window_s = 0.0

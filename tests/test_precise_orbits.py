@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.log import read_log, write_log
 from gnss_io.orbits import EphemerisTable, satellite_states, select_ephemeris, transmit_states
 from gnss_io.precise import interpolate_orbits, make_precise_source, orbit_source
@@ -474,7 +474,7 @@ def test_berlin_sp3_leave_out_interpolation_error(berlin_dir):
 def test_berlin_fgo_spp_with_sp3_matches_broadcast(berlin_dir):
     from gnss_io.convert import SideInputs, from_rinex
     from gnss_io.spp import solve_spp
-    from evaluation.metrics import error_stats_m, horizontal_errors_m
+    from gnss_io.metrics import error_stats_m, horizontal_errors_m
 
     obs = berlin_dir / "Berlin_Potsdamer_Platz.obs"
     nav = [berlin_dir / "brdc1580.16n", berlin_dir / "brdc1580.16g"]

@@ -8,7 +8,7 @@ import numpy as np
 import pymap3d
 import pytest
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.readers.imu import STANDARD_GRAVITY_MPS2, mounting_from_rpy, read_imu_csv
 from gnss_io.readers.odometry import read_librsf_odometry
 from gnss_io.readers.rinex_obs import read_rinex_obs

@@ -22,8 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the benchmarks f
 
 from benchmarks.reliability_faults import (FAULT_DELAY_S, _tool_args, compare_orphan_trial,  # noqa: E402
                                            make_fixture, run_fault_trials)
-from gnss_io.errors import OutputBusyError, OutputExistsError  # noqa: E402
-from gnss_io.products import OutputSet, is_temporary  # noqa: E402
+from plumbing.errors import OutputBusyError, OutputExistsError  # noqa: E402
+from plumbing.products import OutputSet, is_temporary  # noqa: E402
 
 BIN = Path(sys.executable).parent
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="signals, flock and /proc: Linux")
@@ -55,7 +55,7 @@ def _writer_script(folder: Path, content: str) -> list[str]:
     code = f"""
 import sys
 from pathlib import Path
-from gnss_io.products import OutputSet
+from plumbing.products import OutputSet
 out = Path({str(folder)!r})
 outs = OutputSet(force=True)
 outs.folder(out, ["a.txt", "b.txt", "c.txt"])

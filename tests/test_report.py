@@ -10,7 +10,7 @@ import pytest
 
 from evaluation.cli import report_main
 from evaluation.report import PAPER, SECTIONS, DriveSet, ReportConfig, paper_table_md
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 
 
 @pytest.fixture(scope="module")

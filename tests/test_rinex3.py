@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evaluation.metrics import error_stats_m, horizontal_errors_m
+from gnss_io.metrics import error_stats_m, horizontal_errors_m
 from gnss_io.orbits import EphemerisTable
 from gnss_io.readers.rinex_obs import read_rinex_obs
 from gnss_io.readers.truth import read_truth

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.readers.rinex_nav import read_rinex_nav
 from gnss_io.types import GlonassEphemeris, KeplerEphemeris, gps_seconds
 

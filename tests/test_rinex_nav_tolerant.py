@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.orbits import EphemerisTable, satellite_states
 from gnss_io.readers.rinex_nav import read_rinex_nav
 from gnss_io.types import GlonassEphemeris, KeplerEphemeris, gps_seconds

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.readers.compression import read_bytes
 from gnss_io.readers.rinex_obs import read_rinex_obs, read_rinex_obs_georinex
 from gnss_io.rinex_export import write_rinex3_obs

@@ -20,7 +20,7 @@ from benchmarks.rtklib_peer import (  # noqa: E402
     run_postpos,
     solve_single_point,
 )
-from evaluation.metrics import error_stats_m, horizontal_errors_m  # noqa: E402
+from gnss_io.metrics import error_stats_m, horizontal_errors_m  # noqa: E402
 from gnss_io.types import gps_week_tow  # noqa: E402
 
 BERLIN_FIRST_TOW_S = 126641.7  # data README: first epoch 11:10:41.7 GPST, week 1900

@@ -11,7 +11,7 @@ import pytest
 from matplotlib.path import Path as MplPath
 
 from gnss_io.corrections import elevation_azimuth_rad
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.orbits import EphemerisSelection, EphemerisTable, satellite_states
 from gnss_io.sim.city import CityParams, RoadGraph, city_from_footprints, load_geojson_city, procedural_city
 from gnss_io.sim.constellation import nominal_ephemerides
@@ -190,7 +190,7 @@ def test_nominal_constellations_size_and_visibility(sky):
     for t in T0 + np.array([0.0, 3600.0, 7200.0]):
         st = satellite_states(table, sats, np.full(len(sats), t))
         assert st.valid.all()
-        el, _ = elevation_azimuth_rad(rx, st.p_ecef_m)
+        el, _ = elevation_azimuth_rad(rx_ecef_m=rx, sat_ecef_m=st.p_ecef_m)
         assert 28 <= int(np.sum(el > np.radians(5.0))) <= 48
 
 

@@ -141,7 +141,7 @@ def test_nlos_extra_delay_is_the_reflection_geometry(ideal):
 def test_elevation_azimuth_agree_with_receiver_side(noisy):
     res, log = noisy
     st, rx_ecef, _ = _receiver_side(log)
-    el, az = elevation_azimuth_rad(rx_ecef, st.p_ecef_m)
+    el, az = elevation_azimuth_rad(rx_ecef_m=rx_ecef, sat_ecef_m=st.p_ecef_m)
     assert st.valid.all()
     assert np.degrees(np.abs(el - res.details.el_rad)).max() < 0.01
     daz = np.angle(np.exp(1j * (az - res.details.az_rad)))

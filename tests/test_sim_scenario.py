@@ -152,7 +152,7 @@ def test_real_broadcast_sky_of_berlin(berlin_dir, tmp_path):
 
 
 def test_unknown_preset_and_bad_rate_are_input_errors():
-    from gnss_io.errors import InputError
+    from plumbing.errors import InputError
 
     with pytest.raises(InputError, match="preset"):
         simulate(SimConfig(preset="moon"))
@@ -161,7 +161,7 @@ def test_unknown_preset_and_bad_rate_are_input_errors():
 
 
 def test_start_outside_the_navigation_file_is_an_input_error(berlin_dir):
-    from gnss_io.errors import InputError
+    from plumbing.errors import InputError
 
     with pytest.raises(InputError, match="no ephemeris"):
         simulate(SimConfig(nav_paths=(berlin_dir / "brdc1580.16n",), start_gps_s=float(gps_seconds(1950, 0.0))))

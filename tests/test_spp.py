@@ -8,7 +8,7 @@ import numpy as np
 import pymap3d
 import pytest
 
-from evaluation.metrics import error_stats_m, horizontal_errors_m
+from gnss_io.metrics import error_stats_m, horizontal_errors_m
 from gnss_io.convert import from_rinex, SideInputs
 from gnss_io.corrections import klobuchar_delay_m, saastamoinen_delay_m, elevation_azimuth_rad, sagnac_m
 from gnss_io.orbits import EphemerisTable, satellite_states
@@ -48,9 +48,9 @@ def _noise_free(log, epochs: int, clock_m: dict[str, float]) -> tuple[Observatio
     tau = np.full(sub.n_obs, 0.075)
     for _ in range(4):
         st = satellite_states(table, sub.sat_id, t_rx - b / SPEED_OF_LIGHT_MPS - tau)
-        rng = np.linalg.norm(st.p_ecef_m - p_rx, axis=1) + sagnac_m(st.p_ecef_m, p_rx)
+        rng = np.linalg.norm(st.p_ecef_m - p_rx, axis=1) + sagnac_m(rx_ecef_m=p_rx, sat_ecef_m=st.p_ecef_m)
         tau = rng / SPEED_OF_LIGHT_MPS
-    el, az = elevation_azimuth_rad(p_rx, st.p_ecef_m)
+    el, az = elevation_azimuth_rad(rx_ecef_m=p_rx, sat_ecef_m=st.p_ecef_m)
     lat, lon, h = pymap3d.ecef2geodetic(p_rx[:, 0], p_rx[:, 1], p_rx[:, 2], deg=False)
     atmo = klobuchar_delay_m(log.iono, lat, lon, el, az, t_rx, sub.freq_hz) + \
         saastamoinen_delay_m(lat, h, el)

@@ -15,7 +15,7 @@ import numpy as np
 import pymap3d
 import pytest
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.readers.truth import (TruthColumns, detect_truth_format, parse_truth_columns, read_truth,
                                    static_truth)
 from gnss_io.types import SECONDS_PER_WEEK

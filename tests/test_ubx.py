@@ -12,7 +12,7 @@ import numpy as np
 import pymap3d
 import pytest
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.readers.navbits import (
     beidou_d1_subframe,
     crc24q,
@@ -535,7 +535,7 @@ def test_pseudoranges_fit_the_reference_position(contents: UbxContents, walk_dir
     m = (np.arange(o.n_obs) < first) & (o.system == system) & (o.signal == signal)
     st = orbits.transmit_states(table, o.sat_id[m], o.t_gps_s[m], o.pr_m[m])
     assert st.valid.sum() >= 4 * 20
-    res = o.pr_m[m] - geometric_range_m(st.p_ecef_m, p_rx) + SPEED_OF_LIGHT_MPS * st.clk_s
+    res = o.pr_m[m] - geometric_range_m(rx_ecef_m=p_rx, sat_ecef_m=st.p_ecef_m) + SPEED_OF_LIGHT_MPS * st.clk_s
     ep = o.epoch_index[m]
     ok = st.valid
     clock = {k: np.median(res[ok & (ep == k)]) for k in np.unique(ep[ok])}

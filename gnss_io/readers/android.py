@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.signals import GLONASS_L1_BASE_HZ, GLONASS_L1_STEP_HZ, carrier_frequency_hz
 from gnss_io.types import SPEED_OF_LIGHT_MPS, ObservationTable, gps_minus_utc_s
 

@@ -18,7 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.readers.compression import read_bytes
 from gnss_io.types import PreciseClocks
 

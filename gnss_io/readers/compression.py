@@ -26,7 +26,7 @@ import zipfile
 import zlib
 from pathlib import Path
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 
 __all__ = ["read_bytes", "decompress_bytes"]
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.types import GPS_UNIX_OFFSET_S, ImuMounting, ImuSamples
 
 __all__ = ["STANDARD_GRAVITY_MPS2", "ACCEL_MEDIAN_BOUNDS_MPS2", "GYRO_MAX_RADPS", "GPS_WEEK_BOUNDS", "ImuCsvFormat", "read_imu_csv", "rotation_frd_rpy_to_flu", "mounting_from_rpy"]

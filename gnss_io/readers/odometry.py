@@ -1,6 +1,6 @@
 """Wheel odometry: libRSF ``odom3`` lines -> :class:`~gnss_io.types.OdometrySamples`.
 
-What is read is validated (each failure an :class:`~gnss_io.errors.InputError` naming the
+What is read is validated (each failure an :class:`~plumbing.errors.InputError` naming the
 file and line): the file must end with a complete line (libRSF writers end every line, so a
 missing newline is a file cut short, whose last number would otherwise become data), every
 ``odom3`` line must hold the same number of numeric fields (t, 6 values, 6 variances: 13 in
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.readers.imu import GPS_WEEK_BOUNDS, _check_complete_last_line
 from gnss_io.types import OdometrySamples, gps_seconds
 

@@ -56,7 +56,7 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.readers.compression import read_bytes
 from gnss_io.types import (
     SECONDS_PER_WEEK,

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.readers.compression import read_bytes
 from gnss_io.signals import carrier_frequency_hz
 from gnss_io.types import GPS_UNIX_OFFSET_S, ObservationTable

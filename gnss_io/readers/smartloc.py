@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pymap3d
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.signals import carrier_frequency_hz
 from gnss_io.types import NlosLabels, ObservationTable, TruthSamples, gps_seconds
 

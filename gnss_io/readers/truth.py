@@ -16,7 +16,7 @@ Accepted, detected from the content (``fmt="auto"``) where that is unambiguous:
 - ``columns``: anything else, through an explicit :class:`TruthColumns` mapping.
 
 Every reader returns complete, plausible, time-ordered :class:`~gnss_io.types.TruthSamples`
-(ECEF metres, GPS seconds since 1980-01-06) or raises one :class:`~gnss_io.errors.InputError`:
+(ECEF metres, GPS seconds since 1980-01-06) or raises one :class:`~plumbing.errors.InputError`:
 a last line cut off mid-record, NaN/inf, latitudes beyond ±90°, heights outside
 −1 km…+100 km (ECEF positions are checked through their geodetic height), times that go
 backwards or repeat with a different position, an empty file or one with only a header.
@@ -36,7 +36,7 @@ from typing import Sequence
 import numpy as np
 import pymap3d
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.types import SECONDS_PER_WEEK, TruthSamples, gps_seconds
 
 __all__ = ["TRUTH_FORMATS", "TruthFormat", "TruthColumns", "parse_truth_columns", "read_truth", "static_truth",

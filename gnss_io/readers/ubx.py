@@ -45,7 +45,7 @@ from pyubx2 import ERR_LOG, UBX_PROTOCOL, UBXReader, isvalid_checksum
 from pyubx2.exceptions import UBXStreamError
 from tqdm import tqdm
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.readers.navbits import NavFrame, decode_nav_frames
 from gnss_io.signals import carrier_frequency_hz
 from gnss_io.types import (

@@ -28,7 +28,7 @@ import numpy as np
 import pymap3d
 from numpy.typing import NDArray
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 
 __all__ = [
     "RoadGraph",

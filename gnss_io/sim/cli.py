@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gnss_io.cli_support import install_signal_handlers, parse_triplet, run_cli
-from gnss_io.cli_types import FgoArgumentParser, UsageError, float_in, int_in
-from gnss_io.errors import InputError
+from plumbing.cli_support import install_signal_handlers, parse_triplet, run_cli
+from plumbing.cli_types import FgoArgumentParser, UsageError, float_in, int_in
+from plumbing.errors import InputError
 from gnss_io.log import check_output_path, write_log
 from gnss_io.sim.constellation import SYSTEMS
 from gnss_io.sim.presets import PRESETS

@@ -31,7 +31,7 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.orbits import glonass_rk4_step
 from gnss_io.types import SECONDS_PER_WEEK, Ephemeris, GlonassEphemeris, KeplerEphemeris, KlobucharParams
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.sim.city import CityParams
 from gnss_io.sim.signal import SignalParams
 from gnss_io.sim.trajectory import DriveParams

@@ -48,7 +48,7 @@ import pymap3d
 from numpy.typing import NDArray
 
 from gnss_io.corrections import elevation_azimuth_rad, geometric_range_m, klobuchar_delay_m, saastamoinen_delay_m
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.orbits import EphemerisTable, satellite_states
 from gnss_io.signals import carrier_frequency_hz
 from gnss_io.sim import constellation as cons
@@ -302,7 +302,7 @@ def _geometry_chunk(ep_idx: NDArray[np.int64], *, table: EphemerisTable, sat_ids
     # candidate satellites: above (mask − 3°) at the chunk's middle, seen from the origin
     t_mid = float(np.median(t_true[ep_idx]))
     st_mid = satellite_states(table, sat_ids, np.full(len(sat_ids), t_mid - 0.07))
-    el_mid, _ = elevation_azimuth_rad(frame.p0_ecef_m, np.where(st_mid.valid[:, None], st_mid.p_ecef_m, 0.0))
+    el_mid, _ = elevation_azimuth_rad(rx_ecef_m=frame.p0_ecef_m, sat_ecef_m=np.where(st_mid.valid[:, None], st_mid.p_ecef_m, 0.0))
     cand = np.flatnonzero(st_mid.valid & (el_mid > mask_rad - math.radians(3.0)))
     ep = np.repeat(ep_idx, len(cand))
     sat = np.tile(cand, len(ep_idx))
@@ -311,9 +311,9 @@ def _geometry_chunk(ep_idx: NDArray[np.int64], *, table: EphemerisTable, sat_ids
     tau = np.full(len(ep), 0.075)
     for _ in range(3):  # light-time iteration: converges to < 1e-12 s in three steps
         st = satellite_states(table, sat_ids[sat], t_true[ep] - tau)
-        rng_m = geometric_range_m(st.p_ecef_m, rx_ecef)
+        rng_m = geometric_range_m(rx_ecef_m=rx_ecef, sat_ecef_m=st.p_ecef_m)
         tau = np.where(st.valid, rng_m / SPEED_OF_LIGHT_MPS, 0.075)
-    el, az = elevation_azimuth_rad(rx_ecef, np.where(st.valid[:, None], st.p_ecef_m, rx_ecef + 1.0))
+    el, az = elevation_azimuth_rad(rx_ecef_m=rx_ecef, sat_ecef_m=np.where(st.valid[:, None], st.p_ecef_m, rx_ecef + 1.0))
     keep = st.valid & (el >= mask_rad)
     ep, sat, rx_enu, rx_ecef = ep[keep], sat[keep], rx_enu[keep], rx_ecef[keep]
     el, az, rng_m = el[keep], az[keep], rng_m[keep]

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 from gnss_io.sim.city import RoadGraph
 
 __all__ = ["G_NAV_MPS2", "DriveParams", "Trajectory", "plan_route", "drive"]

@@ -8,20 +8,19 @@ no option can mean: ``nan``, ``inf``, zero or negative sizes, probabilities outs
 and sizes so large that they only allocate memory (e.g. ``--hidden 10**9``).
 
 Gate parameters (``--gate-arg KEY=VALUE``) are checked after parsing, when the gate's name is
-known, by :func:`check_gate_params`: against the gate class's ``_parameter_constraints`` when
+known, by :func:`gate.params.check_gate_params`: against the gate class's ``_parameter_constraints`` when
 it has them, else against the type of the parameter's default in its ``__init__`` plus the
-name-based table :data:`PARAMETER_CONSTRAINTS`.
+name-based table :data:`gate.params.PARAMETER_CONSTRAINTS`.
 """
 
 from __future__ import annotations
 
 import argparse
-import inspect
 import math
 import sys
 from typing import Callable, NoReturn
 
-from gnss_io.errors import InputError
+from plumbing.errors import InputError
 
 __all__ = [
     "FgoArgumentParser",
@@ -35,8 +34,6 @@ __all__ = [
     "nonneg_int",
     "finite_triplet",
     "int_in",
-    "PARAMETER_CONSTRAINTS",
-    "check_gate_params",
     "check_value",
 ]
 
@@ -156,20 +153,8 @@ def finite_triplet(text: str) -> str:
 
 #: constraints of gate parameters by name: (kind, lo, hi, lo_open, hi_open); kind is
 #: "float", "int", "bool" or "str". Used when a gate class has no ``_parameter_constraints``.
-PARAMETER_CONSTRAINTS: dict[str, tuple] = {
-    "p_false_alarm": ("float", 0.0, 1.0, True, True),
-    "threshold": ("float", 0.0, 1.0, False, False),
-    "min_sigma_m": ("float", 0.0, None, True, False),
-    "prediction_sigma_m": ("float", 0.0, None, True, False),
-    "sigma_scale": ("float", 0.0, None, True, False),
-    "min_satellites": ("int", 4, 200, False, False),
-    "threads": ("int", 1, 256, False, False),
-    "min_cn0_dbhz": ("float", 0.0, 100.0, False, False),
-}
-
-
 def check_value(key: str, value: object, constraint: tuple) -> object:
-    """``value`` (already parsed by :func:`gnss_io.cli_support.parse_value`) checked against
+    """``value`` (already parsed by :func:`plumbing.cli_support.parse_value`) checked against
     ``constraint`` = (kind, lo, hi, lo_open, hi_open); returns it converted, or raises InputError."""
     kind, lo, hi, lo_open, hi_open = (tuple(constraint) + (None, None, False, False))[:5]
     if kind == "bool":
@@ -194,46 +179,3 @@ def check_value(key: str, value: object, constraint: tuple) -> object:
                     f"{'inf' if hi is None else hi}{')' if hi_open or hi is None else ']'}")
         raise InputError(f"--gate-arg {key}: must be in {interval}, got {value!r}")
     return value
-
-
-def _default_kind(default: object) -> str | None:
-    if isinstance(default, bool):
-        return "bool"
-    if isinstance(default, int):
-        return "int"
-    if isinstance(default, float):
-        return "float"
-    if isinstance(default, str):
-        return "str"
-    return None
-
-
-def check_gate_params(gate: str, params: dict[str, object]) -> dict[str, object]:
-    """Check ``--gate-arg`` values of gate ``gate`` before the gate is built.
-
-    Unknown keys are left to the gate's constructor (which reports them as bad parameters);
-    ``model`` (a path or a shipped name) is left to the model loader. Raises InputError with
-    the option, the key and the allowed range.
-    """
-    from gate.base import _REGISTRY, _load_gate_modules
-
-    _load_gate_modules(gate)
-    cls = _REGISTRY.get(gate)
-    if cls is None:
-        return dict(params)
-    own = dict(getattr(cls, "_parameter_constraints", {}) or {})
-    try:
-        sig = inspect.signature(cls.__init__).parameters
-    except (TypeError, ValueError):  # pragma: no cover - every gate is a plain class
-        sig = {}
-    checked: dict[str, object] = {}
-    for key, value in params.items():
-        if key == "model":
-            checked[key] = value
-            continue
-        constraint = own.get(key) or PARAMETER_CONSTRAINTS.get(key)
-        if constraint is None and key in sig:
-            kind = _default_kind(sig[key].default)
-            constraint = (kind,) if kind else None
-        checked[key] = check_value(key, value, constraint) if constraint else value
-    return checked

@@ -31,7 +31,7 @@ class Interrupted(BaseException):
 
     A ``BaseException`` (like :class:`KeyboardInterrupt`), so ``except Exception`` blocks do
     not swallow it while ``finally`` blocks and context managers still remove temporaries;
-    :func:`gnss_io.cli_support.run_cli` turns it into one ``interrupted`` line and exit code
+    :func:`plumbing.cli_support.run_cli` turns it into one ``interrupted`` line and exit code
     ``128 + signum`` (130 for SIGINT, 143 for SIGTERM).
     """
 

@@ -12,7 +12,7 @@ Every command that writes results goes through :class:`OutputSet`:
    file a ``.NAME.lock`` beside it, removed afterwards), repairs what a killed run left
    (below) and checks again that, without ``force``, nothing was written meanwhile. Two runs
    into one new output without ``--force``: exactly one succeeds, the other stops with
-   :class:`~gnss_io.errors.OutputExistsError` (one ``error:`` line). With ``--force`` the
+   :class:`~plumbing.errors.OutputExistsError` (one ``error:`` line). With ``--force`` the
    later run waits for the earlier one and then replaces its whole set.
 3. **Write temporaries.** ``outs.path(final)`` names a temporary ``.NAME.<pid>.<random>.tmp.SUFFIX``
    in the final folder (same file system, so the rename is atomic; the final suffix is kept
@@ -21,7 +21,7 @@ Every command that writes results goes through :class:`OutputSet`:
    listing (temporary -> final) and the declared products this run does not write (to be
    removed) is written, fsync'd and renamed into place — the commit point; then the renames,
    a directory fsync and the journal's removal. Catchable signals are held back during this
-   short section (:func:`~gnss_io.cli_support.deferred_signals`).
+   short section (:func:`~plumbing.cli_support.deferred_signals`).
 
 Why a journal and not a swap of folders: an output folder may hold the user's own files
 (``--out .``, a ``--save`` next to other recordings), and Linux renames a folder over a
@@ -60,15 +60,13 @@ from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
-import pymap3d
 from numpy.typing import NDArray
 
-from gnss_io.cli_support import deferred_signals
-from gnss_io.errors import InputError, OutputBusyError, OutputExistsError, OutputWriteError
-from gnss_io.types import gps_week_tow
+from plumbing.cli_support import deferred_signals
+from plumbing.errors import InputError, OutputBusyError, OutputExistsError, OutputWriteError
 
 __all__ = ["OutputSet", "recover_folder", "is_temporary", "TEMP_PATTERN", "JOURNAL_PATTERN", "STAGE_PATTERN",
-           "write_trajectory_csv", "write_columns_csv", "write_json"]
+           "write_columns_csv", "write_json"]
 
 #: Temporaries: ``.NAME.<pid>.<random>.tmp[.SUFFIX]`` (group 1: the final file's name).
 TEMP_PATTERN = re.compile(r"^\.(.+)\.(\d+)\.([0-9a-f]{12})\.tmp(\.[^.]+)?$")
@@ -283,7 +281,7 @@ class OutputSet:
     Parameters
     ----------
     force : replace existing products (as a whole set); without it an existing product or a
-        concurrent writer is an :class:`~gnss_io.errors.OutputExistsError`.
+        concurrent writer is an :class:`~plumbing.errors.OutputExistsError`.
 
     Examples
     --------
@@ -566,16 +564,6 @@ class OutputSet:
                 d.rmdir()
         self._created.clear()
 
-
-
-def write_trajectory_csv(path: Path, t_gps_s: NDArray, p_ecef_m: NDArray, *, extra: Mapping[str, NDArray] | None = None) -> None:
-    """``gps_week,gps_tow_s,lat_deg,lon_deg,h_m,x_ecef_m,y_ecef_m,z_ecef_m[,extra...]``; NaN rows kept empty."""
-    week, tow = gps_week_tow(t_gps_s)
-    lat, lon, h = pymap3d.ecef2geodetic(p_ecef_m[:, 0], p_ecef_m[:, 1], p_ecef_m[:, 2])
-    cols: dict[str, NDArray] = {"gps_week": week, "gps_tow_s": tow, "lat_deg": lat, "lon_deg": lon, "h_m": h,
-                                "x_ecef_m": p_ecef_m[:, 0], "y_ecef_m": p_ecef_m[:, 1], "z_ecef_m": p_ecef_m[:, 2]}
-    cols.update(extra or {})
-    write_columns_csv(path, cols)
 
 
 def write_columns_csv(path: Path, columns: Mapping[str, NDArray]) -> None:

@@ -2,10 +2,10 @@
 
 Entry points call :func:`install_signal_handlers` as the first statement of ``main`` (before
 any heavy import, so a Ctrl-C while numpy or GTSAM load is handled too), then :func:`run_cli`
-with a function that does the work; a domain error (:class:`~gnss_io.errors.FgoError`)
+with a function that does the work; a domain error (:class:`~plumbing.errors.FgoError`)
 becomes ``fgo-xxx: error: <message>`` and exit code 1, SIGINT/SIGTERM become
 ``fgo-xxx: interrupted`` and exit code 130/143 (temporaries removed on the way out by the
-product writers, :mod:`gnss_io.products`), anything unexpected becomes one line and exit
+product writers, :mod:`plumbing.products`), anything unexpected becomes one line and exit
 code 2 (``--debug`` shows the traceback).
 
 This module imports only the standard library: it runs before everything else.
@@ -20,7 +20,7 @@ import sys
 import threading
 from typing import Callable, Iterator
 
-from gnss_io.errors import FgoError, InputError, Interrupted
+from plumbing.errors import FgoError, InputError, Interrupted
 
 __all__ = ["run_cli", "install_signal_handlers", "deferred_signals", "parse_triplet", "parse_value"]
 
@@ -66,7 +66,7 @@ def install_signal_handlers(prog: str) -> None:
 
     Call as the first statement of an entry point's ``main`` (only the standard library is
     imported by then). Outside :func:`run_cli` the process exits at once; inside, the first
-    signal raises :class:`~gnss_io.errors.Interrupted` where the work is, so context
+    signal raises :class:`~plumbing.errors.Interrupted` where the work is, so context
     managers remove their temporaries before ``run_cli`` prints the line.
     """
     _SignalState.prog = prog
@@ -99,7 +99,7 @@ def deferred_signals() -> Iterator[None]:
     The product writers rename a finished set into place inside this block: a signal that
     arrives meanwhile is delivered (to whatever handler was installed before) right after,
     so a set is never left half renamed by a catchable signal. Only SIGKILL can cut the
-    section; the journal in :mod:`gnss_io.products` repairs that. A no-op outside the main
+    section; the journal in :mod:`plumbing.products` repairs that. A no-op outside the main
     thread (Python runs signal handlers only there).
     """
     if threading.current_thread() is not threading.main_thread():
