@@ -31,7 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gnss_io.convert import SideInputs, from_rinex, from_smartloc  # noqa: E402
 from gnss_io.corrections import geometric_range_m  # noqa: E402
 from gnss_io.orbits import EphemerisTable  # noqa: E402
-from gnss_io.sim.scenario import LocalFrame, SimConfig, simulate  # noqa: E402
+from gnss_io.frames import EnuFrame  # noqa: E402
+from gnss_io.sim.scenario import SimConfig, simulate  # noqa: E402
 from gnss_io.spp import SppConfig, solve_spp  # noqa: E402
 from gnss_io.types import gps_seconds  # noqa: E402
 
@@ -85,7 +86,7 @@ def simulated(preset: str, seeds: int):
                         start_gps_s=float(gps_seconds(1900, T0_TOW)))
         res = simulate(cfg)
         log = res.log
-        frame = LocalFrame.at(tuple(json.loads(log.info.extra["origin_lla"])))
+        frame = EnuFrame.from_lla(tuple(json.loads(log.info.extra["origin_lla"])))
         lever = np.array(log.info.mounting.lever_body_m)
         R = res.trajectory.R_nav_body(np.arange(0, len(res.trajectory), 20))
         ant = log.truth.p_ecef_m + frame.vec_to_ecef(R @ lever)

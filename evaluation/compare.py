@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fgo.run import RunResult, align_labels, run_fgo
-from fgo.smoother import FgoConfig
+from fgo.config import FgoConfig
 from fgo.summary import (DIVERGENCE_MIN_DURATION_S, DIVERGENCE_THRESHOLD_M, OUTPUT_FILES, divergence, run_errors_m,
                          summarize, write_outputs)
 from gate.base import available_gates, is_known_gate, make_gate

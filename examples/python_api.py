@@ -19,7 +19,7 @@ from pathlib import Path
 
 from gnss_io.metrics import error_stats_m
 from fgo.run import run_fgo
-from fgo.smoother import FgoConfig
+from fgo.config import FgoConfig
 from fgo.summary import run_errors_m, summarize
 from gate.base import make_gate
 from plumbing.errors import FgoError

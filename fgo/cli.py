@@ -68,7 +68,7 @@ class RunConfig:
     @staticmethod
     def from_args(args: argparse.Namespace) -> "RunConfig":
         from fgo.noise import ObservationNoise, RobustKernel, Weighting
-        from fgo.smoother import FgoConfig, SmootherConfig, SolverKind
+        from fgo.config import FgoConfig, SmootherConfig, SolverKind
 
         if args.lag <= 0:
             raise InputError(f"--lag: must be positive, got {args.lag}")

@@ -5,8 +5,9 @@ GTSAM has no vectorised constructor, so building an epoch's factors is one const
 per observation; all arithmetic feeding them (sigmas, wavelengths, time intervals) is done
 on whole arrays beforehand.
 
-Frames: the navigation frame is ENU at an origin (the first single-point fix); poses are
-``T_nav_body`` with body = IMU, forward-left-up; ``ecef_T_nav`` maps navigation to ECEF.
+Frames: the navigation frame is ENU at an origin (the first single-point fix,
+:class:`gnss_io.frames.EnuFrame`); poses are ``T_nav_body`` with body = IMU, forward-left-up;
+``ecef_T_nav`` (:func:`ecef_T_nav_pose`) maps navigation to ECEF.
 Units: GTSAM's GNSS factors take receiver clock biases in **seconds** and Doppler in Hz
 (range rate = −λ·D); clock states are therefore in seconds and drift in s/s.
 """
@@ -18,15 +19,16 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-import pymap3d
 from numpy.typing import NDArray
 
 from fgo.keys import ZERO_BIAS_KEY, ZERO_CLOCK_KEY, EpochKeys
 from fgo.noise import ClockNoise, ImuNoise, MotionNoise, ObservationNoise, observation_models
+from gnss_io.frames import EnuFrame
+from gnss_io.interpolation import interp_rows
 from gnss_io.types import OdometrySamples
 
 __all__ = [
-    "NavFrame",
+    "ecef_T_nav_pose",
     "add_pseudorange_factors",
     "add_doppler_factors",
     "zero_clock_prior",
@@ -48,54 +50,23 @@ logger = logging.getLogger(__name__)
 _UP = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
 
 
-@dataclass(frozen=True)
-class NavFrame:
-    """ENU navigation frame at ``origin_ecef_m`` (geodetic ``lat0_rad``, ``lon0_rad``, ``h0_m``)."""
-
-    origin_ecef_m: NDArray[np.float64]
-    lat0_rad: float
-    lon0_rad: float
-    h0_m: float
-    R_ecef_nav: NDArray[np.float64]
-    ecef_T_nav: gtsam.Pose3  # the same transform as a GTSAM pose (what the GNSS factors take)
-
-    @staticmethod
-    def at(origin_ecef_m: NDArray) -> "NavFrame":
-        o = np.asarray(origin_ecef_m, dtype=np.float64).reshape(3)
-        lat, lon, h = pymap3d.ecef2geodetic(o[0], o[1], o[2], deg=False)
-        sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
-        # Columns: east, north, up unit vectors in ECEF.
-        R = np.array([[-so, -sl * co, cl * co],
-                      [co, -sl * so, cl * so],
-                      [0.0, cl, sl]])
-        return NavFrame(o, float(lat), float(lon), float(h), R, gtsam.Pose3(gtsam.Rot3(R), o))
-
-    def to_ecef(self, p_nav_m: NDArray) -> NDArray[np.float64]:
-        """(N, 3) or (3,) navigation-frame points -> ECEF, m."""
-        return np.asarray(p_nav_m) @ self.R_ecef_nav.T + self.origin_ecef_m
-
-    def to_nav(self, p_ecef_m: NDArray) -> NDArray[np.float64]:
-        """(N, 3) or (3,) ECEF points -> navigation frame, m."""
-        return (np.asarray(p_ecef_m) - self.origin_ecef_m) @ self.R_ecef_nav
-
-    def vec_to_ecef(self, v_nav: NDArray) -> NDArray[np.float64]:
-        return np.asarray(v_nav) @ self.R_ecef_nav.T
-
-    def vec_to_nav(self, v_ecef: NDArray) -> NDArray[np.float64]:
-        return np.asarray(v_ecef) @ self.R_ecef_nav
+def ecef_T_nav_pose(frame: EnuFrame) -> gtsam.Pose3:
+    """The navigation frame as the GTSAM pose ``ecef_T_nav`` (what the GNSS factors take)."""
+    return gtsam.Pose3(gtsam.Rot3(frame.R_ecef_nav), frame.origin_ecef_m)
 
 
 # --------------------------------------------------------------------------- GNSS factors
 
 def add_pseudorange_factors(graph: gtsam.NonlinearFactorGraph, pose_key: int, clock_keys: list[int],
                             pr_corrected_m: NDArray, sat_p_ecef_m: NDArray, sigma_m: NDArray,
-                            lever_body_m: NDArray, frame: NavFrame, noise: ObservationNoise) -> None:
+                            lever_body_m: NDArray, ecef_T_nav: gtsam.Pose3, noise: ObservationNoise) -> None:
     """One ``PseudorangeFactorArm`` per row.
 
     ``pr_corrected_m`` (n,) already holds + c·dt_sat − iono − tropo, so the factors get a
     satellite clock of 0; ``clock_keys`` (n,) names each row's receiver clock (seconds).
+    ``ecef_T_nav``: the navigation frame (:func:`ecef_T_nav_pose`).
     """
-    T = frame.ecef_T_nav
+    T = ecef_T_nav
     lever = np.asarray(lever_body_m, dtype=np.float64)
     models = observation_models(sigma_m, noise)
     for key, rho, sat, model in zip(clock_keys, pr_corrected_m.tolist(), sat_p_ecef_m, models):
@@ -105,7 +76,7 @@ def add_pseudorange_factors(graph: gtsam.NonlinearFactorGraph, pose_key: int, cl
 def add_doppler_factors(graph: gtsam.NonlinearFactorGraph, keys: EpochKeys, doppler_hz: NDArray,
                         wavelength_m: NDArray, sat_p_ecef_m: NDArray, sat_v_ecef_mps: NDArray,
                         sat_clk_drift_sps: NDArray, rx_nominal_ecef_m: NDArray, lever_body_m: NDArray,
-                        omega_body_radps: NDArray, sigma_mps: NDArray, frame: NavFrame,
+                        omega_body_radps: NDArray, sigma_mps: NDArray, ecef_T_nav: gtsam.Pose3,
                         noise: ObservationNoise) -> None:
     """One ``DopplerFactorArm`` per row (range-rate error in m/s, sigma ``sigma_mps``).
 
@@ -116,9 +87,9 @@ def add_doppler_factors(graph: gtsam.NonlinearFactorGraph, keys: EpochKeys, dopp
     bias states instead would be tied with weights (c/(Δt·σ))² ≈ 4e21 s⁻² at 10 Hz; chains of
     such differences lose the absolute clock to rounding, and GTSAM reported indeterminate
     systems.) The line of sight is taken from ``rx_nominal_ecef_m`` (the predicted antenna
-    position).
+    position). ``ecef_T_nav``: the navigation frame (:func:`ecef_T_nav_pose`).
     """
-    T = frame.ecef_T_nav
+    T = ecef_T_nav
     lever = np.asarray(lever_body_m, dtype=np.float64)
     rx = np.asarray(rx_nominal_ecef_m, dtype=np.float64)
     omega = np.asarray(omega_body_radps, dtype=np.float64)
@@ -226,11 +197,7 @@ def preintegrate_imu(pim: gtsam.PreintegratedCombinedMeasurements, t_imu_s: NDAr
         return pim
     mid = 0.5 * (cuts[1:] + cuts[:-1])
     dt = np.diff(cuts).tolist()
-    n = t_imu_s.shape[0]
-    j = np.clip(np.searchsorted(t_imu_s, mid), 1, n - 1)
-    t_lo, t_hi = t_imu_s[j - 1], t_imu_s[j]
-    frac = np.clip((mid - t_lo) / np.where(t_hi > t_lo, t_hi - t_lo, 1.0), 0.0, 1.0)[:, None]
-    m = fw_imu[j - 1] + frac * (fw_imu[j] - fw_imu[j - 1])
+    m = interp_rows(t_imu_s, fw_imu, mid)
     for row, dti in zip(m, dt):
         pim.integrateMeasurement(row[:3], row[3:], dti)
     return pim
@@ -264,9 +231,9 @@ class ImuGrid:
         cuts = np.union1d(t_imu_s, t_epochs_s)
         mid = 0.5 * (cuts[1:] + cuts[:-1])
         t_ep = np.asarray(t_epochs_s, dtype=np.float64)
-        fw_mid = _interp_rows(t_imu_s, fw_imu, mid)
+        fw_mid = interp_rows(t_imu_s, fw_imu, mid)
         dt = np.diff(cuts)
-        return ImuGrid(cuts, fw_mid, dt, t_imu_s, fw_imu, t_ep, _interp_rows(t_imu_s, fw_imu, t_ep),
+        return ImuGrid(cuts, fw_mid, dt, t_imu_s, fw_imu, t_ep, interp_rows(t_imu_s, fw_imu, t_ep),
                        list(np.ascontiguousarray(fw_mid[:, :3])), list(np.ascontiguousarray(fw_mid[:, 3:])),
                        dt.tolist())
 
@@ -291,18 +258,7 @@ class ImuGrid:
         i = int(np.searchsorted(self.t_epochs_s, t_s))
         if i < self.t_epochs_s.shape[0] and self.t_epochs_s[i] == t_s:
             return self.fw_epochs[i]
-        return _interp_rows(self.t_imu_s, self.fw_imu, np.array([t_s]))[0]
-
-
-def _interp_rows(t: NDArray, values: NDArray, tq: NDArray) -> NDArray[np.float64]:
-    """Row-wise linear interpolation of ``values`` (N, k) sampled at ``t`` (N,) at times ``tq``; clamped."""
-    n = t.shape[0]
-    if n == 1:
-        return np.repeat(values[:1], tq.shape[0], axis=0)
-    j = np.clip(np.searchsorted(t, tq), 1, n - 1)
-    t_lo, t_hi = t[j - 1], t[j]
-    frac = np.clip((tq - t_lo) / np.where(t_hi > t_lo, t_hi - t_lo, 1.0), 0.0, 1.0)[:, None]
-    return values[j - 1] + frac * (values[j] - values[j - 1])
+        return interp_rows(self.t_imu_s, self.fw_imu, np.array([t_s]))[0]
 
 
 def level_attitude_rad(f_body_mps2: NDArray) -> tuple[float, float]:

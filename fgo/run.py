@@ -28,7 +28,9 @@ import pymap3d
 from numpy.typing import NDArray
 
 from fgo.noise import Weighting, doppler_sigma_mps, pseudorange_sigma_m
-from fgo.smoother import EpochObservations, EpochState, FgoConfig, FgoEstimator
+from fgo.config import FgoConfig
+from fgo.engines import EpochState
+from fgo.smoother import EpochObservations, FgoEstimator
 from gate.base import GateEpoch, ObservationGate, PredictedState, PredictionSource, check_decision
 from gnss_io.corrections import elevation_azimuth_rad, geometric_range_m, klobuchar_delay_m, saastamoinen_delay_m
 from plumbing.errors import InputError

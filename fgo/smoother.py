@@ -1,13 +1,9 @@
-"""The smoother: GTSAM fixed-lag (incremental) or full batch, and the epoch-by-epoch graph builder.
+"""The estimator: the factor graph built epoch by epoch, on one of the engines of :mod:`fgo.engines`.
 
-:class:`FixedLagEngine` is a fixed-lag smoother on ``ISAM2`` (see its docstring for why not
-``IncrementalFixedLagSmoother``): epochs older than ``lag_s`` are marginalised as Bayes-tree
-leaves, in chunks of ``marginalize_every_s`` (the window holds between ``lag_s`` and
-``lag_s + marginalize_every_s`` seconds).
-
-- Relinearisation thresholds are per state type: pseudorange and Doppler factors are linear
-  in the clocks and nearly linear in position (a 10 m error changes a range's linearisation
-  by < 1e-5 m), so only attitude (which the IMU factors are sensitive to) is relinearised often.
+:class:`FgoEstimator` builds the graph: priors at the start, then per epoch the motion
+factor (``CombinedImuFactor`` with an IMU, else a constant-velocity ``ImuFactor`` and, with
+wheel odometry, a relative-pose factor), the clock model, and the kept pseudoranges and
+Dopplers (:class:`EpochObservations`). See docs/fgo.md for the states and models.
 
 The smoother is updated every ``update_every_s`` (default 1 s) with the epochs collected
 since the last update; in between, epochs are predicted by the motion model (that is what
@@ -15,34 +11,33 @@ the gate sees, and the initial value of their states). Each epoch's estimate is 
 twice: ``online`` (what was known at its own time: its update, or its prediction inside an
 update batch) and ``smoothed`` (just before it leaves the window, having seen ``lag_s`` seconds
 of the future). With ``SolverKind.BATCH`` every factor is also kept and the whole graph is
-solved once more at the end by Levenberg-Marquardt (the offline optimum).
-
-:class:`FgoEstimator` builds the graph: priors at the start, then per epoch the motion
-factor (``CombinedImuFactor`` with an IMU, else a constant-velocity ``ImuFactor`` and, with
-wheel odometry, a relative-pose factor), the clock model, and the kept pseudoranges and
-Dopplers. See docs/fgo.md for the states and models.
+solved once more at the end by Levenberg-Marquardt (the offline optimum). A GTSAM failure
+(:class:`~fgo.engines.SmootherFailure`) ends the segment; the estimator starts a new one
+(:class:`SegmentStart`).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field, fields
-from enum import Enum
+from dataclasses import dataclass, fields
+from enum import StrEnum
 
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
+from epochs.types import PredictedState, PredictionSource
+from fgo.config import FgoConfig, SolverKind
+from fgo.engines import EpochState, FixedLagEngine, IflEngine, SmootherFailure
 from fgo.factors import (
-    zero_clock_prior,
     ImuGrid,
-    NavFrame,
     add_doppler_factors,
     add_pseudorange_factors,
     clock_dynamics_factors,
     constant_velocity_factor,
     cv_params,
+    ecef_T_nav_pose,
     imu_params,
     level_attitude_rad,
     level_factor,
@@ -50,160 +45,27 @@ from fgo.factors import (
     odometry_factor,
     odometry_increment,
     preintegrate_imu,
+    zero_clock_prior,
 )
-from fgo.keys import CLOCK_SYMBOLS, STATE_SYMBOLS, ZERO_BIAS_KEY, ZERO_CLOCK_KEY, EpochKeys
-from fgo.noise import ClockNoise, ImuNoise, MotionNoise, ObservationNoise
-from epochs.types import PredictedState, PredictionSource
+from fgo.keys import ZERO_BIAS_KEY, ZERO_CLOCK_KEY, EpochKeys
 from gnss_io.corrections import geometric_range_m
-from plumbing.errors import FgoError
+from gnss_io.frames import EnuFrame
 from gnss_io.types import SPEED_OF_LIGHT_MPS, ImuSamples, OdometrySamples
+from plumbing.errors import FgoError
 
-__all__ = [
-    "SolverKind",
-    "SmootherConfig",
-    "FgoConfig",
-    "EpochState",
-    "EpochObservations",
-    "FixedLagEngine",
-    "IflEngine",
-    "FgoEstimator",
-    "SmootherFailure",
-]
+__all__ = ["SegmentStart", "EpochObservations", "FgoEstimator"]
 
 logger = logging.getLogger(__name__)
 
 C = SPEED_OF_LIGHT_MPS
 
 
-class SolverKind(Enum):
-    INCREMENTAL = "incremental"  # fixed-lag smoother on ISAM2 (FixedLagEngine), online
-    IFL = "ifl"                  # gtsam.IncrementalFixedLagSmoother (same model; slower, see FixedLagEngine)
-    BATCH = "batch"              # the incremental forward pass, then Levenberg-Marquardt over the whole graph
+class SegmentStart(StrEnum):
+    """Why a smoother segment began at an epoch (:attr:`FgoEstimator.segment_starts`)."""
 
-
-class SmootherFailure(FgoError):
-    """GTSAM could not solve the graph (e.g. an indeterminate system); the run resets."""
-
-
-def _gtsam_message(err: Exception) -> str:
-    """GTSAM's exception text without its multi-line explanation: the first sentence."""
-    text = " ".join(str(err).split())
-    return text.split(" Thrown when")[0][:160]
-
-
-@dataclass(frozen=True)
-class SmootherConfig:
-    """Solver settings.
-
-    lag_s : fixed-lag window, s. marginalize_every_s : time-stamp chunk (see module doc).
-    relinearize_* : thresholds on the state update that trigger relinearisation
-    (rad, m, m/s, m/s² and rad/s for the bias). relinearize_skip : updates between checks.
-    wildfire_threshold : ISAM2 back-substitution threshold.
-    factorization : ``"QR"`` (default) or ``"CHOLESKY"``. GTSAM's GNSS factors take clocks in
-    seconds, so clock states carry ~1e17 times the information of positions; Cholesky on
-    the normal equations squares that conditioning and now and then reports an
-    "indeterminate" system in urban data (measured: 1-6 restarts per 2-minute deep-urban run);
-    QR on the Jacobians does not, for ~6 % more time.
-    update_every_s : collect epochs and update the smoother once per this interval (0: every
-    epoch). Epochs in between are predicted by the motion model (what the gate sees) and get
-    their estimates at the next update; trades output latency for speed.
-    batch_max_iterations : Levenberg-Marquardt iterations for ``SolverKind.BATCH``.
-    """
-
-    lag_s: float = 5.0
-    solver: SolverKind = SolverKind.INCREMENTAL
-    marginalize_every_s: float = 1.0
-    relinearize_rotation_rad: float = 0.005
-    relinearize_position_m: float = 10.0
-    relinearize_velocity_mps: float = 1.0
-    relinearize_accel_bias_mps2: float = 0.05
-    relinearize_gyro_bias_radps: float = 0.002
-    relinearize_skip: int = 5
-    wildfire_threshold: float = 0.001
-    factorization: str = "QR"
-    update_every_s: float = 1.0
-    batch_max_iterations: int = 100
-
-
-@dataclass(frozen=True)
-class FgoConfig:
-    """Everything the estimator needs besides the data.
-
-    use_imu / use_odometry / use_doppler : switch sensors off even when the log has them.
-    gate_doppler : an observation the gate excludes loses its Doppler factor too.
-    init_* : prior sigmas of the first state (position per axis, m; velocity, m/s; yaw and
-    roll/pitch, rad). align_speed_mps : with an IMU the smoother starts once the single-point
-    speed reaches this (yaw from the velocity direction), or after ``max_static_wait_s`` at
-    rest (yaw then unknown). level_sigma_rad : without IMU the body is kept level this tightly.
-    max_prediction_s : an epoch without any GNSS factor is carried by the motion model alone;
-    once no GNSS factor has been added for longer than this the smoother stops, and restarts
-    from the next single-point fix (a MEMS IMU's prediction error grows as ½·b·t², ~20 m
-    after 30 s with a 0.05 m/s² bias; the constant-velocity model's similarly with a turn).
-    divergence_restart_m, divergence_restart_s : when the prediction stays farther than this
-    (horizontally) from every single-point fix for longer than this, the smoother has left the
-    data (e.g. a gate that keeps a consistent set of reflections and rejects the direct
-    signals relative to a drifted prediction) and restarts from the fix. 200 m is 3× the
-    worst single-point error on the Berlin drive (67.7 m): a smoother that far from every fix
-    for 10 s is not following the receiver.
-    static : the receiver does not move (a survey point, a reference station): every epoch
-    gets a zero-velocity prior (``static_velocity_sigma_mps``) and a pose tie to the previous
-    epoch (``static_position_sigma_m`` per √s, rotation likewise in rad), so the estimate
-    averages the whole past instead of following each epoch's errors with the
-    constant-velocity model's 2 m/s²/√Hz. With an IMU the smoother then starts at the first fix.
-    """
-
-    smoother: SmootherConfig = field(default_factory=SmootherConfig)
-    obs: ObservationNoise = field(default_factory=ObservationNoise)
-    imu: ImuNoise = field(default_factory=ImuNoise)
-    clock: ClockNoise = field(default_factory=ClockNoise)
-    motion: MotionNoise = field(default_factory=MotionNoise)
-    use_imu: bool = True
-    use_odometry: bool = True
-    use_doppler: bool = True
-    gate_doppler: bool = True
-    init_position_sigma_m: float = 10.0
-    init_velocity_sigma_mps: float = 0.5
-    init_velocity_unknown_sigma_mps: float = 5.0
-    init_yaw_sigma_rad: float = 0.2
-    init_tilt_sigma_rad: float = 0.05
-    align_speed_mps: float = 1.0
-    max_static_wait_s: float = 30.0
-    level_sigma_rad: float = 0.05
-    max_prediction_s: float = 30.0
-    divergence_restart_m: float = 200.0
-    divergence_restart_s: float = 10.0
-    static: bool = False
-    static_velocity_sigma_mps: float = 0.01
-    static_position_sigma_m: float = 0.01
-
-
-@dataclass(frozen=True)
-class EpochState:
-    """Estimated (or predicted) state of one epoch, navigation frame.
-
-    pose : ``T_nav_body``. v_nav_mps : (3,) body velocity. bias : IMU bias or None.
-    clk_s : (S,) receiver clock per constellation, s. drift_sps : clock drift, s/s.
-    """
-
-    t_gps_s: float
-    pose: gtsam.Pose3
-    v_nav_mps: NDArray[np.float64]
-    bias: gtsam.imuBias.ConstantBias | None
-    clk_s: NDArray[np.float64]
-    drift_sps: float
-
-
-def _read_state(estimator, keys, t_gps_s: float, with_bias: bool, systems) -> EpochState:
-    """One epoch's estimate from a GTSAM smoother (ISAM2 or IncrementalFixedLagSmoother: both
-    have the ``calculateEstimate<Type>`` accessors)."""
-    return EpochState(
-        t_gps_s=t_gps_s,
-        pose=estimator.calculateEstimatePose3(keys.pose),
-        v_nav_mps=np.asarray(estimator.calculateEstimateVector(keys.velocity), dtype=np.float64),
-        bias=estimator.calculateEstimateConstantBias(keys.bias) if with_bias else None,
-        clk_s=np.array([estimator.calculateEstimateDouble(keys.clock(s)) for s in systems]),
-        drift_sps=float(estimator.calculateEstimateDouble(keys.drift)),
-    )
+    START = "start"      # the run's first start, from a single-point fix
+    RESET = "reset"      # GTSAM failed: started again from the prediction
+    RESTART = "restart"  # after an outage or a divergence, from a fix
 
 
 @dataclass(frozen=True)
@@ -263,210 +125,6 @@ class EpochObservations:
             else getattr(self, f.name)[pr_ok if f.name in pr_names else d_ok] for f in fields(self)})
 
 
-# --------------------------------------------------------------------------- engine
-
-class FixedLagEngine:
-    """A fixed-lag smoother on ``gtsam.ISAM2``, plus the batch copy of the graph.
-
-    Epochs older than ``lag_s`` are marginalised with ``ISAM2.marginalizeLeaves`` in whole
-    chunks of ``marginalize_every_s``. ISAM2 orders the variables of new factors last and the
-    constraint groups of :meth:`_groups` keep older chunks below newer ones, so in this
-    chain-structured graph the oldest chunk is a set of Bayes-tree leaves and marginalising it
-    touches only its cliques (~0.5 ms).
-    ``gtsam.IncrementalFixedLagSmoother`` does the same job but constrains the ordering of
-    *every* key at each marginalisation, which pushes the newest states away from the root:
-    the next updates then re-eliminate the whole window (measured 20-40 ms per update at
-    10 Hz with four constellations, instead of < 1 ms).
-    """
-
-    def __init__(self, config: SmootherConfig, systems: tuple[str, ...]):
-        self.config = config
-        self.systems = systems
-        self._isam = gtsam.ISAM2(self._make_params(config, systems))
-        self._window: dict[int, tuple[float, list[int]]] = {}  # epoch k -> (t, keys) still in the smoother
-        self._latest_t = -math.inf
-        self._t0: float | None = None
-        self._chunk_of: dict[float, int] = {}
-        self._updates = 0
-        self.persistent_keys: list[int] = []
-        self.keep_batch = config.solver is SolverKind.BATCH
-        self.batch_graph = gtsam.NonlinearFactorGraph()
-        self.batch_values = gtsam.Values()
-
-    @staticmethod
-    def _make_params(c: SmootherConfig, systems: tuple[str, ...]) -> gtsam.ISAM2Params:
-        p = gtsam.ISAM2Params()
-        th = gtsam.ISAM2ThresholdMap()
-        th.insert((STATE_SYMBOLS["pose"], np.array([c.relinearize_rotation_rad] * 3 + [c.relinearize_position_m] * 3)))
-        th.insert((STATE_SYMBOLS["velocity"], np.full(3, c.relinearize_velocity_mps)))
-        th.insert((STATE_SYMBOLS["bias"], np.array([c.relinearize_accel_bias_mps2] * 3 + [c.relinearize_gyro_bias_radps] * 3)))
-        th.insert(("z", np.full(6, 1.0)))
-        th.insert((STATE_SYMBOLS["zero_clock"], np.array([1.0])))
-        # Clock states enter linearly (seconds): never worth relinearising.
-        th.insert((STATE_SYMBOLS["drift"], np.array([1.0])))
-        for s in CLOCK_SYMBOLS.values():
-            th.insert((s, np.array([1.0])))
-        p.setRelinearizeThreshold(th)
-        p.relinearizeSkip = c.relinearize_skip
-        p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(c.wildfire_threshold))
-        p.setFactorization(c.factorization)
-        return p
-
-    def dropped_by_update(self, t_gps_s: float) -> list[int]:
-        """Epochs the next :meth:`update` removes by itself (none here; see :class:`IflEngine`)."""
-        return []
-
-    def _chunk(self, t_gps_s: float) -> int:
-        # Memoised per time: every update asks again for each epoch of the window (~60).
-        c = self._chunk_of.get(t_gps_s)
-        if c is None:
-            if self._t0 is None:
-                self._t0 = t_gps_s
-            c = int(math.floor((t_gps_s - self._t0) / self.config.marginalize_every_s + 1e-9))
-            if len(self._chunk_of) > 100_000:
-                self._chunk_of.clear()
-            self._chunk_of[t_gps_s] = c
-        return c
-
-    def leaving(self, t_gps_s: float) -> list[int]:
-        """Epochs to marginalise once the smoother has reached ``t_gps_s``: whole chunks of
-        ``marginalize_every_s`` that ended more than ``lag_s`` ago."""
-        if not self._window:
-            return []
-        latest = max(t_gps_s, self._latest_t)
-        limit = self._chunk(latest - self.config.lag_s)  # chunks before this one have ended
-        return sorted(k for k, (t, _) in self._window.items() if self._chunk(t) < limit)
-
-    def update(self, epochs: list[tuple[int, float, list[int]]], graph: gtsam.NonlinearFactorGraph,
-               values: gtsam.Values) -> None:
-        """Add the factors and new states of ``epochs`` ((k, t, new keys), time order) in one update.
-
-        Constraint groups keep the oldest chunks at the leaves of the Bayes tree (see
-        :meth:`_groups`).
-        """
-        t_gps_s = epochs[-1][1]
-        for k, t, keys in epochs:
-            self._window[k] = (t, keys)
-        self._latest_t = max(self._latest_t, t_gps_s)
-        self._updates += 1
-        groups = self._groups(newest=[k for k, _t, _keys in epochs])
-        try:
-            self._isam.update(graph, values, [], groups)
-        except (RuntimeError, ValueError, IndexError) as err:
-            raise SmootherFailure(f"GTSAM update at t = {t_gps_s:.3f} failed: {_gtsam_message(err)}") from None
-        self._latest_t = max(self._latest_t, t_gps_s)
-        if self.keep_batch:
-            self.batch_graph.push_back(graph)
-            self.batch_values.insert(values)
-
-    def _groups(self, newest: list[int]) -> gtsam.KeyGroupMap:
-        """Elimination constraint groups that keep older marginalisation chunks first.
-
-        ``marginalizeLeaves`` removes a marginalised clique together with its whole subtree:
-        a kept state eliminated before a marginalised one it is connected to hangs below it
-        and is silently dropped (the next marginalisation then segfaults). Chunks are
-        marginalised whole, so every re-elimination orders keys by chunk: each key's group is
-        its chunk index relative to the oldest chunk in the window (the newest epochs have the
-        highest; an update batch may span two chunks), the persistent keys come last. Within a
-        chunk CCOLAMD is free. CCOLAMD needs every group id below the number of variables it
-        orders (else it fails, or worse), so the ids are capped by the number of keys this
-        update surely re-eliminates (the newest epochs and the one before).
-        """
-        first_new = min(newest)
-        c0 = min(self._chunk(t) for t, _ in self._window.values())
-        top = self._chunk(self._latest_t) - c0 + 1
-        sure = sum(len(self._window[k][1]) for k in newest)
-        if first_new - 1 in self._window:
-            sure += len(self._window[first_new - 1][1])
-        shift = max(top - (sure - 1), 0)
-        groups = gtsam.KeyGroupMap()
-        for _k, (t, keys) in self._window.items():
-            g = max(self._chunk(t) - c0 - shift, 0)
-            for key in keys:
-                groups.insert2(key, g)
-        for key in self.persistent_keys:
-            groups.insert2(key, top - shift)
-        return groups
-
-    def marginalize(self, epochs: list[int]) -> None:
-        """Marginalise the states of ``epochs`` (the oldest of the window)."""
-        if not epochs:
-            return
-        leaf_keys = gtsam.KeyList()
-        for k in epochs:
-            for key in self._window[k][1]:
-                leaf_keys.push_back(key)
-        try:
-            self._isam.marginalizeLeaves(leaf_keys)
-        except (RuntimeError, ValueError, IndexError) as err:
-            raise SmootherFailure(f"marginalising {len(epochs)} epochs failed: {_gtsam_message(err)}") from None
-        for k in epochs:
-            del self._window[k]
-
-    def in_window(self) -> list[int]:
-        return sorted(self._window)
-
-    # Estimates -------------------------------------------------------------------------
-    def state(self, keys: EpochKeys, t_gps_s: float, with_bias: bool) -> EpochState:
-        try:
-            return _read_state(self._isam, keys, t_gps_s, with_bias, self.systems)
-        except (RuntimeError, IndexError, ValueError) as err:
-            raise SmootherFailure(f"reading epoch {keys.k} from the smoother failed: {_gtsam_message(err)}") from None
-
-    def solve_batch(self, initial: gtsam.Values) -> gtsam.Values:
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self.config.batch_max_iterations)
-        try:
-            return gtsam.LevenbergMarquardtOptimizer(self.batch_graph, initial, params).optimize()
-        except (RuntimeError, ValueError, IndexError) as err:
-            raise SmootherFailure(f"batch optimisation failed: {_gtsam_message(err)}") from None
-
-
-class IflEngine(FixedLagEngine):
-    """The same interface on ``gtsam.IncrementalFixedLagSmoother`` (``SolverKind.IFL``).
-
-    Keys are stamped with their epoch time; the smoother drops keys older than ``lag_s``
-    inside ``update`` (every epoch), so :meth:`dropped_by_update` names them beforehand.
-    """
-
-    def __init__(self, config: SmootherConfig, systems: tuple[str, ...]):
-        super().__init__(config, systems)
-        self._ifl = gtsam.IncrementalFixedLagSmoother(config.lag_s, self._make_params(config, systems))
-        self._isam = None
-
-    def dropped_by_update(self, t_gps_s: float) -> list[int]:
-        cutoff = max(t_gps_s, self._latest_t) - self.config.lag_s
-        return sorted(k for k, (t, _) in self._window.items() if t < cutoff)
-
-    def leaving(self, t_gps_s: float) -> list[int]:
-        return []
-
-    def update(self, epochs, graph, values) -> None:
-        t_gps_s = epochs[-1][1]
-        stamps = {key: t for _k, t, keys in epochs for key in keys}
-        for key in self.persistent_keys:
-            stamps[key] = t_gps_s
-        dropped = self.dropped_by_update(t_gps_s)
-        try:
-            self._ifl.update(graph, values, stamps)
-        except (RuntimeError, ValueError, IndexError) as err:
-            raise SmootherFailure(f"GTSAM update at t = {t_gps_s:.3f} failed: {_gtsam_message(err)}") from None
-        for k in dropped:
-            del self._window[k]
-        self._latest_t = max(self._latest_t, t_gps_s)
-        for k, t, keys in epochs:
-            self._window[k] = (t, keys)
-        if self.keep_batch:
-            self.batch_graph.push_back(graph)
-            self.batch_values.insert(values)
-
-    def state(self, keys: EpochKeys, t_gps_s: float, with_bias: bool) -> EpochState:
-        try:
-            return _read_state(self._ifl, keys, t_gps_s, with_bias, self.systems)
-        except (RuntimeError, IndexError, ValueError) as err:
-            raise SmootherFailure(f"reading epoch {keys.k} from the smoother failed: {_gtsam_message(err)}") from None
-
-
 # --------------------------------------------------------------------------- estimator
 
 class _Pending:
@@ -513,7 +171,8 @@ class FgoEstimator:
         self._imu_grid: ImuGrid | None = None
         self.odometry = odometry if (config.use_odometry and odometry is not None and len(odometry) > 1) else None
         self.lever_body_m = np.zeros(3) if lever_body_m is None else np.asarray(lever_body_m, dtype=np.float64)
-        self.frame: NavFrame | None = None
+        self.frame: EnuFrame | None = None
+        self._ecef_T_nav: gtsam.Pose3 | None = None  # the frame as GTSAM's GNSS factors take it
         self._imu_params = None
         self._cv_params = cv_params(config.motion) if self.imu is None else None
         self._segment: _Segment | None = None
@@ -530,9 +189,9 @@ class FgoEstimator:
         self.epoch_time: dict[int, float] = {}
         self.resets = 0
         self.clock_jumps = 0
-        #: smoother epoch k -> why a segment began there: "start", "reset" (GTSAM failure,
-        #: restarted from the prediction) or "restart" (after an outage, from a fix).
-        self.segment_starts: dict[int, str] = {}
+        #: smoother epoch k -> why a segment began there (a str enum: compares equal to
+        #: "start", "reset", "restart").
+        self.segment_starts: dict[int, SegmentStart] = {}
         self._jump_t: float | None = None   # epoch time of the detected clock jump
         self._checked_t: float | None = None  # epoch time whose clock was checked for a jump
         self._all_segments: list[_Segment] = []
@@ -568,8 +227,8 @@ class FgoEstimator:
 
     # ------------------------------------------------------------------ start
     def start(self, t_gps_s: float, p_ecef_m: NDArray, v_ecef_mps: NDArray, clk_m: NDArray, drift_mps: float,
-              obs: EpochObservations, *, frame: NavFrame | None = None, yaw_rad: float | None = None,
-              velocity_sigma_mps: float | None = None, reason: str = "start") -> EpochState:
+              obs: EpochObservations, *, yaw_rad: float | None = None,
+              velocity_sigma_mps: float | None = None, reason: SegmentStart = SegmentStart.START) -> EpochState:
         """First epoch: priors from a single-point fix (antenna ``p_ecef_m``, ``v_ecef_mps``,
         clocks ``clk_m`` (S,) and drift in metres) plus the epoch's pseudoranges.
 
@@ -577,14 +236,16 @@ class FgoEstimator:
         direction of ``v_ecef_mps`` when it is fast enough, else unknown (σ = π).
         ``velocity_sigma_mps`` overrides the velocity prior sigma (e.g. a velocity from
         position differences); the yaw prior then widens to match (σ_v / speed).
-        ``reason`` is recorded in :attr:`segment_starts` (``"restart"`` after an outage).
+        ``reason`` is recorded in :attr:`segment_starts` (``RESTART`` after an outage).
+        The first start fixes the navigation frame: ENU at ``p_ecef_m``.
         A smoother still running is closed first.
         """
         if self._segment is not None:
             self.stop()
         cfg = self.config
         if self.frame is None:
-            self.frame = frame if frame is not None else NavFrame.at(p_ecef_m)
+            self.frame = EnuFrame.from_ecef(p_ecef_m)
+            self._ecef_T_nav = ecef_T_nav_pose(self.frame)
             if self.imu is not None:
                 self._imu_params = imu_params(cfg.imu, normal_gravity_mps2(self.frame.lat0_rad, self.frame.h0_m))
         fr = self.frame
@@ -616,7 +277,7 @@ class FgoEstimator:
         drift_sps = float(drift_mps) / C if np.isfinite(drift_mps) else 0.0
         bias = gtsam.imuBias.ConstantBias() if self.imu is not None else None
         state = EpochState(t_gps_s, pose, vel, bias, clk_s, drift_sps)
-        return self._begin_checked(state, obs, yaw_sigma, v_sigma, clk_known, reason)
+        return self._begin_checked(state, obs, yaw_sigma, v_sigma, clk_known, SegmentStart(reason))
 
     def stop(self) -> None:
         """End the current smoother segment (its estimates are kept); :meth:`start` begins
@@ -635,7 +296,7 @@ class FgoEstimator:
         self._pending = _Pending()
 
     def _begin_checked(self, state: EpochState, obs: EpochObservations, yaw_sigma: float, v_sigma: float,
-                       clk_known: NDArray[np.bool_], reason: str) -> EpochState:
+                       clk_known: NDArray[np.bool_], reason: SegmentStart) -> EpochState:
         """:meth:`_begin_segment`, retried on priors alone if GTSAM fails on the epoch's
         observations (a prior-only start is well posed). If even that fails the estimator
         stays stopped at the given state; the run starts again at the next fix."""
@@ -768,7 +429,7 @@ class FgoEstimator:
             self._close_segment()
             clk_known = np.ones(len(self.systems), dtype=bool)
             return self._begin_checked(pred, obs, self.config.init_yaw_sigma_rad, self.config.init_velocity_sigma_mps,
-                                       clk_known, "reset")
+                                       clk_known, SegmentStart.RESET)
 
     def check_clock_jump(self, pred: EpochState, clock_system: NDArray, pr_corrected_m: NDArray,
                          sat_p_ecef_m: NDArray, spp_clk_m: NDArray, spp_p_ecef_m: NDArray | None = None) -> EpochState:
@@ -920,14 +581,14 @@ class FgoEstimator:
             cur = {s: keys.clock(s) for s in self.systems}
             clock_keys = [cur[s] for s in obs.clock_system.tolist()]
             add_pseudorange_factors(graph, keys.pose, clock_keys, obs.pr_corrected_m, obs.sat_p_ecef_m,
-                                    obs.pr_sigma_m, self.lever_body_m, self.frame, cfg.obs)
+                                    obs.pr_sigma_m, self.lever_body_m, self._ecef_T_nav, cfg.obs)
         if not cfg.use_doppler or obs.doppler_hz.shape[0] == 0:
             return
         cached_state, cached_p = self._antenna_cache
         rx_ecef = cached_p if cached_state is pred else self.antenna_ecef(pred)[0]
         add_doppler_factors(graph, keys, obs.doppler_hz, obs.wavelength_m, obs.doppler_sat_p_ecef_m,
                             obs.sat_v_ecef_mps, obs.sat_clk_drift_sps, rx_ecef, self.lever_body_m,
-                            self._omega_body(pred), obs.doppler_sigma_mps, self.frame, cfg.obs)
+                            self._omega_body(pred), obs.doppler_sigma_mps, self._ecef_T_nav, cfg.obs)
 
     def _omega_body(self, state: EpochState) -> NDArray:
         """Body angular rate at the epoch (rad/s): gyro minus bias, else odometry yaw rate."""

@@ -8,6 +8,7 @@ import numpy as np
 import pymap3d
 from numpy.typing import NDArray
 
+from gnss_io.interpolation import bracket, lerp_rows
 from gnss_io.types import TruthSamples
 
 __all__ = ["horizontal_errors_m", "HorizontalErrorStats", "error_stats_m"]
@@ -21,10 +22,9 @@ def horizontal_errors_m(t_gps_s: NDArray, p_ecef_m: NDArray, truth: TruthSamples
     get NaN. Shape ``(E,)``.
     """
     t_ref = truth.t_gps_s
-    idx = np.clip(np.searchsorted(t_ref, t_gps_s), 1, len(t_ref) - 1)
+    idx, frac = bracket(t_ref, t_gps_s)
     t0, t1 = t_ref[idx - 1], t_ref[idx]
-    frac = np.clip((t_gps_s - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0, 1.0)
-    ref = truth.p_ecef_m[idx - 1] + frac[:, None] * (truth.p_ecef_m[idx] - truth.p_ecef_m[idx - 1])
+    ref = lerp_rows(truth.p_ecef_m, idx, frac)
     near = np.minimum(np.abs(t_gps_s - t0), np.abs(t_gps_s - t1))
     ok = (t_gps_s >= t_ref[0] - 1e-3) & (t_gps_s <= t_ref[-1] + 1e-3) & ((t1 - t0) <= max_gap_s) | (near < 1e-3)
     lat, lon, h = pymap3d.ecef2geodetic(ref[:, 0], ref[:, 1], ref[:, 2])

@@ -1,4 +1,4 @@
-"""Factor construction: frames, GNSS factor conventions, the linear clock model, IMU and odometry helpers."""
+"""Factor construction: GNSS factor conventions, the linear clock model, IMU and odometry helpers."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import pytest
 
 from fgo.factors import (
     ImuGrid,
-    NavFrame,
     add_doppler_factors,
     add_pseudorange_factors,
     clock_dynamics_factors,
+    ecef_T_nav_pose,
     imu_params,
     level_attitude_rad,
     normal_gravity_mps2,
@@ -22,6 +22,7 @@ from fgo.factors import (
 from fgo.keys import ZERO_CLOCK_KEY, EpochKeys
 from fgo.noise import ClockNoise, ImuNoise, ObservationNoise, RobustKernel, observation_model, pseudorange_sigma_m
 from gnss_io.corrections import geometric_range_m
+from gnss_io.frames import EnuFrame
 from gnss_io.types import SPEED_OF_LIGHT_MPS, OdometrySamples
 
 C = SPEED_OF_LIGHT_MPS
@@ -30,17 +31,8 @@ MM = 1e-3  # 1 millimetre
 
 
 @pytest.fixture()
-def frame() -> NavFrame:
-    return NavFrame.at(np.array(pymap3d.geodetic2ecef(*ORIGIN_LLA)))
-
-
-def test_nav_frame_round_trip_and_axes(frame):
-    rng = np.random.default_rng(0)
-    p_nav = rng.uniform(-2000, 2000, (50, 3))
-    np.testing.assert_allclose(frame.to_nav(frame.to_ecef(p_nav)), p_nav, atol=MM)
-    # Axes agree with pymap3d's ENU at the same origin.
-    e, n, u = pymap3d.ecef2enu(*frame.to_ecef(p_nav).T, *ORIGIN_LLA)
-    np.testing.assert_allclose(np.column_stack([e, n, u]), p_nav, atol=MM)
+def frame() -> EnuFrame:
+    return EnuFrame.from_ecef(np.array(pymap3d.geodetic2ecef(*ORIGIN_LLA)))
 
 
 def test_pseudorange_factor_is_zero_for_a_consistent_measurement(frame):
@@ -53,7 +45,8 @@ def test_pseudorange_factor_is_zero_for_a_consistent_measurement(frame):
     rho = geometric_range_m(rx_ecef_m=antenna, sat_ecef_m=sat) + C * dt_rx
     graph = gtsam.NonlinearFactorGraph()
     k = EpochKeys(0)
-    add_pseudorange_factors(graph, k.pose, [k.clock("G")] * 2, rho, sat, np.ones(2), lever, frame, ObservationNoise())
+    add_pseudorange_factors(graph, k.pose, [k.clock("G")] * 2, rho, sat, np.ones(2), lever, ecef_T_nav_pose(frame),
+                            ObservationNoise())
     values = gtsam.Values()
     values.insert(k.pose, pose)
     values.insert(k.clock("G"), dt_rx)
@@ -76,7 +69,7 @@ def test_doppler_factor_reads_the_drift_state(frame):
     graph = gtsam.NonlinearFactorGraph()
     doppler = (500.0 - C * drift_sps) / lam
     add_doppler_factors(graph, k, np.array([doppler]), np.array([lam]), sat, sat_v, np.zeros(1), frame.origin_ecef_m,
-                        np.zeros(3), np.zeros(3), np.array([0.1]), frame, ObservationNoise())
+                        np.zeros(3), np.zeros(3), np.array([0.1]), ecef_T_nav_pose(frame), ObservationNoise())
     values = gtsam.Values()
     values.insert(k.pose, gtsam.Pose3())
     values.insert(k.velocity, np.zeros(3))

@@ -11,7 +11,7 @@ import pytest
 
 from fgo.cli import main
 from fgo.run import align_labels, run_fgo
-from fgo.smoother import FgoConfig
+from fgo.config import FgoConfig
 from fgo.summary import divergence, run_errors_m, truth_point
 from gnss_io.metrics import error_stats_m
 from gate.base import make_gate

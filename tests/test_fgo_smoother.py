@@ -16,11 +16,13 @@ import numpy as np
 import pymap3d
 import pytest
 
-from fgo.factors import NavFrame
+from fgo.factors import ecef_T_nav_pose
 from fgo.keys import EpochKeys
 from fgo.noise import ObservationNoise
-from fgo.smoother import EpochObservations, FgoConfig, FgoEstimator, SmootherConfig, SolverKind
+from fgo.config import FgoConfig, SmootherConfig, SolverKind
+from fgo.smoother import EpochObservations, FgoEstimator
 from gnss_io.corrections import geometric_range_m
+from gnss_io.frames import EnuFrame
 from gnss_io.types import SPEED_OF_LIGHT_MPS, ImuSamples, OdometrySamples
 
 C = SPEED_OF_LIGHT_MPS
@@ -35,7 +37,7 @@ CLK0_S, DRIFT_SPS = 1.0e-4, 2.0e-8
 class Scenario:
     def __init__(self, duration_s: float = 20.0, rate_hz: float = 10.0, seed: int = 0):
         rng = np.random.default_rng(seed)
-        self.frame = NavFrame.at(np.array(pymap3d.geodetic2ecef(*ORIGIN_LLA)))
+        self.frame = EnuFrame.from_ecef(np.array(pymap3d.geodetic2ecef(*ORIGIN_LLA)))
         self.t = 1.2e9 + np.arange(0.0, duration_s + 1e-9, 1.0 / rate_hz)
         az = np.deg2rad(np.linspace(0, 330, 10))
         el = np.deg2rad(np.array([15, 25, 35, 45, 55, 65, 75, 30, 50, 20]))
@@ -84,7 +86,7 @@ class Scenario:
         vals.insert(keys1.clock("G"), clk)
         for j in range(n):
             f = gtsam.DopplerFactorArm(keys1.pose, keys1.velocity, keys0.clock("G"), keys1.clock("G"), 0.0, LAM,
-                                       sat[j], sat_v[j], ant, np.zeros(3), self.frame.ecef_T_nav, np.array([0, 0, OMEGA]),
+                                       sat[j], sat_v[j], ant, np.zeros(3), ecef_T_nav_pose(self.frame), np.array([0, 0, OMEGA]),
                                        0.1, 0.0, gtsam.noiseModel.Unit.Create(1))
             rr[j] = f.unwhitenedError(vals)[0]
         rr += self.rng.normal(0, SIGMA_RR_MPS, n) if with_noise else 0.0

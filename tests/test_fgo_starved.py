@@ -18,7 +18,8 @@ import pytest
 
 from fgo.cli import main
 from fgo.run import run_fgo
-from fgo.smoother import FgoConfig, FixedLagEngine, SmootherConfig, SmootherFailure, SolverKind
+from fgo.config import FgoConfig, SmootherConfig, SolverKind
+from fgo.engines import FixedLagEngine, SmootherFailure
 from fgo.summary import run_errors_m, summarize
 from gate.base import make_gate
 from gnss_io.log import write_log

@@ -26,7 +26,7 @@ from evaluation.cli import compare_main
 from examples.custom_gate import MyGate
 from fgo.cli import main as run_main
 from fgo.run import run_fgo
-from fgo.smoother import FgoConfig
+from fgo.config import FgoConfig
 from gate.base import available_gates, make_gate
 from plumbing.errors import FgoError
 from gnss_io.log import read_log, write_log

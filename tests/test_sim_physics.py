@@ -15,12 +15,14 @@ import gtsam
 import numpy as np
 import pytest
 
+from fgo.factors import ecef_T_nav_pose
 from gnss_io.corrections import elevation_azimuth_rad, klobuchar_delay_m, saastamoinen_delay_m
+from gnss_io.frames import EnuFrame
 from gnss_io.log import read_log, write_log
 from gnss_io.orbits import EphemerisTable, transmit_states
 from gnss_io.sim.imu import ImuErrorParams
 from gnss_io.sim.presets import get_preset
-from gnss_io.sim.scenario import LocalFrame, SimConfig, simulate
+from gnss_io.sim.scenario import SimConfig, simulate
 from gnss_io.types import SPEED_OF_LIGHT_MPS
 import pymap3d
 
@@ -79,7 +81,7 @@ def _receiver_side(log):
     psi = 2.0 * np.arctan2(q[:, 3], q[:, 0])  # the simulated car only yaws
     lever_enu = np.column_stack([np.cos(psi) * lever[0] - np.sin(psi) * lever[1],
                                  np.sin(psi) * lever[0] + np.cos(psi) * lever[1], np.full(len(ep), lever[2])])
-    frame = LocalFrame.at(tuple(json.loads(log.info.extra["origin_lla"])))
+    frame = EnuFrame.from_lla(tuple(json.loads(log.info.extra["origin_lla"])))
     rx_ecef = log.truth.p_ecef_m[ep] + frame.vec_to_ecef(lever_enu)
     return st, rx_ecef, frame
 
@@ -89,8 +91,8 @@ def test_los_labelled_rays_do_not_hit_buildings(noisy):
     st, rx_ecef, frame = _receiver_side(log)
     los = log.labels.nlos == 0
     assert los.sum() > 100
-    rx = frame.to_enu(rx_ecef[los])
-    d = frame.to_enu(st.p_ecef_m[los]) - rx
+    rx = frame.to_nav(rx_ecef[los])
+    d = frame.to_nav(st.p_ecef_m[los]) - rx
     assert not _brute_force_blocked(res.city, rx, d).any()
 
 
@@ -99,8 +101,8 @@ def test_nlos_labelled_rays_are_blocked(noisy):
     st, rx_ecef, frame = _receiver_side(log)
     nlos = log.labels.nlos == 1
     assert nlos.sum() > 50
-    rx = frame.to_enu(rx_ecef[nlos])
-    d = frame.to_enu(st.p_ecef_m[nlos]) - rx
+    rx = frame.to_nav(rx_ecef[nlos])
+    d = frame.to_nav(st.p_ecef_m[nlos]) - rx
     assert _brute_force_blocked(res.city, rx, d).all()
 
 
@@ -155,7 +157,7 @@ def test_noise_free_imu_reproduces_truth_over_10s(ideal):
     ECEF↔ENU conversion (~1e-9 m) remain; 1 mm / 0.1 mm/s / 1 µrad still catch a wrong
     gravity sign (490 m), a body-frame mix-up, or a one-sample time shift (~0.1 m)."""
     res, log = ideal
-    frame = LocalFrame.at(tuple(json.loads(log.info.extra["origin_lla"])))
+    frame = EnuFrame.from_lla(tuple(json.loads(log.info.extra["origin_lla"])))
     tr = log.truth
     imu = log.imu
     yaw_rate = np.abs(imu.w_body_radps[:, 2])
@@ -177,8 +179,8 @@ def test_noise_free_imu_reproduces_truth_over_10s(ideal):
 
     def nav_state(i):
         q = tr.q_enu_body_wxyz[i]
-        return gtsam.NavState(gtsam.Rot3.Quaternion(*q), frame.to_enu(tr.p_ecef_m[i][None])[0],
-                              tr.v_ecef_mps[i] @ frame.R_ecef_enu)
+        return gtsam.NavState(gtsam.Rot3.Quaternion(*q), frame.to_nav(tr.p_ecef_m[i][None])[0],
+                              tr.v_ecef_mps[i] @ frame.R_ecef_nav)
 
     pred = pim.predict(nav_state(i_a), gtsam.imuBias.ConstantBias())
     truth_b = nav_state(i_b)
@@ -186,10 +188,6 @@ def test_noise_free_imu_reproduces_truth_over_10s(ideal):
     assert np.linalg.norm(pred.velocity() - truth_b.velocity()) < 1e-4
     assert np.linalg.norm(gtsam.Rot3.Logmap(pred.attitude().between(truth_b.attitude()))) < 1e-6
     assert yaw_rate[k_a:k_b].max() > 0 or speed.std() > 0
-
-
-def _gtsam_frame(frame: LocalFrame) -> gtsam.Pose3:
-    return gtsam.Pose3(gtsam.Rot3(frame.R_ecef_enu), frame.p0_ecef_m)
 
 
 def test_gtsam_pseudorange_factor_is_zero_at_truth(ideal):
@@ -200,7 +198,7 @@ def test_gtsam_pseudorange_factor_is_zero_at_truth(ideal):
     st, _, frame = _receiver_side(log)
     obs, lab = log.obs, log.labels
     ep = obs.epoch_index
-    ecef_T_nav = _gtsam_frame(frame)
+    ecef_T_nav = ecef_T_nav_pose(frame)
     lever = np.array(log.info.mounting.lever_body_m)
     noise = gtsam.noiseModel.Isotropic.Sigma(1, 1.0)
     lat, lon, h = pymap3d.ecef2geodetic(*res.details.rx_ecef_m.T, deg=False)
@@ -212,7 +210,7 @@ def test_gtsam_pseudorange_factor_is_zero_at_truth(ideal):
     for i in rows:
         k = ep[i]
         q = log.truth.q_enu_body_wxyz[k]
-        pose = gtsam.Pose3(gtsam.Rot3.Quaternion(*q), frame.to_enu(log.truth.p_ecef_m[k][None])[0])
+        pose = gtsam.Pose3(gtsam.Rot3.Quaternion(*q), frame.to_nav(log.truth.p_ecef_m[k][None])[0])
         f = gtsam.PseudorangeFactorArm(1, 2, float(obs.pr_m[i] - corr[i]), st.p_ecef_m[i], lever, ecef_T_nav,
                                        float(st.clk_s[i]), noise)
         v = gtsam.Values()
@@ -231,7 +229,7 @@ def test_gtsam_doppler_factor_is_zero_at_truth(ideal):
     st, rx_ecef, frame = _receiver_side(log)
     obs, lab, tr = log.obs, log.labels, log.truth
     ep = obs.epoch_index
-    ecef_T_nav = _gtsam_frame(frame)
+    ecef_T_nav = ecef_T_nav_pose(frame)
     lever = np.array(log.info.mounting.lever_body_m)
     dt = 0.1
     noise = gtsam.noiseModel.Isotropic.Sigma(1, 1.0)
@@ -242,7 +240,7 @@ def test_gtsam_doppler_factor_is_zero_at_truth(ideal):
         k = ep[i]
         lam = SPEED_OF_LIGHT_MPS / obs.freq_hz[i]
         q = tr.q_enu_body_wxyz[k]
-        pose = gtsam.Pose3(gtsam.Rot3.Quaternion(*q), frame.to_enu(tr.p_ecef_m[k][None])[0])
+        pose = gtsam.Pose3(gtsam.Rot3.Quaternion(*q), frame.to_nav(tr.p_ecef_m[k][None])[0])
         omega = log.imu.w_body_radps[imu_k[k]]
         f = gtsam.DopplerFactorArm(1, 2, 3, 4, float(obs.doppler_hz[i]), float(lam), st.p_ecef_m[i],
                                    st.v_ecef_mps[i], rx_ecef[i], lever, ecef_T_nav, omega, dt,
@@ -250,7 +248,7 @@ def test_gtsam_doppler_factor_is_zero_at_truth(ideal):
         b = float(res.details.clock_bias_s[k])
         v = gtsam.Values()
         v.insert(1, pose)
-        v.insert(2, tr.v_ecef_mps[k] @ frame.R_ecef_enu)
+        v.insert(2, tr.v_ecef_mps[k] @ frame.R_ecef_nav)
         v.insert(3, b - float(res.details.clock_drift_sps[k]) * dt)
         v.insert(4, b)
         errors.append(f.unwhitenedError(v)[0])

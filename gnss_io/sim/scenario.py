@@ -5,7 +5,7 @@ Frames and times (stated once):
 - Navigation frame: East-North-Up at ``origin_lla`` (ground level), flat earth, gravity
   ``[0, 0, −9.81] m/s²``, no Earth rotation (GTSAM ``MakeSharedU(9.81)``). The city, the
   vehicle and all ray casting live in it; ``ecef_T_nav`` is the exact rigid transform
-  (WGS84 ECEF of the origin, rotation of the local ENU axes).
+  (:class:`gnss_io.frames.EnuFrame`: WGS84 ECEF of the origin, rotation of the local ENU axes).
 - Truth (``/ground_truth``) is the *body origin* (the IMU) at the GNSS epoch times; the antenna
   is at ``p + R·lever_body_m`` (``LogInfo.mounting``). Attitude ``q_enu_body_wxyz`` is body →
   nav ENU.
@@ -48,6 +48,7 @@ import pymap3d
 from numpy.typing import NDArray
 
 from gnss_io.corrections import elevation_azimuth_rad, geometric_range_m, klobuchar_delay_m, saastamoinen_delay_m
+from gnss_io.frames import EnuFrame
 from plumbing.errors import InputError
 from gnss_io.orbits import EphemerisTable, satellite_states
 from gnss_io.signals import carrier_frequency_hz
@@ -90,7 +91,6 @@ __all__ = [
     "SimConfig",
     "SimDetails",
     "SimResult",
-    "LocalFrame",
     "simulate",
 ]
 
@@ -150,32 +150,6 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
-class LocalFrame:
-    """ENU navigation frame at an origin: ``p_ecef = p0 + R_ecef_enu @ p_enu``."""
-
-    origin_lla: tuple[float, float, float]
-    p0_ecef_m: FloatArray
-    R_ecef_enu: FloatArray
-
-    @staticmethod
-    def at(origin_lla: tuple[float, float, float]) -> "LocalFrame":
-        lat, lon, h = (math.radians(origin_lla[0]), math.radians(origin_lla[1]), origin_lla[2])
-        p0 = np.array(pymap3d.geodetic2ecef(origin_lla[0], origin_lla[1], h), dtype=np.float64)
-        sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
-        R = np.array([[-so, -sl * co, cl * co], [co, -sl * so, cl * so], [0.0, cl, sl]])
-        return LocalFrame(tuple(float(x) for x in origin_lla), p0, R)
-
-    def to_ecef(self, p_enu_m: FloatArray) -> FloatArray:
-        return self.p0_ecef_m + p_enu_m @ self.R_ecef_enu.T
-
-    def to_enu(self, p_ecef_m: FloatArray) -> FloatArray:
-        return (p_ecef_m - self.p0_ecef_m) @ self.R_ecef_enu
-
-    def vec_to_ecef(self, v_enu: FloatArray) -> FloatArray:
-        return v_enu @ self.R_ecef_enu.T
-
-
-@dataclass(frozen=True)
 class SimDetails:
     """Simulator-internal truth behind each observation of the log, rows aligned with ``log.obs``.
 
@@ -231,7 +205,7 @@ class SimResult:
     details: SimDetails
     city: City
     trajectory: Trajectory
-    frame: LocalFrame
+    frame: EnuFrame
     imu_errors: ImuErrors
     config: SimConfig
 
@@ -296,13 +270,13 @@ class _Geometry:
 
 
 def _geometry_chunk(ep_idx: NDArray[np.int64], *, table: EphemerisTable, sat_ids: NDArray[np.str_], city: City,
-                    frame: LocalFrame, t_true: FloatArray, ant_enu: FloatArray, ant_vel_enu: FloatArray,
+                    frame: EnuFrame, t_true: FloatArray, ant_enu: FloatArray, ant_vel_enu: FloatArray,
                     clk_drift: FloatArray, sp: SignalParams, wall_normal_enu: FloatArray) -> _Geometry:
     mask_rad = math.radians(sp.elevation_mask_deg)
     # candidate satellites: above (mask − 3°) at the chunk's middle, seen from the origin
     t_mid = float(np.median(t_true[ep_idx]))
     st_mid = satellite_states(table, sat_ids, np.full(len(sat_ids), t_mid - 0.07))
-    el_mid, _ = elevation_azimuth_rad(rx_ecef_m=frame.p0_ecef_m, sat_ecef_m=np.where(st_mid.valid[:, None], st_mid.p_ecef_m, 0.0))
+    el_mid, _ = elevation_azimuth_rad(rx_ecef_m=frame.origin_ecef_m, sat_ecef_m=np.where(st_mid.valid[:, None], st_mid.p_ecef_m, 0.0))
     cand = np.flatnonzero(st_mid.valid & (el_mid > mask_rad - math.radians(3.0)))
     ep = np.repeat(ep_idx, len(cand))
     sat = np.tile(cand, len(ep_idx))
@@ -318,7 +292,7 @@ def _geometry_chunk(ep_idx: NDArray[np.int64], *, table: EphemerisTable, sat_ids
     ep, sat, rx_enu, rx_ecef = ep[keep], sat[keep], rx_enu[keep], rx_ecef[keep]
     el, az, rng_m = el[keep], az[keep], rng_m[keep]
     p_sat, v_sat, clk, clk_dr = st.p_ecef_m[keep], st.v_ecef_mps[keep], st.clk_s[keep], st.clk_drift_sps[keep]
-    sat_enu = frame.to_enu(p_sat)
+    sat_enu = frame.to_nav(p_sat)
     d = sat_enu - rx_enu
     d /= np.linalg.norm(d, axis=1)[:, None]
     dh = np.linalg.norm(d[:, :2], axis=1)
@@ -396,7 +370,7 @@ def simulate(config: SimConfig, *, progress: Callable[[int, int], None] | None =
                                  reflection_loss_db=preset.city.reflection_loss_db)
     else:
         city = procedural_city(preset.city, rngs["city"])
-    frame = LocalFrame.at(origin)
+    frame = EnuFrame.from_lla(origin)
     wall_normal_enu = np.column_stack([city.wall_normal_xy, np.zeros(city.n_walls)])
 
     # vehicle, IMU, clock
@@ -466,7 +440,7 @@ def simulate(config: SimConfig, *, progress: Callable[[int, int], None] | None =
 
 
 def _receive(g: _Geometry, *, cfg: SimConfig, sp: SignalParams, rngs, sat_ids, glo_slot, t_tag, t_true, bias,
-             drift, iono, frame: LocalFrame) -> tuple[GnssLog, SimDetails]:
+             drift, iono, frame: EnuFrame) -> tuple[GnssLog, SimDetails]:
     """The receiver: which signals it tracks and what it measures (random draws happen here)."""
     rs, ra = rngs["signal"], rngs["atmosphere"]
     n_ep, n_sat = len(t_tag), len(sat_ids)
