@@ -56,6 +56,10 @@ _CONVERT_EXAMPLES = """examples:
   # --truth also takes the phone's NMEA file)
   A=../shared/data/android_gnsslogger/gsdc2023_pixel7pro
   fgo-convert android $A/gnss_log.txt --gsdc-satellites $A/device_gnss.csv --truth $A/ground_truth.csv -o phone.mcap
+
+  # ROS 1 .bag or ROS 2 bag (folder, .mcap, .db3): u-blox or gnss_comm (GVINS) messages, Imu, NavSatFix;
+  # topics found by message type, --topic picks one of several
+  fgo-convert rosbag walk.bag --topic imu=/imu/data --imu-rpy-deg 180,0,-90 -o walk_bag.mcap
 """
 
 
@@ -118,7 +122,7 @@ def build_convert_parser() -> argparse.ArgumentParser:
         prog="fgo-convert", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Convert receiver files into one fgo MCAP log (see docs/log_format.md).",
         epilog=_CONVERT_EXAMPLES)
-    sub = parser.add_subparsers(dest="format", required=True, metavar="{rinex,ubx,smartloc,android}")
+    sub = parser.add_subparsers(dest="format", required=True, metavar="{rinex,ubx,smartloc,android,rosbag}")
     r = sub.add_parser("rinex", help="RINEX 2.11/3.x observation + navigation files",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
     r.add_argument("obs", type=Path, help="RINEX observation file")
@@ -160,7 +164,35 @@ def build_convert_parser() -> argparse.ArgumentParser:
     a.add_argument("--accept-truncated", action="store_true",
                    help="a log whose last line is cut short (or --nav files cut short): keep the complete rows/"
                         "records (one warning) instead of refusing the file")
+    b = sub.add_parser("rosbag", help="ROS 1 .bag or ROS 2 bag (folder, .mcap, .db3): ublox_msgs RxmRAWX/RxmSFRBX "
+                                      "or gnss_comm GnssMeasMsg/GnssEphemMsg/GnssGloEphemMsg, sensor_msgs Imu "
+                                      "and NavSatFix (reference)",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_CONVERT_EXAMPLES)
+    b.add_argument("bag", type=Path, help="ROS 1 .bag file, ROS 2 bag folder (metadata.yaml) or .mcap/.db3 file")
+    b.add_argument("--topic", action="append", default=[], metavar="KIND=NAME",
+                   help="read KIND from topic NAME instead of the one topic of its message type (repeatable); "
+                        "kinds (gnss_io.readers.rosbag.MESSAGE_TYPES): rawx (RxmRAWX), sfrbx (RxmSFRBX), gnss_meas "
+                        "(GnssMeasMsg), gnss_ephem (GnssEphemMsg), glo_ephem (GnssGloEphemMsg), imu (Imu), fix "
+                        "(NavSatFix)")
+    b.add_argument("--nav", type=Path, action="append", default=[],
+                   help="extra RINEX navigation file (repeatable; needed when the bag has no ephemerides)")
+    _add_side_options(b)
+    b.add_argument("--accept-truncated", action="store_true",
+                   help="--nav files cut short: use their complete records (one warning) instead of refusing them")
     return parser
+
+
+def _topic_overrides(items: list[str]) -> dict[str, str]:
+    """``--topic KIND=NAME`` options -> {kind: topic}; a kind given twice is an error."""
+    out: dict[str, str] = {}
+    for item in items:
+        kind, sep, topic = item.partition("=")
+        if not sep or not kind or not topic:
+            raise InputError(f"--topic {item!r}: expected KIND=NAME, e.g. imu=/imu/data")
+        if kind in out:
+            raise InputError(f"--topic: kind {kind!r} given twice ({out[kind]}, {topic})")
+        out[kind] = topic
+    return out
 
 
 def _side_inputs(args: argparse.Namespace):
@@ -218,6 +250,9 @@ def convert_main(argv: list[str] | None = None) -> int:
                 log = convert.from_rinex(args.obs, args.nav, side, accept_truncated=args.accept_truncated)
             elif args.format == "ubx":
                 log = convert.from_ubx(args.ubx, args.nav, side, accept_truncated=args.accept_truncated)
+            elif args.format == "rosbag":
+                log = convert.from_rosbag(args.bag, args.nav, side, topics=_topic_overrides(args.topic),
+                                          accept_truncated=args.accept_truncated)
             elif args.format == "android":
                 log = convert.from_android(args.txt, args.nav, side, gsdc_satellites=args.gsdc_satellites,
                                            accept_truncated=args.accept_truncated)

@@ -21,9 +21,9 @@ from gnss_io.readers.rinex_nav import read_rinex_nav
 from gnss_io.readers.rinex_obs import read_rinex_obs
 from gnss_io.readers.smartloc import read_smartloc
 from gnss_io.readers.truth import TruthColumns, TruthFormat, read_truth, static_truth
-from gnss_io.types import GlonassEphemeris, GnssLog, ImuMounting, LogInfo, gps_week_tow
+from gnss_io.types import GlonassEphemeris, GnssLog, ImuMounting, KlobucharParams, LogInfo, gps_week_tow
 
-__all__ = ["SideInputs", "from_rinex", "from_ubx", "from_smartloc", "from_android", "glonass_slots"]
+__all__ = ["SideInputs", "from_rinex", "from_ubx", "from_smartloc", "from_android", "from_rosbag", "glonass_slots"]
 
 logger = logging.getLogger(__name__)
 
@@ -97,18 +97,26 @@ def from_ubx(ubx_path: Path, nav_paths: Sequence[Path] = (), side: SideInputs = 
 
     # No bar into a pipe or a log file (a failing run would leave its remains in the error output).
     ubx = read_ubx(ubx_path, progress=sys.stderr.isatty(), accept_truncated=accept_truncated)
-    ephemerides = list(ubx.ephemerides)
-    iono = ubx.iono
+    ephemerides, iono = _with_nav_files(ubx_path, "stream", ubx.ephemerides, ubx.iono, nav_paths, side,
+                                        accept_truncated)
+    info = LogInfo(source="ubx", source_files=tuple(str(Path(p).name) for p in [ubx_path, *nav_paths]),
+                   receiver=ubx.receiver, leap_seconds=ubx.leap_seconds)
+    log = GnssLog(obs=ubx.obs, ephemerides=ephemerides, iono=iono, info=info)
+    return _attach_side(log, side)
+
+
+def _with_nav_files(path: Path, what: str, ephemerides, iono: KlobucharParams | None, nav_paths: Sequence[Path],
+                    side: SideInputs, accept_truncated: bool) -> tuple[tuple, KlobucharParams | None]:
+    """A recording's own broadcast records (and ionosphere) plus those of extra RINEX navigation
+    files; none at all (and no precise orbits) is an InputError."""
+    ephemerides = list(ephemerides)
     if nav_paths:
         extra, extra_iono = read_rinex_nav(list(nav_paths), accept_truncated=accept_truncated)
         ephemerides += list(extra)
         iono = iono or extra_iono
     if not ephemerides and not side.sp3:
-        raise InputError(f"{ubx_path}: no broadcast ephemerides in the stream; pass --nav files (or --sp3)")
-    info = LogInfo(source="ubx", source_files=tuple(str(Path(p).name) for p in [ubx_path, *nav_paths]),
-                   receiver=ubx.receiver, leap_seconds=ubx.leap_seconds)
-    log = GnssLog(obs=ubx.obs, ephemerides=tuple(ephemerides), iono=iono, info=info)
-    return _attach_side(log, side)
+        raise InputError(f"{path}: no broadcast ephemerides in the {what}; pass --nav files (or --sp3)")
+    return tuple(ephemerides), iono
 
 
 def from_smartloc(csv_path: Path, nav_paths: Sequence[Path], side: SideInputs = SideInputs(), *,
@@ -177,6 +185,34 @@ def from_android(txt_path: Path, nav_paths: Sequence[Path] = (), side: SideInput
     extra.setdefault("truth_point", "antenna")
     return replace(log, truth=truth, info=replace(log.info, source_files=log.info.source_files
                                                   + (Path(side.truth).name,), extra=extra))
+
+
+def from_rosbag(bag_path: Path, nav_paths: Sequence[Path] = (), side: SideInputs = SideInputs(), *,
+                topics: dict[str, str] | None = None, accept_truncated: bool = False) -> GnssLog:
+    """ROS 1 / ROS 2 bag (u-blox RxmRAWX/RxmSFRBX or gnss_comm messages, Imu, NavSatFix) -> log.
+
+    Topics by message type, ``topics`` overrides (see :mod:`gnss_io.readers.rosbag`). The bag's
+    Imu messages are mounted with ``side.imu_rpy_deg``/``side.lever_body_m`` and its NavSatFix
+    fixes are the reference, unless ``side`` gives an IMU CSV or a reference file/point, which
+    replace them. ``accept_truncated``: ``nav_paths`` cut short keep their complete records."""
+    from gnss_io.readers.rosbag import read_rosbag
+
+    mounting = mounting_from_rpy(side.imu_rpy_deg, side.lever_body_m)
+    bag = read_rosbag(bag_path, topics=topics, mounting=mounting)
+    ephemerides, iono = _with_nav_files(bag_path, "bag", bag.ephemerides, bag.iono, nav_paths, side, accept_truncated)
+    extra_info = {"rosbag_topics": ",".join(f"{k}={v}" for k, v in sorted(bag.topics.items()))}
+    info = LogInfo(source="rosbag", source_files=tuple(str(Path(p).name) for p in [bag_path, *nav_paths]),
+                   receiver=bag.receiver, leap_seconds=bag.leap_seconds, extra=extra_info)
+    log = GnssLog(obs=bag.obs, ephemerides=ephemerides, iono=iono, info=info)
+    if bag.imu is not None and side.imu is None:
+        _check_overlap(log, bag.imu.t_gps_s, bag_path, "IMU")
+        # the mounting (rotation and lever) is the bag IMU's; _attach_side must not replace it
+        log = replace(log, imu=bag.imu, info=replace(info, mounting=mounting))
+        side = replace(side, lever_body_m=(0.0, 0.0, 0.0))
+    if bag.truth is not None and side.truth is None and side.truth_static_llh is None:
+        _check_overlap(log, bag.truth.t_gps_s, bag_path, "reference")
+        log = replace(log, truth=bag.truth)
+    return _attach_side(log, side)
 
 
 def _attach_precise(log: GnssLog, side: SideInputs) -> GnssLog:

@@ -56,7 +56,8 @@ from gnss_io.types import (
     TruthSamples,
 )
 
-__all__ = ["UbxContents", "read_ubx", "UBX_SIGNALS", "RAWX_MEAS_DTYPE", "decode_rawx_payloads"]
+__all__ = ["UbxContents", "read_ubx", "contents_from_records", "UBX_SIGNALS", "RAWX_HEAD_DTYPE", "RAWX_MEAS_DTYPE",
+           "decode_rawx_payloads"]
 
 logger = logging.getLogger(__name__)
 
@@ -92,6 +93,9 @@ RAWX_MEAS_DTYPE = np.dtype([
     ("trkStat", "u1"), ("reserved3", "u1"),
 ])
 _RAWX_HEAD = struct.Struct("<dHbBBB2x")  # rcvTow, week, leapS, numMeas, recStat, version
+#: The RXM-RAWX header fields of one epoch, as :func:`decode_rawx_payloads` returns them.
+RAWX_HEAD_DTYPE = np.dtype([("rcvTow", "<f8"), ("week", "<u2"), ("leapS", "i1"), ("numMeas", "u1"),
+                            ("recStat", "u1"), ("version", "u1")])
 
 _TRK_PR_VALID, _TRK_CP_VALID, _TRK_HALF_VALID, _TRK_HALF_SUB = 1, 2, 4, 8
 _REC_LEAP_VALID = 1
@@ -188,8 +192,6 @@ def decode_rawx_payloads(payloads: list[bytes]) -> tuple[NDArray, NDArray]:
     measurement records have :data:`RAWX_MEAS_DTYPE` plus ``epoch`` (index into the headers).
     Payloads whose length does not match their numMeas are skipped.
     """
-    head_dtype = np.dtype([("rcvTow", "<f8"), ("week", "<u2"), ("leapS", "i1"), ("numMeas", "u1"),
-                           ("recStat", "u1"), ("version", "u1")])
     heads, blocks = [], []
     for p in payloads:
         if len(p) < 16:
@@ -199,7 +201,7 @@ def decode_rawx_payloads(payloads: list[bytes]) -> tuple[NDArray, NDArray]:
             continue
         heads.append((tow, week, leap, n, rec, ver))
         blocks.append(p[16:])
-    head = np.array(heads, dtype=head_dtype)
+    head = np.array(heads, dtype=RAWX_HEAD_DTYPE)
     meas = np.frombuffer(b"".join(blocks), dtype=RAWX_MEAS_DTYPE)
     epoch = np.repeat(np.arange(head.shape[0], dtype=np.int64), head["numMeas"].astype(np.int64))
     out = np.empty(meas.shape, dtype=RAWX_MEAS_DTYPE.descr + [("epoch", "<i8")])
@@ -378,6 +380,19 @@ def read_ubx(path: Path, *, progress: bool = False, accept_truncated: bool = Fal
                        "RXM-RAWX epochs before it", path.name, size, head.shape[0])
     if frames.n_bad:
         logger.warning("%s: %d damaged UBX frames skipped (bad checksum or length)", path.name, frames.n_bad)
+    return contents_from_records(head, meas, frames.sfrbx, frames.navpvt, path=path)
+
+
+def contents_from_records(head: NDArray, meas: NDArray, sfrbx: list[tuple[int, bytes]],
+                          navpvt: list[tuple[int, bytes]], *, path: Path) -> UbxContents:
+    """Decoded RXM-RAWX records and SFRBX/NAV-PVT payloads -> :class:`UbxContents` (validated).
+
+    ``head``/``meas`` as :func:`decode_rawx_payloads` returns them; ``sfrbx`` holds (number of
+    RAWX messages before it, SFRBX payload), ``navpvt`` (number of RAWX before it, full frame).
+    :func:`read_ubx` and the ROS bag importer (:mod:`gnss_io.readers.rosbag`, whose ``RxmRAWX`` /
+    ``RxmSFRBX`` messages carry the same fields) share this path; ``path`` names the source in
+    errors. Raises InputError as :func:`read_ubx` describes for the RAWX epochs.
+    """
     if head.shape[0] == 0:
         raise InputError(f"{path}: no valid UBX-RXM-RAWX raw measurement messages")
     bad_time = (head["week"] < _WEEK_BOUNDS[0]) | (head["week"] >= _WEEK_BOUNDS[1]) | \
@@ -397,10 +412,10 @@ def read_ubx(path: Path, *, progress: bool = False, accept_truncated: bool = Fal
         raise InputError(f"{path}: RXM-RAWX epochs do not increase in time (epoch {i + 2}: "
                          f"{np.diff(epoch_t)[i]:+.3f} s)")
 
-    sf_ref = _ref_times(epoch_t, np.array([n for n, _ in frames.sfrbx], dtype=np.int64))
-    nav = decode_nav_frames(_nav_frames(frames.sfrbx, sf_ref))
-    pvt_ref = _ref_times(epoch_t, np.array([n for n, _ in frames.navpvt], dtype=np.int64))
-    fix = _receiver_fix(frames.navpvt, pvt_ref)
+    sf_ref = _ref_times(epoch_t, np.array([n for n, _ in sfrbx], dtype=np.int64))
+    nav = decode_nav_frames(_nav_frames(sfrbx, sf_ref))
+    pvt_ref = _ref_times(epoch_t, np.array([n for n, _ in navpvt], dtype=np.int64))
+    fix = _receiver_fix(navpvt, pvt_ref)
 
     leap_valid = (head["recStat"] & _REC_LEAP_VALID) != 0
     if leap_valid.any():
