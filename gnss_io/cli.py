@@ -172,8 +172,8 @@ def build_convert_parser() -> argparse.ArgumentParser:
     b.add_argument("--topic", action="append", default=[], metavar="KIND=NAME",
                    help="read KIND from topic NAME instead of the one topic of its message type (repeatable); "
                         "kinds (gnss_io.readers.rosbag.MESSAGE_TYPES): rawx (RxmRAWX), sfrbx (RxmSFRBX), gnss_meas "
-                        "(GnssMeasMsg), gnss_ephem (GnssEphemMsg), glo_ephem (GnssGloEphemMsg), imu (Imu), fix "
-                        "(NavSatFix)")
+                        "(GnssMeasMsg), gnss_ephem (GnssEphemMsg), glo_ephem (GnssGloEphemMsg), iono "
+                        "(StampedFloat64Array), imu (Imu), fix (NavSatFix)")
     b.add_argument("--nav", type=Path, action="append", default=[],
                    help="extra RINEX navigation file (repeatable; needed when the bag has no ephemerides)")
     _add_side_options(b)

@@ -235,9 +235,9 @@ def _gnss_time(store, t_gps_s: float):
     return store.types["gnss_comm/msg/GnssTimeMsg"](week=week, tow=t_gps_s - week * 604800)
 
 
-def _gnss_comm_messages(log: GnssLog) -> list[tuple[int, str, str, object]]:
-    """A log -> gnss_comm GnssMeasMsg (one per epoch), GnssEphemMsg and GnssGloEphemMsg messages."""
-    store = rosbag_typestore(2)
+def _gnss_comm_messages(log: GnssLog, ros_version: int) -> list[tuple[int, str, str, object]]:
+    """A log -> gnss_comm GnssMeasMsg (one per epoch), ephemeris and ionosphere messages."""
+    store = rosbag_typestore(ros_version)
     T = store.types
     obs, out = log.obs, []
     code = {c: i for i, c in enumerate(RTKLIB_OBS_CODES) if c}
@@ -257,6 +257,9 @@ def _gnss_comm_messages(log: GnssLog) -> list[tuple[int, str, str, object]]:
         out.append((t_ns, "/ublox_driver/range_meas", "gnss_comm/msg/GnssMeasMsg",
                     T["gnss_comm/msg/GnssMeasMsg"](meas=meas)))
     t_ns = out[0][0]
+    iono = T["gnss_comm/msg/StampedFloat64Array"](header=_header(store, ros_version, t_ns),
+                                                   data=np.array([*log.iono.alpha, *log.iono.beta]))
+    out.append((t_ns, "/ublox_driver/iono_params", "gnss_comm/msg/StampedFloat64Array", iono))
     for e in log.ephemerides:
         sat = _SAT_OFFSET[e.sat_id[0]] + int(e.sat_id[1:])
         if isinstance(e, GlonassEphemeris):
@@ -287,10 +290,11 @@ def sim_log() -> GnssLog:
 
 
 def test_gnss_comm_bag_round_trips_observations_and_ephemerides(sim_log: GnssLog, tmp_path: Path) -> None:
-    bag = _write_bag(tmp_path / "gvins", 2, _gnss_comm_messages(sim_log), storage="sqlite3")
+    bag = _write_bag(tmp_path / "gvins", 2, _gnss_comm_messages(sim_log, 2), storage="sqlite3")
     got = read_rosbag(bag)
     assert got.topics == {"gnss_meas": "/ublox_driver/range_meas", "gnss_ephem": "/ublox_driver/ephem",
-                          "glo_ephem": "/ublox_driver/glo_ephem"}
+                          "glo_ephem": "/ublox_driver/glo_ephem", "iono": "/ublox_driver/iono_params"}
+    assert got.iono == sim_log.iono
     assert set(np.unique([s[0] for s in got.obs.sat_id])) == {"G", "R", "E", "C"}
     for name in ("epoch_t_gps_s", "epoch_start", *OBS_COLUMNS):
         if name != "lock_s":  # gnss_comm has no lock time
@@ -307,6 +311,15 @@ def test_gnss_comm_bag_round_trips_observations_and_ephemerides(sim_log: GnssLog
     assert all(isinstance(e, (KeplerEphemeris, GlonassEphemeris)) for e in got.ephemerides)
 
 
+def test_help_names_every_topic_kind() -> None:
+    from gnss_io.cli import build_convert_parser
+    from gnss_io.readers.rosbag import MESSAGE_TYPES
+
+    sub = next(a for a in build_convert_parser()._actions if a.dest == "format").choices["rosbag"]
+    text = next(a.help for a in sub._actions if a.dest == "topic")
+    assert all(f"{kind} ({msgtype.split('/')[-1]})" in text for kind, msgtype in MESSAGE_TYPES.items())
+
+
 # --------------------------------------------------------------------------- bad input: one error line
 
 def _one_error_line(capsys: pytest.CaptureFixture) -> str:
@@ -319,7 +332,7 @@ def _one_error_line(capsys: pytest.CaptureFixture) -> str:
 
 @pytest.fixture(scope="module")
 def gvins_bag(sim_log: GnssLog, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _write_bag(tmp_path_factory.mktemp("bad") / "gvins.bag", 1, _gnss_comm_messages(sim_log))
+    return _write_bag(tmp_path_factory.mktemp("bad") / "gvins.bag", 1, _gnss_comm_messages(sim_log, 1))
 
 
 def test_bag_without_gnss_observations(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -335,8 +348,16 @@ def test_unknown_topic_override(gvins_bag: Path, tmp_path: Path, capsys: pytest.
     assert "/imu/absent: no such topic" in _one_error_line(capsys)
 
 
-def test_truncated_bag(gvins_bag: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    cut = tmp_path / "cut.bag"
-    cut.write_bytes(gvins_bag.read_bytes()[: gvins_bag.stat().st_size // 2])
+@pytest.mark.parametrize("storage", ["bag", "mcap", "db3"])
+def test_truncated_bag(storage: str, sim_log: GnssLog, gvins_bag: Path, tmp_path: Path,
+                       capsys: pytest.CaptureFixture) -> None:
+    if storage == "bag":
+        whole = gvins_bag
+    else:
+        folder = _write_bag(tmp_path / "ros2", 2, _gnss_comm_messages(sim_log, 2),
+                            storage="mcap" if storage == "mcap" else "sqlite3")
+        whole = next(folder.glob(f"*.{storage}"))
+    cut = tmp_path / f"cut.{storage}"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])
     assert convert_main(["rosbag", str(cut), "-o", str(tmp_path / "x.mcap")]) == 1
     assert "not a readable ROS bag" in _one_error_line(capsys)

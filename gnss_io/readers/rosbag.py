@@ -16,6 +16,7 @@ kind           message type                           becomes
 ``gnss_meas``  ``gnss_comm/msg/GnssMeasMsg``          observations (GVINS-style data sets)
 ``gnss_ephem`` ``gnss_comm/msg/GnssEphemMsg``         GPS/Galileo/BeiDou ephemerides
 ``glo_ephem``  ``gnss_comm/msg/GnssGloEphemMsg``      GLONASS ephemerides
+``iono``       ``gnss_comm/msg/StampedFloat64Array``  Klobuchar alpha0-3, beta0-3 (GVINS iono_params)
 ``imu``        ``sensor_msgs/msg/Imu``                IMU samples (m/s², rad/s), mounted
 ``fix``        ``sensor_msgs/msg/NavSatFix``          reference (antenna; fixes with status ≥ 0)
 =============  =====================================  =======================================
@@ -92,6 +93,7 @@ MESSAGE_TYPES: dict[str, str] = {
     "gnss_meas": "gnss_comm/msg/GnssMeasMsg",
     "gnss_ephem": "gnss_comm/msg/GnssEphemMsg",
     "glo_ephem": "gnss_comm/msg/GnssGloEphemMsg",
+    "iono": "gnss_comm/msg/StampedFloat64Array",
     "imu": "sensor_msgs/msg/Imu",
     "fix": "sensor_msgs/msg/NavSatFix",
 }
@@ -183,6 +185,10 @@ uint8[] status
 """,
     "gnss_comm/msg/GnssMeasMsg": """
 gnss_comm/GnssObsMsg[] meas
+""",
+    "gnss_comm/msg/StampedFloat64Array": """
+std_msgs/Header header
+float64[] data
 """,
     "gnss_comm/msg/GnssEphemMsg": """
 uint32 sat
@@ -315,8 +321,15 @@ def read_rosbag(path: Path, *, topics: Mapping[str, str] | None = None,
         one kind without an override, no GNSS observations (RxmRAWX / GnssMeasMsg), or
         observations the UBX path refuses (see :func:`gnss_io.readers.ubx.contents_from_records`).
     """
-    from rosbags.highlevel import AnyReader
+    from rosbags.highlevel import AnyReader, AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Ros1ReaderError
+    from rosbags.rosbag2 import ReaderError as Ros2ReaderError
+    from rosbags.serde import SerdeError
+    from rosbags.typesys import TypesysError
 
+    # what a damaged or cut bag raises: rosbags' errors, and short or garbled records
+    unreadable = (AnyReaderError, Ros1ReaderError, Ros2ReaderError, SerdeError, TypesysError, struct.error,
+                  EOFError, OSError, ValueError, IndexError)
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
@@ -347,9 +360,7 @@ def read_rosbag(path: Path, *, topics: Mapping[str, str] | None = None,
                 else:
                     records[kind].append(msg)
                     n_rawx += kind == "rawx"
-    except InputError:
-        raise
-    except Exception as err:  # rosbags raises its own error types, struct/EOF errors on cut files
+    except unreadable as err:
         text = " ".join(str(err).split()) or type(err).__name__
         raise InputError(f"{path}: not a readable ROS bag ({text}); damaged or cut short?") from None
 
@@ -369,9 +380,12 @@ def read_rosbag(path: Path, *, topics: Mapping[str, str] | None = None,
         ephemerides, iono, leap, receiver = [], None, -1, "gnss_comm"
     ephemerides += [_kepler_record(m, path) for m in records.get("gnss_ephem", [])]
     ephemerides += [_glonass_record(m, path) for m in records.get("glo_ephem", [])]
+    if records.get("iono"):
+        iono = iono or _klobuchar(records["iono"][-1], path)
     imu = None
     if records.get("imu"):
-        arrays = _imu_from_bytes(records["imu"], cdr=reader.is2) if imu_bytes else _imu_from_messages(records["imu"])
+        arrays = (_imu_from_bytes(records["imu"], cdr=reader.is2, path=path) if imu_bytes
+                  else _imu_from_messages(records["imu"]))
         imu = _imu_samples(*arrays, path=path, mounting=mounting, leap_seconds=leap)
     truth = _fix_samples(records["fix"], path, leap) if records.get("fix") else None
     logger.info("%s: %d epochs, %d observations, %d ephemerides; topics %s", path.name, obs.n_epochs, obs.n_obs,
@@ -458,7 +472,7 @@ def _rawx_payload(raw: bytes | memoryview, *, cdr: bool) -> bytes:
     if not cdr:
         return raw[:16] + raw[20:]
     if raw[1] != 1:  # the encapsulation: 0x0001 = little-endian CDR (every ROS 2 writer's default)
-        raise InputError("big-endian CDR RxmRAWX messages are not supported")
+        raise ValueError("big-endian CDR RxmRAWX messages are not supported")
     return raw[4:20] + raw[28:]
 
 
@@ -608,6 +622,15 @@ def _glonass_record(m, path: Path) -> GlonassEphemeris:
         clk_rel_freq=m.gamma, freq_slot=int(m.freqo), health=int(m.health))
 
 
+def _klobuchar(m, path: Path) -> KlobucharParams:
+    """StampedFloat64Array of GVINS' ``iono_params``: GPS alpha0-3 (s, s/sc, ...), beta0-3 (s, ...)."""
+    v = np.asarray(m.data, dtype=np.float64)
+    if v.size != 8 or not np.isfinite(v).all():
+        raise InputError(f"{path}: the ionosphere message holds {v.size} values; 8 finite ones (Klobuchar "
+                         "alpha0-3, beta0-3) expected")
+    return KlobucharParams(alpha=tuple(float(x) for x in v[:4]), beta=tuple(float(x) for x in v[4:]))
+
+
 # --------------------------------------------------------------------------- sensor_msgs
 
 def _stamps_gps_s(sec: NDArray, nsec: NDArray, leap_seconds: int) -> NDArray:
@@ -640,13 +663,13 @@ def _sorted_unique(t: NDArray, path: Path, what: str) -> NDArray[np.int64]:
 _IMU_TAIL_BYTES = 37 * 8
 
 
-def _imu_from_bytes(raws: list[bytes], *, cdr: bool) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+def _imu_from_bytes(raws: list[bytes], *, cdr: bool, path: Path) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     """Serialised Imu messages of the standard layout -> (stamp s, stamp ns, accel (N, 3), gyro (N, 3)).
 
     The stamp sits at bytes 4-12 in both serialisations (after ROS 1's ``seq``, after CDR's
     encapsulation header); the 37 doubles end the message (little-endian in both)."""
     if cdr and any(r[1] != 1 for r in raws):
-        raise InputError("big-endian CDR Imu messages are not supported")
+        raise InputError(f"{path}: big-endian CDR Imu messages are not supported")
     stamp = np.frombuffer(b"".join(r[4:12] for r in raws), dtype=[("sec", "<i4"), ("nsec", "<u4")])
     tail = np.frombuffer(b"".join(r[-_IMU_TAIL_BYTES:] for r in raws), dtype="<f8").reshape(-1, 37)
     return stamp["sec"], stamp["nsec"], tail[:, 25:28], tail[:, 13:16]
