@@ -51,6 +51,7 @@ from gnss_io.types import (
     ImuSamples,
     KeplerEphemeris,
     KlobucharParams,
+    LabelSource,
     LogInfo,
     NlosLabels,
     ObservationTable,
@@ -289,7 +290,7 @@ def _write_labels(writer: Writer, labels: NlosLabels) -> None:
         week, tow = gps_week_tow(t_i)
         msg = m.NlosLabels(gps_week=int(week), gps_tow_s=float(tow), sat_id=labels.sat_id[group].tolist(),
                            signal=labels.signal[group].tolist(), nlos=labels.nlos[group].astype(int).tolist(),
-                           pr_error_m=labels.pr_error_m[group].tolist())
+                           pr_error_m=labels.pr_error_m[group].tolist(), source=labels.source.value)
         ns = log_time_ns(t_i)
         writer.write_message(TOPICS["labels"], msg, log_time=ns, publish_time=ns)
 
@@ -515,12 +516,23 @@ def _labels_from_msgs(msgs: list) -> NlosLabels | None:
     if not msgs:
         return None
     t = np.array([m.gps_week * 604800.0 + m.gps_tow_s for m in msgs for _ in m.sat_id], dtype=np.float64)
+    # One source per log. Messages of logs written before the field existed decode with their own
+    # (older) schema, which has no such attribute: their source is "" (unknown).
+    sources = sorted({getattr(m, "source", "") for m in msgs})
+    if len(sources) > 1:
+        raise InputError(f"{TOPICS['labels']}: labels of different sources in one log ({', '.join(map(repr, sources))})")
+    try:
+        source = LabelSource(sources[0])
+    except ValueError:
+        raise InputError(f"{TOPICS['labels']}: unknown label source {sources[0]!r} (known: "
+                         f"{', '.join(repr(s.value) for s in LabelSource)})") from None
     return NlosLabels(
         t_gps_s=t,
         sat_id=np.array([s for m in msgs for s in m.sat_id], dtype="<U3"),
         signal=np.array([s for m in msgs for s in m.signal], dtype="<U3"),
         nlos=np.array([s for m in msgs for s in m.nlos], dtype=np.int8),
         pr_error_m=np.array([s for m in msgs for s in m.pr_error_m], dtype=np.float64),
+        source=source,
     )
 
 

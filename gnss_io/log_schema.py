@@ -70,7 +70,7 @@ _MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
     "NlosLabels": [
         ("gps_week", "uint32", False), ("gps_tow_s", "double", False),
         ("sat_id", "string", True), ("signal", "string", True), ("nlos", "sint32", True),
-        ("pr_error_m", "double", True),
+        ("pr_error_m", "double", True), ("source", "string", False),
     ],
     "PreciseOrbitEpoch": [
         ("gps_week", "uint32", False), ("gps_tow_s", "double", False), ("sat_id", "string", True),

@@ -16,6 +16,7 @@ Conventions (stated once, used everywhere):
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
+from enum import Enum
 from typing import Iterator
 
 import numpy as np
@@ -40,6 +41,7 @@ __all__ = [
     "ImuMounting",
     "OdometrySamples",
     "TruthSamples",
+    "LabelSource",
     "NlosLabels",
     "LogInfo",
     "GnssLog",
@@ -402,6 +404,22 @@ class TruthSamples:
                             np.full((n, 3), np.nan), np.full((n, 4), np.nan))
 
 
+class LabelSource(str, Enum):
+    """Where a log's NLOS labels come from (``/labels/nlos`` ``source``); labels of different
+    sources mean different things and are never mixed silently.
+
+    ``UNKNOWN`` ("") is what logs written before the field existed read as.
+    """
+
+    UNKNOWN = ""
+    #: the simulator's ray tracing: the 3D model blocks the direct ray (gnss_io.sim)
+    SIMULATOR_RAYTRACE = "simulator-raytrace"
+    #: a second receiver did not track the satellite (smartLoc: a geodetic NovAtel on the same car)
+    RECEIVER_TRACKING = "receiver-tracking"
+    #: pseudorange residual against a reference trajectory (epochs.labelling, ``fgo-label``)
+    REFERENCE_RESIDUAL = "reference-residual"
+
+
 @dataclass(frozen=True)
 class NlosLabels:
     """Per-observation labels, one row per (time, satellite), shape ``(M,)``.
@@ -409,6 +427,7 @@ class NlosLabels:
     ``nlos``: 1 NLOS, 0 LOS, −1 no information. ``pr_error_m``: true pseudorange error
     (measured minus geometric, after the modelled corrections) where known, else NaN.
     ``signal`` lets labels name a band; empty string means "any signal of that satellite".
+    ``source``: how the labels were made (one source per set).
     """
 
     t_gps_s: FloatArray
@@ -416,6 +435,7 @@ class NlosLabels:
     signal: StrArray
     nlos: NDArray[np.int8]
     pr_error_m: FloatArray
+    source: LabelSource = LabelSource.UNKNOWN
 
     def __len__(self) -> int:
         return int(self.t_gps_s.shape[0])

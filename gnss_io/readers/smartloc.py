@@ -18,7 +18,7 @@ import pymap3d
 
 from plumbing.errors import InputError
 from gnss_io.signals import carrier_frequency_hz
-from gnss_io.types import NlosLabels, ObservationTable, TruthSamples, gps_seconds
+from gnss_io.types import LabelSource, NlosLabels, ObservationTable, TruthSamples, gps_seconds
 
 __all__ = ["SmartLocContents", "read_smartloc"]
 
@@ -169,7 +169,7 @@ def read_smartloc(path: Path) -> SmartLocContents:
     nlos_raw = [r[idx["nlos"]].strip() for r in body]
     nlos = np.array([1 if v == "1" else 0 if v == "0" else -1 for v in nlos_raw], dtype=np.int8)
     labels = NlosLabels(t_obs[order], sat_id[order], np.full(len(body), "", dtype="<U3"), nlos[order],
-                        np.full(len(body), np.nan))
+                        np.full(len(body), np.nan), LabelSource.RECEIVER_TRACKING)
 
     # One reference sample per epoch (the rows of an epoch repeat it).
     t_ref = np.asarray(gps_seconds(num("week"), num("tow_ref_s")))

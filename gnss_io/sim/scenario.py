@@ -78,6 +78,7 @@ from gnss_io.types import (
     GlonassEphemeris,
     GnssLog,
     ImuMounting,
+    LabelSource,
     LogInfo,
     NlosLabels,
     ObservationTable,
@@ -549,7 +550,8 @@ def _receive(g: _Geometry, *, cfg: SimConfig, sp: SignalParams, rngs, sat_ids, g
     )
     pr_error = pr - rng_m - clk_term - iono_model - tropo_model
     label = np.where(blocked, np.where(np.abs(pr_error) > sp.label_threshold_m, 1, -1), 0).astype(np.int8)
-    labels = NlosLabels(t_gps_s=t_tag[ep], sat_id=sat_col, signal=signal[r], nlos=label, pr_error_m=pr_error)
+    labels = NlosLabels(t_gps_s=t_tag[ep], sat_id=sat_col, signal=signal[r], nlos=label, pr_error_m=pr_error,
+                         source=LabelSource.SIMULATOR_RAYTRACE)
     details = SimDetails(
         epoch=ep, el_rad=el, az_rad=az, blocked=blocked, nlos=nlos, reflect_wall=np.where(nlos | mp_r, wall, -1),
         specular=(nlos | mp_r) & g.refl.specular[r],
