@@ -235,8 +235,9 @@ def _gnss_time(store, t_gps_s: float):
     return store.types["gnss_comm/msg/GnssTimeMsg"](week=week, tow=t_gps_s - week * 604800)
 
 
-def _gnss_comm_messages(log: GnssLog, ros_version: int) -> list[tuple[int, str, str, object]]:
-    """A log -> gnss_comm GnssMeasMsg (one per epoch), ephemeris and ionosphere messages."""
+def _gnss_comm_messages(log: GnssLog, ros_version: int, *, codes: bool = True) -> list[tuple[int, str, str, object]]:
+    """A log -> gnss_comm GnssMeasMsg (one per epoch), ephemeris and ionosphere messages;
+    ``codes=False``: every ``code`` 0 (unknown), the signal known only by its carrier."""
     store = rosbag_typestore(ros_version)
     T = store.types
     obs, out = log.obs, []
@@ -249,7 +250,7 @@ def _gnss_comm_messages(log: GnssLog, ros_version: int) -> list[tuple[int, str, 
             r = rows[obs.sat_id[rows] == sat]
             meas.append(T["gnss_comm/msg/GnssObsMsg"](
                 time=t, sat=_SAT_OFFSET[sat[0]] + int(sat[1:]), freqs=obs.freq_hz[r], CN0=obs.cn0_dbhz[r],
-                LLI=obs.lli[r].astype(np.uint8), code=np.array([code[s] for s in obs.signal[r]], np.uint8),
+                LLI=obs.lli[r].astype(np.uint8), code=np.array([code[s] if codes else 0 for s in obs.signal[r]], np.uint8),
                 psr=obs.pr_m[r], psr_std=obs.pr_std_m[r], cp=np.nan_to_num(obs.cp_cyc[r], nan=0.0),
                 cp_std=obs.cp_std_cyc[r], dopp=obs.doppler_hz[r], dopp_std=obs.doppler_std_hz[r],
                 status=np.where(np.isfinite(obs.cp_cyc[r]), 7, 5).astype(np.uint8)))
@@ -289,8 +290,9 @@ def sim_log() -> GnssLog:
     return simulate(SimConfig(preset="open_sky", duration_s=3, seed=3)).log
 
 
-def test_gnss_comm_bag_round_trips_observations_and_ephemerides(sim_log: GnssLog, tmp_path: Path) -> None:
-    bag = _write_bag(tmp_path / "gvins", 2, _gnss_comm_messages(sim_log, 2), storage="sqlite3")
+@pytest.mark.parametrize("codes", [True, False], ids=["rtklib_codes", "carriers_only"])
+def test_gnss_comm_bag_round_trips_observations_and_ephemerides(codes: bool, sim_log: GnssLog, tmp_path: Path) -> None:
+    bag = _write_bag(tmp_path / "gvins", 2, _gnss_comm_messages(sim_log, 2, codes=codes), storage="sqlite3")
     got = read_rosbag(bag)
     assert got.topics == {"gnss_meas": "/ublox_driver/range_meas", "gnss_ephem": "/ublox_driver/ephem",
                           "glo_ephem": "/ublox_driver/glo_ephem", "iono": "/ublox_driver/iono_params"}

@@ -564,12 +564,17 @@ def _gnss_comm_observations(msgs: list, path: Path) -> ObservationTable:
     code = c["code"].astype(np.int64)
     table = np.array(RTKLIB_OBS_CODES, dtype="<U3")
     signal = np.where((code > 0) & (code < table.size), table[np.clip(code, 0, table.size - 1)], "")
-    system = np.array([s[:1] for s in sat_id], dtype="<U1")
-    by_band = np.array([_BAND_SIGNALS.get((s, round(f, -3)), "") for s, f in zip(system, c["freqs"])], dtype="<U3")
-    glo = system == "R"
-    by_band[glo & (c["freqs"] > 1.5e9)] = "1C"
-    by_band[glo & (c["freqs"] > 1.2e9) & (c["freqs"] < 1.5e9)] = "2C"
-    signal = np.where(signal == "", by_band, signal).astype("<U3")
+    system = sat_id.astype("<U1")
+    # no (known) code: the signal from the carrier, looked up per distinct (system, carrier) pair
+    band = np.flatnonzero(signal == "")
+    pairs, inverse = np.unique(np.char.add(system[band], np.round(c["freqs"][band] * 1e-3).astype(np.int64)
+                                           .astype("<U12")), return_inverse=True)
+    by_pair = np.array([_BAND_SIGNALS.get((p[0], float(p[1:]) * 1e3), "") for p in pairs], dtype="<U3")
+    signal = signal.astype("<U3")
+    signal[band] = by_pair[inverse] if band.size else signal[band]
+    glo = (system == "R") & (signal == "")  # GLONASS FDMA: G1 1598-1606 MHz, G2 1243-1249 MHz
+    signal[glo & (c["freqs"] > 1.5e9)] = "1C"
+    signal[glo & (c["freqs"] > 1.2e9) & (c["freqs"] < 1.5e9)] = "2C"
     status = c["status"].astype(np.int64)
     keep = (c["psr"] > 0) & ((status & 1) != 0)
     unknown = keep & ((sat_id == "") | (signal == ""))
