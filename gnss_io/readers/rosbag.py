@@ -467,7 +467,8 @@ def _rawx_payload(raw: bytes | memoryview, *, cdr: bool) -> bytes:
 
     The message's 16 header bytes and 32-byte measurement blocks are the UBX payload's, field for
     field and little-endian; ROS 1 puts a uint32 count between them, CDR (ROS 2) a 4-byte
-    encapsulation header before, the count and 4 bytes of padding (8-byte alignment) between."""
+    encapsulation header before, the count and 4 bytes of padding (8-byte alignment) between; the
+    length, 28 + 32·n, needs no end padding."""
     raw = bytes(raw)
     if not cdr:
         return raw[:16] + raw[20:]
@@ -672,7 +673,8 @@ def _imu_from_bytes(raws: list[bytes], *, cdr: bool, path: Path) -> tuple[NDArra
     """Serialised Imu messages of the standard layout -> (stamp s, stamp ns, accel (N, 3), gyro (N, 3)).
 
     The stamp sits at bytes 4-12 in both serialisations (after ROS 1's ``seq``, after CDR's
-    encapsulation header); the 37 doubles end the message (little-endian in both)."""
+    encapsulation header); the 37 doubles end the message (little-endian in both; they end on an
+    8-byte boundary, so CDR adds no end padding)."""
     if cdr and any(r[1] != 1 for r in raws):
         raise InputError(f"{path}: big-endian CDR Imu messages are not supported")
     stamp = np.frombuffer(b"".join(r[4:12] for r in raws), dtype=[("sec", "<i4"), ("nsec", "<u4")])
