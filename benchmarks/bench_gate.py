@@ -31,7 +31,8 @@ import numpy as np
 import torch
 
 from gate.base import PredictedState, make_gate
-from gate.features import EpochFeatureBuilder, FeatureConfig, gate_epochs
+from epochs.stream import epoch_stream
+from gate.features import EpochFeatureBuilder
 from gnss_io.sim.scenario import SimConfig, simulate
 
 
@@ -55,7 +56,8 @@ def bench_inference(models: list[str], n_sats: int, n_epochs: int, repeat: int,
                     model_dir: Path | None = None, rate_hz: float = 1.0) -> list[dict]:
     log = simulate(SimConfig(preset="urban", duration_s=200.0 if rate_hz <= 1.0 else 40.0, seed=7,
                              rate_hz=rate_hz)).log
-    epochs = [_cut(ge, n_sats) for ge in gate_epochs(log, FeatureConfig()) if len(ge) >= n_sats]
+    stream = epoch_stream(log)
+    epochs = [_cut(g, n_sats) for g in map(stream.gate_epoch, range(stream.n_epochs)) if len(g) >= n_sats]
     if len(epochs) < 10:
         raise SystemExit(f"only {len(epochs)} epochs with >= {n_sats} satellites")
     rows = []

@@ -45,7 +45,8 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from fgo.run import RunResult, align_labels, run_fgo
+from epochs.labels import align_labels
+from fgo.run import RunResult, run_fgo
 from fgo.config import FgoConfig
 from fgo.summary import (DIVERGENCE_MIN_DURATION_S, DIVERGENCE_THRESHOLD_M, OUTPUT_FILES, divergence, run_errors_m,
                          summarize, write_outputs)
@@ -247,7 +248,7 @@ def _score(spec: GateSpec, result: RunResult, log: GnssLog, log_path: str, setti
     summary = summarize(result, log, log_path=log_path, settings=settings)
     h_err, _ = run_errors_m(result, log)
     if log.labels is not None and len(log.labels) > 0:
-        nlos_rows, _err = align_labels(log.obs, log.labels)
+        nlos_rows, _err = align_labels(log.obs.t_gps_s, log.obs.sat_id, log.obs.signal, log.labels)
         nlos = nlos_rows[result.obs_row]
     else:
         nlos = np.full(result.obs_row.shape, -1, dtype=np.int8)

@@ -1,15 +1,10 @@
-"""Noise models of the smoother: observation sigmas, robust kernels, IMU, clock and motion noise.
+"""Noise models of the smoother: observation noise settings, GTSAM noise models and robust
+kernels, IMU, clock and motion noise.
 
-Observation sigmas (vectorised):
-
-- where the receiver reports a standard deviation (``pr_std_m``, ``doppler_std_hz``, e.g.
-  u-blox RXM-RAWX, the simulator): σ = hypot(σ_receiver, σ_floor / sin(el)); the floor stands for
-  what the receiver cannot see (atmosphere and orbit residuals, multipath);
-- otherwise the single-point solver's model (:func:`gnss_io.spp.observation_sigma_m`):
-  σ = σ_zenith / sin(el) · 10^(max(C/N0_ref − C/N0, 0)/20).
-
-The same forms serve pseudoranges (m) and Doppler range rates (m/s; a Doppler std in Hz is
-converted with the carrier wavelength).
+The observation sigmas themselves follow one rule, :class:`gnss_io.obs_model.SigmaRule` (the
+receiver's own std with a floor where it reports one, else the single-point solver's elevation /
+C/N0 model); the epoch stream applies it with the settings of :class:`ObservationNoise`
+(:attr:`ObservationNoise.pr_rule`, :attr:`ObservationNoise.doppler_rule`).
 """
 
 from __future__ import annotations
@@ -22,7 +17,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gnss_io.spp import observation_sigma_m
+from gnss_io.obs_model import SigmaRule
 
 __all__ = [
     "RobustKernel",
@@ -31,8 +26,6 @@ __all__ = [
     "ImuNoise",
     "ClockNoise",
     "MotionNoise",
-    "pseudorange_sigma_m",
-    "doppler_sigma_mps",
     "observation_model",
     "observation_models",
 ]
@@ -92,6 +85,17 @@ class ObservationNoise:
         if self.robust_k is not None:
             return float(self.robust_k)
         return _DEFAULT_K.get(self.robust, 0.0)
+
+    @property
+    def pr_rule(self) -> SigmaRule:
+        """The pseudorange sigma rule (m) of these settings."""
+        return SigmaRule(self.pr_sigma_zenith_m, self.pr_floor_m, self.cn0_ref_dbhz, self.use_receiver_std)
+
+    @property
+    def doppler_rule(self) -> SigmaRule:
+        """The Doppler range-rate sigma rule (m/s) of these settings."""
+        return SigmaRule(self.doppler_sigma_zenith_mps, self.doppler_floor_mps, self.cn0_ref_dbhz,
+                         self.use_receiver_std)
 
 
 @dataclass(frozen=True)
@@ -157,36 +161,6 @@ class MotionNoise:
     odo_lateral_sigma_mps: float = 0.2
     odo_vertical_sigma_mps: float = 0.2
     odo_tilt_sigma_radps: float = 0.05
-
-
-def pseudorange_sigma_m(el_rad: NDArray, cn0_dbhz: NDArray, noise: ObservationNoise,
-                        pr_std_m: NDArray | None = None) -> NDArray[np.float64]:
-    """Pseudorange sigma (m) per observation, shape of the inputs (see the module docstring)."""
-    model = observation_sigma_m(el_rad, cn0_dbhz, sigma_zenith_m=noise.pr_sigma_zenith_m,
-                                cn0_ref_dbhz=noise.cn0_ref_dbhz)
-    return _with_receiver_std(model, pr_std_m, noise.pr_floor_m, el_rad, noise)
-
-
-def doppler_sigma_mps(el_rad: NDArray, cn0_dbhz: NDArray, noise: ObservationNoise,
-                      doppler_std_mps: NDArray | None = None) -> NDArray[np.float64]:
-    """Range-rate sigma (m/s) per Doppler observation, shape of the inputs.
-
-    ``doppler_std_mps``: the receiver's Doppler std already converted to m/s (λ·σ_Hz).
-    """
-    model = observation_sigma_m(el_rad, cn0_dbhz, sigma_zenith_m=noise.doppler_sigma_zenith_mps,
-                                cn0_ref_dbhz=noise.cn0_ref_dbhz)
-    return _with_receiver_std(model, doppler_std_mps, noise.doppler_floor_mps, el_rad, noise)
-
-
-def _with_receiver_std(model: NDArray, rx_std: NDArray | None, floor: float, el_rad: NDArray,
-                       noise: ObservationNoise) -> NDArray[np.float64]:
-    """The receiver's own std (with an elevation-scaled floor added in quadrature) where it
-    reports a positive one and ``noise.use_receiver_std``; ``model`` elsewhere."""
-    if rx_std is None or not noise.use_receiver_std:
-        return model
-    sin_el = np.clip(np.sin(el_rad), 0.1, 1.0)
-    rx = np.hypot(rx_std, floor / sin_el)
-    return np.where(np.isfinite(rx_std) & (rx_std > 0), rx, model)
 
 
 _MODEL_CACHE: dict[tuple[int, RobustKernel, float], gtsam.noiseModel.Base] = {}

@@ -5,8 +5,9 @@
 
 Pipeline per log:
 
-1. single-point solution of every epoch (:func:`gnss_io.spp.solve_spp`): satellite states,
-   elevation/azimuth, corrected pseudoranges, LS residuals, first fix, velocity and clock;
+1. the epoch stream (:func:`epochs.stream.epoch_stream`): single-point solution of every epoch
+   (satellite states, elevation/azimuth, corrected pseudoranges, LS residuals, first fix,
+   velocity and clock), candidates, noise, labels, the gate's epochs;
 2. per epoch (in time order): the gate sees the candidate observations (one primary signal
    per satellite with a valid ephemeris), a window of past epochs and the smoother's
    prediction, and decides; the kept observations become factors; the smoother updates;
@@ -21,31 +22,38 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import Callable
 
 import numpy as np
-import pymap3d
 from numpy.typing import NDArray
 
-from fgo.noise import Weighting, doppler_sigma_mps, pseudorange_sigma_m
+from epochs.stream import EpochStream, StreamConfig, epoch_stream
+from fgo.noise import Weighting
 from fgo.config import FgoConfig
 from fgo.engines import EpochState
 from fgo.smoother import EpochObservations, FgoEstimator
 from gate.base import GateEpoch, ObservationGate, PredictedState, PredictionSource, check_decision
-from gnss_io.corrections import elevation_azimuth_rad, geometric_range_m, klobuchar_delay_m, saastamoinen_delay_m
+from gnss_io.corrections import geometric_range_m
 from plumbing.errors import InputError
-from gnss_io.precise import orbit_source
-from gnss_io.spp import SppConfig, SppSolution, solve_spp
-from gnss_io.types import SPEED_OF_LIGHT_MPS, GnssLog, NlosLabels, ObservationTable
+from gnss_io.spp import SppConfig, SppSolution
+from gnss_io.types import SPEED_OF_LIGHT_MPS, GnssLog
 
-__all__ = ["RunResult", "run_fgo", "check_log", "align_labels", "EpochSource", "EPOCH_STATUS", "SKIP_REASONS"]
+__all__ = ["RunResult", "run_fgo", "check_log", "TrajectorySource", "EPOCH_STATUS", "SKIP_REASONS"]
 
 logger = logging.getLogger(__name__)
 
 C = SPEED_OF_LIGHT_MPS
 
-# Per-epoch source codes of the output trajectory.
-EpochSource = {"none": 0, "spp": 1, "fgo": 2}
+
+class TrajectorySource(Enum):
+    """What an epoch's row of the output trajectory comes from (``RunResult.source`` holds the
+    values): the smoother, the single-point fix (before the smoother started), or nothing."""
+
+    FGO = "fgo"
+    SPP = "spp"
+    NONE = "none"
+
 
 #: Per-epoch ``status`` of the output trajectory (docs/fgo.md, "Hard data"):
 #: fgo — smoother state of an epoch that added GNSS factors; predicted — smoother state of an
@@ -68,9 +76,9 @@ _FD_BASELINE_S = 5.0
 class RunResult:
     """Outcome of :func:`run_fgo`.
 
-    Per epoch ``(E,)`` (all epochs of the log): ``t_gps_s``; ``source`` ("fgo", "spp" before
-    the smoother started, "none" without any fix); ``p_ecef_m`` (E, 3) final antenna position
-    (smoothed, or batch); ``p_body_ecef_m`` (E, 3) the body origin (IMU) of the same states
+    Per epoch ``(E,)`` (all epochs of the log): ``t_gps_s``; ``source`` (the values of
+    :class:`TrajectorySource`: "fgo", "spp" before the smoother started, "none" without any
+    fix); ``p_ecef_m`` (E, 3) final antenna position (smoothed, or batch); ``p_body_ecef_m`` (E, 3) the body origin (IMU) of the same states
     (equal to the antenna for single-point rows); ``p_online_ecef_m`` / ``p_online_body_ecef_m``
     (E, 3) what was known at the epoch's own time (its update, or its prediction inside an
     update batch, see ``SmootherConfig.update_every_s``); ``v_ecef_mps`` (E, 3); ``clk_m`` (E, S) receiver clock per constellation
@@ -144,126 +152,6 @@ def check_log(log: GnssLog, gate: ObservationGate, *, path: str = "log") -> None
         raise InputError(f"{path}: gate {gate.name!r} needs NLOS labels but the log has no /labels/nlos")
 
 
-def align_labels(obs: ObservationTable, labels: NlosLabels | None) -> tuple[NDArray[np.int8], NDArray[np.float64]]:
-    """NLOS label and labelled pseudorange error of every observation row, ``(N,)`` each.
-
-    Labels match on (time to 1 ms, satellite, signal); a label with an empty signal applies
-    to every signal of its satellite at that time. Unlabelled rows get −1 / NaN.
-    """
-    n = obs.n_obs
-    nlos = np.full(n, -1, dtype=np.int8)
-    err = np.full(n, np.nan)
-    if labels is None or len(labels) == 0:
-        return nlos, err
-    # Integer keys (time in ms, satellite, signal) instead of joined strings: the same
-    # matching (names compared on their first 3 characters, as before), ~6x faster.
-    sats, sat_code = np.unique(np.concatenate([obs.sat_id.astype("<U3"), labels.sat_id.astype("<U3")]),
-                               return_inverse=True)
-    sigs, sig_code = np.unique(np.concatenate([obs.signal.astype("<U3"), labels.signal.astype("<U3")]),
-                               return_inverse=True)
-    n_sat, n_sig = np.int64(len(sats)), np.int64(len(sigs))
-    t_ms = np.round(obs.t_gps_s * 1000.0).astype(np.int64)
-    lab_ms = np.round(labels.t_gps_s * 1000.0).astype(np.int64)
-    obs_key = t_ms * n_sat + sat_code[:n].astype(np.int64)
-    lab_key = lab_ms * n_sat + sat_code[n:].astype(np.int64)
-    for specific in (False, True):  # "any signal" labels first, so signal-specific ones win
-        sel = (labels.signal != "") if specific else (labels.signal == "")
-        if not sel.any():
-            continue
-        lk = lab_key[sel]
-        ok_ = obs_key
-        if specific:
-            lk = lk * n_sig + sig_code[n:][sel].astype(np.int64)
-            ok_ = obs_key * n_sig + sig_code[:n].astype(np.int64)
-        order = np.argsort(lk, kind="stable")
-        lk_sorted = lk[order]
-        pos = np.clip(np.searchsorted(lk_sorted, ok_), 0, len(lk_sorted) - 1)
-        hit = lk_sorted[pos] == ok_
-        src = np.flatnonzero(sel)[order[pos[hit]]]
-        nlos[hit] = labels.nlos[src]
-        err[hit] = labels.pr_error_m[src]
-    return nlos, err
-
-
-@dataclass
-class _Candidates:
-    """Flat per-candidate arrays (M,) over the whole log, built once (vectorised)."""
-
-    row: NDArray[np.int64]
-    epoch: NDArray[np.int64]
-    start: NDArray[np.int64]  # (E + 1,) slices of the candidates of each epoch
-    table: ObservationTable  # the candidate rows only (same epochs)
-    clock_system: NDArray[np.str_]
-    wavelength_m: NDArray[np.float64]
-    pr_sigma_m: NDArray[np.float64]
-    doppler_sigma_mps: NDArray[np.float64]
-    sat_p_ecef_m: NDArray[np.float64]
-    sat_v_ecef_mps: NDArray[np.float64]
-    sat_clk_s: NDArray[np.float64]
-    sat_clk_drift_sps: NDArray[np.float64]
-    el_rad: NDArray[np.float64]
-    az_rad: NDArray[np.float64]
-    pr_corrected_m: NDArray[np.float64]
-    ls_residual_m: NDArray[np.float64]
-
-
-_CLOCK_OF_SYSTEM = {"G": "G", "J": "G", "R": "R", "E": "E", "C": "C"}
-
-
-def _candidates(obs: ObservationTable, sol: SppSolution, cfg: FgoConfig) -> _Candidates:
-    ep = obs.epoch_index
-    clock_sys = np.array([_CLOCK_OF_SYSTEM.get(s, "") for s in obs.system.tolist()], dtype="<U1")
-    ok = (np.isfinite(sol.pr_corrected_m) & sol.sat_valid & np.isin(clock_sys, sol.systems)
-          & np.all(np.isfinite(sol.sat_p_ecef_m), axis=1))
-    # Elevation mask where the single-point geometry is trustworthy; unsolved epochs are
-    # re-evaluated at the smoother's prediction during the run.
-    solved_obs = sol.solved[ep]
-    mask_rad = np.deg2rad(cfg.obs.elevation_mask_deg)
-    ok &= ~solved_obs | (sol.el_rad >= mask_rad)
-    row = np.flatnonzero(ok).astype(np.int64)
-    epoch = ep[row]
-    start = np.searchsorted(epoch, np.arange(obs.n_epochs + 1)).astype(np.int64)
-    wavelength = C / obs.freq_hz[row]
-    return _Candidates(
-        row=row, epoch=epoch, start=start, table=obs.select(ok), clock_system=clock_sys[row], wavelength_m=wavelength,
-        sat_p_ecef_m=sol.sat_p_ecef_m[row], sat_v_ecef_mps=sol.sat_v_ecef_mps[row], sat_clk_s=sol.sat_clk_s[row],
-        sat_clk_drift_sps=sol.sat_clk_drift_sps[row], el_rad=sol.el_rad[row], az_rad=sol.az_rad[row],
-        pr_corrected_m=sol.pr_corrected_m[row], ls_residual_m=sol.residual_m[row],
-        pr_sigma_m=pseudorange_sigma_m(sol.el_rad[row], obs.cn0_dbhz[row], cfg.obs, obs.pr_std_m[row]),
-        doppler_sigma_mps=doppler_sigma_mps(sol.el_rad[row], obs.cn0_dbhz[row], cfg.obs,
-                                            wavelength * obs.doppler_std_hz[row]),
-    )
-
-
-def _gate_epoch(sol: SppSolution, cand: _Candidates, i: int,
-                labels: tuple[NDArray, NDArray] | None) -> tuple[GateEpoch, slice]:
-    """The gate's view of epoch ``i``: views into the flat candidate arrays (no copies)."""
-    a, b = int(cand.start[i]), int(cand.start[i + 1])
-    ge = GateEpoch(
-        epoch=cand.table.epoch(i), index=i, obs_row=cand.row[a:b], clock_system=cand.clock_system[a:b],
-        sat_p_ecef_m=cand.sat_p_ecef_m[a:b], sat_v_ecef_mps=cand.sat_v_ecef_mps[a:b], sat_clk_s=cand.sat_clk_s[a:b],
-        sat_clk_drift_sps=cand.sat_clk_drift_sps[a:b], el_rad=cand.el_rad[a:b], az_rad=cand.az_rad[a:b],
-        pr_corrected_m=cand.pr_corrected_m[a:b], pr_sigma_m=cand.pr_sigma_m[a:b],
-        ls_residual_m=cand.ls_residual_m[a:b], spp_p_ecef_m=sol.p_ecef_m[i],
-        nlos_label=None if labels is None else labels[0][a:b],
-        label_pr_error_m=None if labels is None else labels[1][a:b],
-    )
-    return ge, slice(a, b)
-
-
-def _regeometry(ge: GateEpoch, p_ecef_m: NDArray, obs_pr_m: NDArray, iono, cfg: FgoConfig) -> GateEpoch:
-    """Elevation, azimuth and atmosphere at ``p_ecef_m`` (epochs whose SPP did not solve)."""
-    from dataclasses import replace
-
-    el, az = elevation_azimuth_rad(rx_ecef_m=p_ecef_m, sat_ecef_m=ge.sat_p_ecef_m)
-    lat, lon, h = pymap3d.ecef2geodetic(p_ecef_m[0], p_ecef_m[1], p_ecef_m[2], deg=False)
-    i_m = klobuchar_delay_m(iono, lat, lon, el, az, ge.t_gps_s, ge.epoch.freq_hz)
-    t_m = saastamoinen_delay_m(lat, h, el)
-    pr_corr = obs_pr_m + C * ge.sat_clk_s - i_m - t_m
-    sigma = pseudorange_sigma_m(el, ge.cn0_dbhz, cfg.obs, ge.epoch.pr_std_m)
-    return replace(ge, el_rad=el, az_rad=az, pr_corrected_m=pr_corr, pr_sigma_m=sigma)
-
-
 def _spp_prediction(sol: SppSolution, i: int) -> PredictedState:
     t = float(sol.t_gps_s[i])
     if not sol.solved[i]:
@@ -290,12 +178,12 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     t_start = time.perf_counter()
     cpu_start = time.process_time()
     obs = log.obs
-    spp_cfg = spp_config or SppConfig(elevation_mask_deg=config.obs.elevation_mask_deg)
-    table = orbit_source(log, name=path)  # precise products if the log has them, else broadcast
-    sol = solve_spp(obs, table, log.iono, spp_cfg)
+    stream = epoch_stream(log, StreamConfig(elevation_mask_deg=config.obs.elevation_mask_deg,
+                                            pr_noise=config.obs.pr_rule, doppler_noise=config.obs.doppler_rule),
+                          spp_config=spp_config, name=path)
+    sol = stream.sol
     t_spp = time.perf_counter() - t_start
-    cand = _candidates(obs, sol, config)
-    if cand.row.size == 0:
+    if stream.row.size == 0:
         missing = sorted(set(obs.sat_id[~sol.sat_valid].tolist()))
         raise InputError(f"{path}: no observation has a usable ephemeris (satellites without one: "
                          f"{', '.join(missing[:12])}{' ...' if len(missing) > 12 else ''})")
@@ -303,23 +191,19 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     if no_eph:
         logger.warning("%s: no ephemeris for %d satellites, their observations are skipped: %s", path, len(no_eph),
                        ", ".join(no_eph[:20]))
-    labels = None
-    if log.labels is not None:
-        nlos, err = align_labels(obs, log.labels)
-        labels = (nlos[cand.row], err[cand.row])
     systems = sol.systems
     lever = np.asarray(log.info.mounting.lever_body_m) if log.info.mounting is not None else np.zeros(3)
     est = FgoEstimator(config, systems, imu=log.imu, odometry=log.odometry, lever_body_m=lever)
     est.prepare(obs.epoch_t_gps_s)
 
-    n_ep, m = obs.n_epochs, cand.row.size
+    n_ep, m = obs.n_epochs, stream.row.size
     keep_all = np.zeros(m, dtype=bool)
     p_nlos = np.full(m, np.nan)
     sigma_pred = np.full(m, np.nan)
-    sigma_used = cand.pr_sigma_m.copy()
-    el_all = sol.el_rad[cand.row].copy()
-    az_all = sol.az_rad[cand.row].copy()
-    pr_corr_all = sol.pr_corrected_m[cand.row].copy()
+    sigma_used = stream.pr_sigma_m.copy()
+    el_all = stream.el_rad.copy()
+    az_all = stream.az_rad.copy()
+    pr_corr_all = stream.pr_corrected_m.copy()
     k_of_epoch = np.full(n_ep, -1, dtype=np.int64)
     window: deque[GateEpoch] = deque()
     window_s = float(getattr(gate, "window_s", 0.0) or 0.0)
@@ -339,7 +223,7 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
 
     for i in range(n_ep):
         t = float(obs.epoch_t_gps_s[i])
-        if t <= t_prev:
+        if not stream.epoch_new_time[i]:
             # Same time twice (or going back): the state at that time is already estimated.
             skip_reason[i] = "duplicate_time" if t == t_prev else "time_not_increasing"
             copy_of[i] = i_prev if t == t_prev else -1
@@ -347,7 +231,7 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
                 progress(i + 1, n_ep)
             continue
         t_prev, i_prev = t, i
-        ge, sl = _gate_epoch(sol, cand, i, labels)
+        ge, sl = stream.gate_epoch(i), stream.slice(i)
         if est.started and t - t_gnss > config.max_prediction_s:
             logger.info("no GNSS factor for %.1f s at t = %.3f: the smoother restarts at the next fix", t - t_gnss, t)
             restart_yaw = est.yaw_rad
@@ -369,7 +253,7 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
             pred_state = None
             predicted = _spp_prediction(sol, i)
         if not sol.solved[i] and predicted.known and len(ge):
-            ge = _regeometry(ge, predicted.p_ecef_m, obs.pr_m[ge.obs_row], log.iono, config)
+            ge = stream.at_position(ge, predicted.p_ecef_m)
             mask = ge.el_rad >= np.deg2rad(config.obs.elevation_mask_deg)
             el_all[sl], az_all[sl], pr_corr_all[sl] = ge.el_rad, ge.az_rad, ge.pr_corrected_m
             sigma_used[sl] = ge.pr_sigma_m
@@ -398,7 +282,7 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
             while window and window[0].t_gps_s < t - window_s:
                 window.popleft()
 
-        epoch_obs = _epoch_observations(ge, keep, mask, sigma_used[sl], cand, sl, sol, i, config).finite()
+        epoch_obs = _epoch_observations(ge, keep, mask, sigma_used[sl], stream, sl, sol, i, config).finite()
         n_factors[i] = epoch_obs.pr_corrected_m.shape[0] + (epoch_obs.doppler_hz.shape[0] if config.use_doppler else 0)
         v_i, v_sigma = _start_velocity(sol, v_fd, v_fd_sigma, i)
         if est.started:
@@ -434,7 +318,7 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     final = est.finish()
     wall_s = time.perf_counter() - t_start
     timings = {"spp_s": t_spp, "gate_s": gate_s, "cpu_s": time.process_time() - cpu_start}
-    result = _assemble(gate, obs, sol, cand, est, final, k_of_epoch, keep_all, p_nlos, sigma_pred, sigma_used,
+    result = _assemble(gate, obs, sol, stream, est, final, k_of_epoch, keep_all, p_nlos, sigma_pred, sigma_used,
                        el_all, az_all, pr_corr_all, wall_s, timings)
     return _with_status(result, est, k_of_epoch, n_factors, skip_reason, copy_of, restarts - restarts_diverged,
                         restarts_diverged)
@@ -496,7 +380,7 @@ def _with_status(result: RunResult, est: FgoEstimator, k_of_epoch: NDArray, n_fa
     from dataclasses import replace
 
     status = result.source.astype("<U9")
-    fgo = result.source == "fgo"
+    fgo = result.source == TrajectorySource.FGO.value
     status[fgo & (n_factors == 0)] = "predicted"
     for i in np.flatnonzero(fgo).tolist():
         why = est.segment_starts.get(int(k_of_epoch[i]))
@@ -516,12 +400,12 @@ def _with_status(result: RunResult, est: FgoEstimator, k_of_epoch: NDArray, n_fa
                    restarts_diverged=restarts_diverged)
 
 
-def _epoch_observations(ge: GateEpoch, keep: NDArray, usable: NDArray, sigma: NDArray, cand: _Candidates,
+def _epoch_observations(ge: GateEpoch, keep: NDArray, usable: NDArray, sigma: NDArray, stream: EpochStream,
                         sl: slice, sol: SppSolution, i: int, cfg: FgoConfig) -> EpochObservations:
     """The factors' inputs: kept pseudoranges; Dopplers of kept rows (or of all usable rows
     when ``cfg.gate_doppler`` is false)."""
     d_sel = keep if cfg.gate_doppler else usable
-    lam_all = cand.wavelength_m[sl]
+    lam_all = stream.wavelength_m[sl]
     dop_all = ge.epoch.doppler_hz
     if keep.all() and d_sel.all() and np.isfinite(dop_all).all() and np.isfinite(lam_all).all():
         # Everything kept (the common case): the epoch's views as they are, no gathers.
@@ -529,7 +413,7 @@ def _epoch_observations(ge: GateEpoch, keep: NDArray, usable: NDArray, sigma: ND
             clock_system=ge.clock_system, pr_corrected_m=ge.pr_corrected_m, pr_sigma_m=sigma,
             sat_p_ecef_m=ge.sat_p_ecef_m, doppler_clock_system=ge.clock_system, doppler_hz=dop_all,
             wavelength_m=lam_all, doppler_sat_p_ecef_m=ge.sat_p_ecef_m, sat_v_ecef_mps=ge.sat_v_ecef_mps,
-            sat_clk_drift_sps=ge.sat_clk_drift_sps, doppler_sigma_mps=cand.doppler_sigma_mps[sl],
+            sat_clk_drift_sps=ge.sat_clk_drift_sps, doppler_sigma_mps=stream.doppler_sigma_mps[sl],
             spp_clk_m=_spp_clock_m(sol, i),
         )
     k = np.flatnonzero(keep)
@@ -540,12 +424,12 @@ def _epoch_observations(ge: GateEpoch, keep: NDArray, usable: NDArray, sigma: ND
         sat_p_ecef_m=ge.sat_p_ecef_m[k],
         doppler_clock_system=ge.clock_system[d], doppler_hz=dop_all[d], wavelength_m=lam_all[d],
         doppler_sat_p_ecef_m=ge.sat_p_ecef_m[d], sat_v_ecef_mps=ge.sat_v_ecef_mps[d],
-        sat_clk_drift_sps=ge.sat_clk_drift_sps[d], doppler_sigma_mps=cand.doppler_sigma_mps[sl][d],
+        sat_clk_drift_sps=ge.sat_clk_drift_sps[d], doppler_sigma_mps=stream.doppler_sigma_mps[sl][d],
         spp_clk_m=_spp_clock_m(sol, i),
     )
 
 
-def _assemble(gate, obs, sol, cand, est, final, k_of_epoch, keep, p_nlos, sigma_pred, sigma_used, el, az, pr_corr,
+def _assemble(gate, obs, sol, stream, est, final, k_of_epoch, keep, p_nlos, sigma_pred, sigma_used, el, az, pr_corr,
               wall_s, timings) -> RunResult:
     n_ep, n_sys = obs.n_epochs, len(sol.systems)
     p = np.full((n_ep, 3), np.nan)
@@ -555,7 +439,7 @@ def _assemble(gate, obs, sol, cand, est, final, k_of_epoch, keep, p_nlos, sigma_
     v = np.full((n_ep, 3), np.nan)
     clk = np.full((n_ep, n_sys), np.nan)
     drift = np.full(n_ep, np.nan)
-    source = np.full(n_ep, "none", dtype="<U4")
+    source = np.full(n_ep, TrajectorySource.NONE.value, dtype="<U4")
     for i in np.flatnonzero(k_of_epoch >= 0).tolist():
         k = int(k_of_epoch[i])
         s: EpochState | None = final.get(k)
@@ -568,30 +452,30 @@ def _assemble(gate, obs, sol, cand, est, final, k_of_epoch, keep, p_nlos, sigma_
         p_online_body[i] = est.frame.to_ecef(on.pose.translation())
         clk[i] = s.clk_s * C
         drift[i] = s.drift_sps * C
-        source[i] = "fgo"
-    spp_rows = (source == "none") & sol.solved
+        source[i] = TrajectorySource.FGO.value
+    spp_rows = (source == TrajectorySource.NONE.value) & sol.solved
     p[spp_rows] = sol.p_ecef_m[spp_rows]
     p_body[spp_rows] = sol.p_ecef_m[spp_rows]
     p_online[spp_rows] = sol.p_ecef_m[spp_rows]
     p_online_body[spp_rows] = sol.p_ecef_m[spp_rows]
     v[spp_rows] = sol.v_ecef_mps[spp_rows]
     clk[spp_rows] = sol.clk_m[spp_rows]
-    source[spp_rows] = "spp"
+    source[spp_rows] = TrajectorySource.SPP.value
 
     # Post-fit pseudorange residuals w.r.t. the final trajectory, all candidates at once.
-    e = cand.epoch
+    e = stream.epoch
     clk_obs = np.full(e.shape, np.nan)
     for j, s_ in enumerate(sol.systems):
-        sel = cand.clock_system == s_
+        sel = stream.clock_system == s_
         clk_obs[sel] = clk[e[sel], j]
-    residual = pr_corr - geometric_range_m(rx_ecef_m=p[e], sat_ecef_m=sol.sat_p_ecef_m[cand.row]) - clk_obs
-    n_cand = np.diff(cand.start)
-    n_kept = np.bincount(cand.epoch[keep], minlength=n_ep)
+    residual = pr_corr - geometric_range_m(rx_ecef_m=p[e], sat_ecef_m=stream.sat_p_ecef_m) - clk_obs
+    n_cand = np.diff(stream.start)
+    n_kept = np.bincount(stream.epoch[keep], minlength=n_ep)
     origin = est.frame.origin_ecef_m if est.frame is not None else np.full(3, np.nan)
     return RunResult(
         gate=gate.name, t_gps_s=obs.epoch_t_gps_s.copy(), source=source, p_ecef_m=p, p_body_ecef_m=p_body, p_online_ecef_m=p_online, p_online_body_ecef_m=p_online_body,
         v_ecef_mps=v, clk_m=clk, drift_mps=drift, systems=sol.systems, n_candidates=n_cand.astype(np.int64),
-        n_kept=n_kept.astype(np.int64), obs_row=cand.row, obs_epoch=cand.epoch, keep=keep, p_nlos=p_nlos,
-        sigma_pred_m=sigma_pred, el_rad=el, az_rad=az, pr_sigma_m=sigma_used, residual_m=residual, ls_residual_m=sol.residual_m[cand.row], wall_s=wall_s,
+        n_kept=n_kept.astype(np.int64), obs_row=stream.row, obs_epoch=stream.epoch, keep=keep, p_nlos=p_nlos,
+        sigma_pred_m=sigma_pred, el_rad=el, az_rad=az, pr_sigma_m=sigma_used, residual_m=residual, ls_residual_m=stream.ls_residual_m, wall_s=wall_s,
         resets=est.resets, clock_jumps=est.clock_jumps, origin_ecef_m=origin, timings_s=timings,
     )

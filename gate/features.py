@@ -32,13 +32,11 @@ One pure kernel, :func:`build_sequences`, does this for any flat set of observat
 serves the whole-log extraction for training and evaluation (:func:`log_features`,
 cached as ``.npz`` keyed by the log file's SHA-256 and the feature settings) and the
 per-epoch inference of the gates (:func:`epoch_features` from a
-:class:`~gate.base.GateEpoch` and its window). The observations are the gates'
-candidates, exactly as ``fgo.run`` builds them: each satellite's primary signal with an
-ephemeris, from epochs whose single-point fix solved, above the elevation mask.
-
-Labels (``/labels/nlos``) are matched to observations by satellite, signal (a label with
-an empty signal names every signal of its satellite) and time within a tolerance
-(:func:`align_labels`).
+:class:`~gate.base.GateEpoch` and its window). Both read the epoch stream
+(:mod:`epochs.stream`): the training rows are its feature rows (the gates' candidates of the
+epochs whose single-point fix solved), their labels its labels, and a window holds only
+epochs whose fix solved, so a gate at run time sees exactly the features of its training
+rows.
 
 Normalisation (:class:`FeatureScaler`): the residual and the RSS are heavy-tailed (metres
 to hundreds of metres), so they pass through ``asinh(x / 1 m)`` first (linear below a
@@ -63,8 +61,10 @@ from typing import Iterable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from epochs.labels import LABEL_TOLERANCE_S
+from epochs.stream import StreamConfig, epoch_stream
 from plumbing.errors import InputError
-from gnss_io.types import GnssLog, NlosLabels
+from gnss_io.types import GnssLog
 
 __all__ = [
     "FEATURE_NAMES",
@@ -74,14 +74,11 @@ __all__ = [
     "FeatureSet",
     "FeatureScaler",
     "build_sequences",
-    "align_labels",
-    "candidate_rows",
     "features_from_log",
     "log_features",
     "load_feature_sets",
     "epoch_features",
     "EpochFeatureBuilder",
-    "gate_epochs",
     "pack_groups",
     "file_sha256",
     "default_cache_dir",
@@ -104,13 +101,13 @@ class FeatureConfig:
     n_steps : sequence length T (steps, the last one is the observation itself).
     step_s : spacing of the steps, seconds.
     elevation_mask_deg : observations below are not candidates (as the smoother's default).
-    label_tolerance_s : labels match observations within this time difference.
+    label_tolerance_s : labels match observations within this time difference, s.
     """
 
     n_steps: int = 5
     step_s: float = 1.0
     elevation_mask_deg: float = 10.0
-    label_tolerance_s: float = 0.01
+    label_tolerance_s: float = LABEL_TOLERANCE_S
 
     def __post_init__(self) -> None:
         if int(self.n_steps) < 1:
@@ -208,51 +205,6 @@ def build_sequences(t_gps_s: NDArray, key: NDArray, el_rad: NDArray, az_rad: NDA
     return X, valid
 
 
-# --------------------------------------------------------------------------- labels
-
-def align_labels(t_gps_s: NDArray, sat_id: NDArray, signal: NDArray, labels: NlosLabels | None, *,
-                 tolerance_s: float = 0.01) -> tuple[NDArray[np.int8], FloatArray]:
-    """NLOS label and labelled pseudorange error of every observation, ``(N,)`` each.
-
-    A label matches an observation with the same satellite, the same signal (a label with
-    an empty signal applies to every signal of its satellite; a signal-specific label wins
-    over it) and a time within ``tolerance_s``. Unmatched observations get −1 / NaN.
-    """
-    t = np.asarray(t_gps_s, dtype=np.float64)
-    n = t.shape[0]
-    nlos = np.full(n, -1, dtype=np.int8)
-    err = np.full(n, np.nan)
-    if labels is None or len(labels) == 0 or n == 0:
-        return nlos, err
-    sat = np.asarray(sat_id).astype("<U4")
-    sig = np.asarray(signal).astype("<U4")
-    lab_sat = labels.sat_id.astype("<U4")
-    lab_sig = labels.signal.astype("<U4")
-    t0 = float(min(t.min(), labels.t_gps_s.min()))
-    span = float(max(t.max(), labels.t_gps_s.max()) - t0) + 100.0 * max(tolerance_s, 1.0)
-    for specific in (False, True):  # "any signal" labels first, so signal-specific ones win
-        sel = (lab_sig != "") if specific else (lab_sig == "")
-        if not sel.any():
-            continue
-        obs_name = np.char.add(np.char.add(sat, "|"), sig) if specific else sat
-        lab_name = np.char.add(np.char.add(lab_sat[sel], "|"), lab_sig[sel]) if specific else lab_sat[sel]
-        names, inv = np.unique(np.concatenate([obs_name, lab_name]), return_inverse=True)
-        c_obs = inv[:n].astype(np.float64) * span + (t - t0)
-        c_lab = inv[n:].astype(np.float64) * span + (labels.t_gps_s[sel] - t0)
-        order = np.argsort(c_lab, kind="stable")
-        cl = c_lab[order]
-        pos = np.searchsorted(cl, c_obs)
-        lo = np.clip(pos - 1, 0, cl.size - 1)
-        hi = np.clip(pos, 0, cl.size - 1)
-        take_hi = np.abs(cl[hi] - c_obs) <= np.abs(c_obs - cl[lo])
-        best = np.where(take_hi, hi, lo)
-        hit = np.abs(cl[best] - c_obs) <= tolerance_s
-        src = np.flatnonzero(sel)[order[best[hit]]]
-        nlos[hit] = labels.nlos[src]
-        err[hit] = labels.pr_error_m[src]
-    return nlos, err
-
-
 # --------------------------------------------------------------------------- whole logs
 
 @dataclass(frozen=True)
@@ -320,38 +272,25 @@ class FeatureSet:
             np.concatenate([s.pr_error_m for s in sets]), np.concatenate(src_idx), tuple(sources), cfg)
 
 
-def candidate_rows(solved_obs: NDArray, sat_valid: NDArray, pr_corrected_m: NDArray, el_rad: NDArray,
-                   elevation_mask_deg: float) -> NDArray[np.bool_]:
-    """(N,) observations a gate is asked about, as ``fgo.run`` selects them (solved epochs only:
-    their elevation and azimuth come from a converged fix)."""
-    with np.errstate(invalid="ignore"):
-        above = el_rad >= np.deg2rad(elevation_mask_deg)
-    return np.asarray(solved_obs, bool) & np.asarray(sat_valid, bool) & np.isfinite(pr_corrected_m) & above
-
-
 def features_from_log(log: GnssLog, config: FeatureConfig = FeatureConfig(), *, name: str = "log") -> FeatureSet:
-    """Single-point solution of every epoch, then the sequences of every candidate observation."""
-    from gnss_io.precise import orbit_source
-    from gnss_io.spp import SppConfig, solve_spp
-
-    obs = log.obs
-    if obs.n_obs == 0:
-        raise InputError(f"{name}: no GNSS observations")
-    sol = solve_spp(obs, orbit_source(log, name=name), log.iono,
-                    SppConfig(elevation_mask_deg=config.elevation_mask_deg))
-    ep = obs.epoch_index
-    cand = candidate_rows(sol.solved[ep], sol.sat_valid, sol.pr_corrected_m, sol.el_rad, config.elevation_mask_deg)
-    rows = np.flatnonzero(cand)
-    t = obs.epoch_t_gps_s[ep[rows]]
-    sat = obs.sat_id[rows]
+    """The sequences and labels of the epoch stream's feature rows (see the module docstring)."""
+    stream = epoch_stream(log, StreamConfig(elevation_mask_deg=config.elevation_mask_deg,
+                                            label_tolerance_s=config.label_tolerance_s), name=name)
+    rows = np.flatnonzero(stream.feature_row)
+    t = stream.t_gps_s[rows]
+    sat = stream.sat_id[rows]
     # Key = satellite: the candidates hold one (primary) signal per satellite and epoch.
     _, key = np.unique(sat, return_inverse=True)
-    X, valid = build_sequences(t, key, sol.el_rad[rows], sol.az_rad[rows], obs.cn0_dbhz[rows],
-                               sol.residual_m[rows], n_steps=config.n_steps, step_s=config.step_s)
-    nlos, err = align_labels(t, sat, obs.signal[rows], log.labels, tolerance_s=config.label_tolerance_s)
+    X, valid = build_sequences(t, key, stream.el_rad[rows], stream.az_rad[rows], stream.table.cn0_dbhz[rows],
+                               stream.ls_residual_m[rows], n_steps=config.n_steps, step_s=config.step_s)
+    if stream.nlos is None:
+        nlos, err = np.full(rows.size, -1, dtype=np.int8), np.full(rows.size, np.nan)
+    else:
+        nlos, err = stream.nlos[rows], stream.label_pr_error_m[rows]
+    epoch = stream.epoch[rows]
     logger.info("%s: %d candidate observations in %d epochs (%d labelled)", name, rows.size,
-                np.unique(ep[rows]).size, int(np.sum(nlos >= 0)))
-    return FeatureSet(X, valid, ep[rows].astype(np.int64), t, sat.astype("<U3"), nlos, err,
+                np.unique(epoch).size, int(np.sum(nlos >= 0)))
+    return FeatureSet(X, valid, epoch.astype(np.int64), t, sat.astype("<U3"), nlos, err,
                       np.zeros(rows.size, dtype=np.int64), (name,), config)
 
 
@@ -445,7 +384,7 @@ def epoch_features(epoch, window: Sequence, config: FeatureConfig) -> tuple[NDAr
     """Sequences ``(n, T, 5)`` and step validity ``(n, T)`` of one :class:`~gate.base.GateEpoch`.
 
     ``window`` holds the past GateEpochs (oldest first; entries at or after the epoch's
-    time, or older than the window, are ignored). Same kernel as the whole-log extraction,
+    time, older than the window, or without a single-point fix, are ignored). Same kernel as the whole-log extraction,
     so a gate sees exactly the features its model was trained on. Stateless; a gate that is
     called epoch after epoch uses an :class:`EpochFeatureBuilder` (same result, cached).
     """
@@ -497,44 +436,13 @@ class EpochFeatureBuilder:
             return np.zeros((0, cfg.n_steps, N_FEATURES), np.float32), np.zeros((0, cfg.n_steps), bool)
         t_now = epoch.t_gps_s
         t_old = t_now - cfg.window_s - 1e-6
-        parts = [self._stack(w) for w in window if t_old <= w.t_gps_s < t_now - 1e-6 and len(w)]
+        # Only epochs whose fix solved: their geometry is what training saw (module docstring).
+        parts = [self._stack(w) for w in window if t_old <= w.t_gps_s < t_now - 1e-6 and len(w) and w.spp_solved]
         parts.append(self._stack(epoch))
         a = parts[0] if len(parts) == 1 else np.concatenate(parts)
         m = a.shape[0]
         return build_sequences(a[:, 0], a[:, 1].astype(np.int64), a[:, 2], a[:, 3], a[:, 4], a[:, 5],
                                np.arange(m - n, m), n_steps=cfg.n_steps, step_s=cfg.step_s)
-
-
-def gate_epochs(log: GnssLog, config: FeatureConfig = FeatureConfig()) -> list:
-    """The :class:`~gate.base.GateEpoch` of every epoch, as the smoother's run builds them
-    from the single-point solution (for benchmarks and tests of the per-epoch path; the
-    smoother itself builds its own)."""
-    from gate.base import GateEpoch
-    from gnss_io.precise import orbit_source
-    from gnss_io.spp import SppConfig, solve_spp
-
-    obs = log.obs
-    sol = solve_spp(obs, orbit_source(log), log.iono,
-                    SppConfig(elevation_mask_deg=config.elevation_mask_deg))
-    ep = obs.epoch_index
-    cand = candidate_rows(sol.solved[ep], sol.sat_valid, sol.pr_corrected_m, sol.el_rad, config.elevation_mask_deg)
-    cols = ("sat_id", "signal", "freq_hz", "pr_m", "cp_cyc", "doppler_hz", "cn0_dbhz", "pr_std_m", "cp_std_cyc",
-            "doppler_std_hz", "lock_s", "lli")
-    out = []
-    for i in range(obs.n_epochs):
-        a, b = int(obs.epoch_start[i]), int(obs.epoch_start[i + 1])
-        local = np.flatnonzero(cand[a:b])
-        rows = a + local
-        e = obs.epoch(i)
-        sub = type(e)(e.t_gps_s, **{k: getattr(e, k)[local] for k in cols})
-        clock = np.where(np.char.equal(sub.sat_id.astype("<U1"), "J"), "G", sub.sat_id.astype("<U1"))
-        out.append(GateEpoch(
-            epoch=sub, index=i, obs_row=rows.astype(np.int64), clock_system=clock,
-            sat_p_ecef_m=sol.sat_p_ecef_m[rows], sat_v_ecef_mps=sol.sat_v_ecef_mps[rows],
-            sat_clk_s=sol.sat_clk_s[rows], sat_clk_drift_sps=sol.sat_clk_drift_sps[rows], el_rad=sol.el_rad[rows],
-            az_rad=sol.az_rad[rows], pr_corrected_m=sol.pr_corrected_m[rows], pr_sigma_m=sol.sigma_m[rows],
-            ls_residual_m=sol.residual_m[rows], spp_p_ecef_m=sol.p_ecef_m[i]))
-    return out
 
 
 # --------------------------------------------------------------------------- normalisation

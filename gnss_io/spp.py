@@ -26,18 +26,17 @@ import pymap3d
 from numpy.typing import NDArray
 
 from gnss_io.corrections import elevation_azimuth_at_rad, klobuchar_delay_m, saastamoinen_delay_m, sagnac_m
+from gnss_io.obs_model import CLOCK_OF_SYSTEM, clock_system, corrected_pseudorange_m, elevation_cn0_sigma
 from plumbing.errors import InputError
 from gnss_io.orbits import SatelliteSource, SatelliteStates
 from gnss_io.signals import applies_broadcast_group_delay, primary_signal_mask
 from gnss_io.types import SPEED_OF_LIGHT_MPS, KlobucharParams, ObservationTable
 
-__all__ = ["SppConfig", "SppSolution", "solve_spp", "observation_sigma_m"]
+__all__ = ["SppConfig", "SppSolution", "solve_spp", "atmosphere_delays_m"]
 
 logger = logging.getLogger(__name__)
 
 OMEGA_EARTH_RADPS = 7.2921151467e-5
-# Clock columns: QZSS is steered to GPS time, so it shares GPS's receiver clock.
-_CLOCK_OF_SYSTEM = {"G": "G", "J": "G", "R": "R", "E": "E", "C": "C"}
 
 
 @dataclass(frozen=True)
@@ -99,15 +98,6 @@ class SppSolution:
     used: NDArray[np.bool_]
 
 
-def observation_sigma_m(el_rad: NDArray, cn0_dbhz: NDArray, *, sigma_zenith_m: float = 3.0,
-                        cn0_ref_dbhz: float = 45.0) -> NDArray[np.float64]:
-    """Pseudorange sigma (m) from elevation and C/N0 (shape of the inputs)."""
-    sin_el = np.clip(np.sin(el_rad), 0.1, 1.0)
-    cn0 = np.where(np.isfinite(cn0_dbhz), cn0_dbhz, cn0_ref_dbhz)
-    cn0_factor = 10.0 ** (np.maximum(cn0_ref_dbhz - cn0, 0.0) / 20.0)
-    return sigma_zenith_m / sin_el * cn0_factor
-
-
 def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: KlobucharParams | None,
               config: SppConfig = SppConfig()) -> SppSolution:
     """Solve every epoch of ``obs``; see the module docstring for the model.
@@ -122,8 +112,8 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
     ep = obs.epoch_index
     t_rx = obs.epoch_t_gps_s[ep]
     system = obs.system
-    clock_sys = np.array([_CLOCK_OF_SYSTEM.get(s, "") for s in system], dtype="<U1")
-    systems = tuple(s for s in ("G", "R", "E", "C") if s in {_CLOCK_OF_SYSTEM.get(x, "") for x in config.systems}
+    clock_sys = clock_system(system)
+    systems = tuple(s for s in ("G", "R", "E", "C") if s in {CLOCK_OF_SYSTEM.get(x, "") for x in config.systems}
                     and np.any(clock_sys == s))
     candidate = (primary_signal_mask(obs.sat_id, obs.signal, ep) & np.isin(system, config.systems)
                  & np.isfinite(obs.pr_m) & (obs.pr_m > 1e6))
@@ -146,7 +136,8 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
     p_sat = np.zeros((n_ep, s_max, 3))
     p_sat[ep, col] = np.where(candidate[:, None], sat.p_ecef_m, 0.0)
     pr = np.zeros((n_ep, s_max))
-    pr[ep, col] = np.where(candidate, obs.pr_m + SPEED_OF_LIGHT_MPS * sat.clk_s, 0.0)
+    # The atmosphere changes with the position: it goes into the prediction, not here.
+    pr[ep, col] = np.where(candidate, corrected_pseudorange_m(obs.pr_m, sat.clk_s, 0.0, 0.0), 0.0)
     onehot = np.zeros((n_ep, s_max, n_sys))
     ok_sys = candidate & (sys_col >= 0)
     onehot[ep[ok_sys], col[ok_sys], sys_col[ok_sys]] = 1.0
@@ -186,7 +177,7 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
         pred = rng + sagnac_m(rx_ecef_m=p_rx[:, None, :], sat_ecef_m=p_sat) + np.einsum("esj,ej->es", onehot, x[:, 3:]) + iono_pad + tropo_pad
         res = np.where(use, pr - pred, 0.0)
         sigma = np.where(geometry_known[:, None],
-                         observation_sigma_m(el, cn0_pad, sigma_zenith_m=config.sigma_zenith_m,
+                         elevation_cn0_sigma(el, cn0_pad, sigma_zenith=config.sigma_zenith_m,
                                              cn0_ref_dbhz=config.cn0_ref_dbhz), config.sigma_zenith_m)
         w = np.where(use, 1.0 / sigma**2, 0.0)
         H = np.concatenate([-los, onehot], axis=2)
@@ -206,7 +197,7 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
     n_used = use.sum(axis=1)
     sys_present = (onehot * use[..., None]).sum(axis=1) > 0
     n_unknown = 3 + sys_present.sum(axis=1)
-    sigma_pad = observation_sigma_m(el, cn0_pad, sigma_zenith_m=config.sigma_zenith_m,
+    sigma_pad = elevation_cn0_sigma(el, cn0_pad, sigma_zenith=config.sigma_zenith_m,
                                     cn0_ref_dbhz=config.cn0_ref_dbhz)
     H = np.concatenate([-(p_sat - p_rx[:, None, :]) / np.where(rng > 0, rng, 1.0)[..., None], onehot], axis=2)
     cov = _covariance(H, use.astype(np.float64))  # unit weights: dilution of precision
@@ -223,7 +214,7 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
     az_obs = np.where(ok_sys, az[ep, col], np.nan)
     iono_obs = np.where(ok_sys, iono_pad[ep, col], np.nan)
     tropo_obs = np.where(ok_sys, tropo_pad[ep, col], np.nan)
-    pr_corr = np.where(ok_sys, obs.pr_m + SPEED_OF_LIGHT_MPS * sat.clk_s - iono_obs - tropo_obs, np.nan)
+    pr_corr = np.where(ok_sys, corrected_pseudorange_m(obs.pr_m, sat.clk_s, iono_obs, tropo_obs), np.nan)
     sigma_obs = np.where(ok_sys, sigma_pad[ep, col], np.nan)
 
     v, drift = _solve_velocity(obs, sat, used, p_rx, ep, col, n_ep, s_max, sigma_pad)
@@ -275,11 +266,22 @@ def _geometry_and_corrections(p_rx, p_sat, cand, freq, t_epoch, iono, config, ro
     lat, lon, h = lat_e[k], lon_e[k], h_e[k]
     e, a = elevation_azimuth_at_rad(rx_ecef_m=p_rx[k], lat0_rad=lat, lon0_rad=lon, sat_ecef_m=p_sat[k, s])
     el[k, s], az[k, s] = e, a
-    if config.use_ionosphere and iono is not None:
-        iono_d[k, s] = klobuchar_delay_m(iono, lat, lon, e, a, t_epoch[k], freq[k, s])
-    if config.use_troposphere:
-        tropo_d[k, s] = saastamoinen_delay_m(lat, h, e)
+    iono_d[k, s], tropo_d[k, s] = atmosphere_delays_m(lat, lon, h, e, a, t_epoch[k], freq[k, s], iono, config)
     return el, az, iono_d, tropo_d
+
+
+def atmosphere_delays_m(lat_rad: NDArray, lon_rad: NDArray, h_m: NDArray, el_rad: NDArray, az_rad: NDArray,
+                        t_gps_s: NDArray, freq_hz: NDArray, iono: KlobucharParams | None,
+                        config: SppConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Ionospheric (Klobuchar) and tropospheric (Saastamoinen) delays, m, as the solver applies
+    them: zero where ``config`` turns one off, no ionosphere without broadcast parameters.
+    Receiver geodetic position (rad, rad, m), satellite elevation/azimuth (rad), GPS time (s),
+    carrier (Hz); inputs broadcast."""
+    shape = np.broadcast(lat_rad, el_rad).shape
+    iono_m = (klobuchar_delay_m(iono, lat_rad, lon_rad, el_rad, az_rad, t_gps_s, freq_hz)
+              if config.use_ionosphere and iono is not None else np.zeros(shape))
+    tropo_m = saastamoinen_delay_m(lat_rad, h_m, el_rad) if config.use_troposphere else np.zeros(shape)
+    return iono_m, tropo_m
 
 
 def _normal_equations(H: NDArray, w: NDArray, res: NDArray) -> tuple[NDArray, NDArray]:

@@ -191,11 +191,11 @@ def test_gsdc_pseudoranges_equal_organisers_raw_pseudoranges(gsdc: Path) -> None
 def _wls_reference(dev: dict[str, np.ndarray], t_ms: str, x0: np.ndarray) -> np.ndarray:
     """Weighted least-squares fix from the organisers' corrected band-1 pseudoranges
     (Raw + SvClockBias − Isrb − Iono − Tropo), one clock per constellation, Sagnac by rotating the
-    satellite positions; the same weights (elevation and C/N0, gnss_io.spp.observation_sigma_m)
+    satellite positions; the same weights (elevation and C/N0, gnss_io.obs_model.elevation_cn0_sigma)
     and 10° mask as fgo-spp, so the comparison tests the inputs, not the estimator's settings."""
     import pymap3d
 
-    from gnss_io.spp import observation_sigma_m
+    from gnss_io.obs_model import elevation_cn0_sigma
 
     m = (dev["utcTimeMillis"] == t_ms) & np.isin(dev["SignalType"], ["GPS_L1_CA", "GLO_G1_CA", "GAL_E1_C_P"])
     ps = np.column_stack([dev["SvPositionXEcefMeters"][m], dev["SvPositionYEcefMeters"][m],
@@ -214,7 +214,7 @@ def _wls_reference(dev: dict[str, np.ndarray], t_ms: str, x0: np.ndarray) -> np.
         e, n, u = pymap3d.ecef2enu(*pr.T, lat, lon, _h)
         el = np.arctan2(u, np.hypot(e, n))
         use = el > np.radians(10.0)
-        w = 1.0 / observation_sigma_m(el, dev["Cn0DbHz"][m])
+        w = 1.0 / elevation_cn0_sigma(el, dev["Cn0DbHz"][m], sigma_zenith=3.0)
         H = np.column_stack([-los / rng[:, None], sys_ == "G", sys_ == "R", sys_ == "E"]).astype(float)
         dx = np.linalg.lstsq((H * w[:, None])[use], ((pc - rng - H[:, 3:] @ x[3:]) * w)[use], rcond=None)[0]
         x = x + dx

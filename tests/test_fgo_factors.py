@@ -20,7 +20,7 @@ from fgo.factors import (
     preintegrate_imu,
 )
 from fgo.keys import ZERO_CLOCK_KEY, EpochKeys
-from fgo.noise import ClockNoise, ImuNoise, ObservationNoise, RobustKernel, observation_model, pseudorange_sigma_m
+from fgo.noise import ClockNoise, ImuNoise, ObservationNoise, RobustKernel, observation_model
 from gnss_io.corrections import geometric_range_m
 from gnss_io.frames import EnuFrame
 from gnss_io.types import SPEED_OF_LIGHT_MPS, OdometrySamples
@@ -156,7 +156,7 @@ def test_normal_gravity_table(lat_deg, g):
 def test_receiver_std_takes_precedence_and_the_floor_grows_at_low_elevation():
     noise = ObservationNoise(pr_floor_m=0.7)
     el = np.deg2rad(np.array([90.0, 30.0, 30.0]))
-    s = pseudorange_sigma_m(el, np.array([45.0, 45.0, 45.0]), noise, np.array([0.3, 0.3, np.nan]))
+    s = noise.pr_rule(el, np.array([45.0, 45.0, 45.0]), np.array([0.3, 0.3, np.nan]))
     assert s[0] == pytest.approx(np.hypot(0.3, 0.7))
     assert s[1] == pytest.approx(np.hypot(0.3, 1.4))
     assert s[2] == pytest.approx(noise.pr_sigma_zenith_m / 0.5)  # no receiver std: the el/C/N0 model

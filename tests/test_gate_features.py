@@ -1,4 +1,5 @@
-"""Features of the learned gates: the sequence kernel, label alignment, normalisation, splits."""
+"""Features of the learned gates: the sequence kernel, normalisation, splits (label alignment:
+tests/test_epoch_stream.py)."""
 
 from __future__ import annotations
 
@@ -9,19 +10,17 @@ from gate.features import (
     FeatureConfig,
     FeatureScaler,
     FeatureSet,
-    align_labels,
     build_sequences,
     epoch_features,
     features_from_log,
-    gate_epochs,
     log_features,
     pack_groups,
 )
+from epochs.stream import epoch_stream
 from gate.train import time_block_split
 from plumbing.errors import InputError
 from gnss_io.log import write_log
 from gnss_io.sim.scenario import SimConfig, simulate
-from gnss_io.types import NlosLabels
 
 T0 = 1.4e9  # a GPS time of today's order: the kernel must keep sub-second resolution there
 
@@ -94,24 +93,6 @@ def test_kernel_reads_faster_logs_on_the_same_second_grid():
     np.testing.assert_allclose(X[0, :, 2], [5, 10, 15, 20, 25])
 
 
-def test_align_labels_by_time_satellite_and_signal():
-    t = T0 + np.array([0.0, 0.0, 0.0, 1.0, 2.0])
-    sat = np.array(["G01", "G01", "E11", "G01", "G01"])
-    sig = np.array(["1C", "2W", "1C", "1C", "1C"])
-    labels = NlosLabels(
-        t_gps_s=T0 + np.array([0.0, 0.004, 0.0, 1.05, 2.0]),
-        sat_id=np.array(["G01", "E11", "G01", "G01", "G02"]),
-        signal=np.array(["", "1C", "2W", "1C", ""]),
-        nlos=np.array([1, 0, 0, 1, 1], dtype=np.int8),
-        pr_error_m=np.array([30.0, 0.5, 1.0, 40.0, 9.0]),
-    )
-    nlos, err = align_labels(t, sat, sig, labels, tolerance_s=0.01)
-    # G01 1C at 0 s: "any signal" label; G01 2W: its own label wins; E11 within 4 ms;
-    # G01 at 1 s: 50 ms off, outside the tolerance; G01 at 2 s: only G02 is labelled
-    np.testing.assert_array_equal(nlos, [1, 0, 0, -1, -1])
-    np.testing.assert_allclose(err, [30.0, 1.0, 0.5, np.nan, np.nan])
-
-
 def test_whole_log_features_carry_the_simulator_labels(sim_log):
     fs = features_from_log(sim_log, FeatureConfig(), name="sim")
     assert fs.X.shape[1:] == (5, 5) and len(fs) > 500
@@ -131,7 +112,9 @@ def test_per_epoch_features_equal_whole_log_features(sim_log, rate_hz):
     log = sim_log if rate_hz == 1.0 else simulate(SimConfig(preset="deep_urban", duration_s=12.0, seed=6,
                                                             rate_hz=rate_hz)).log
     fs = features_from_log(log, cfg)
-    epochs = gate_epochs(log, cfg)
+    stream = epoch_stream(log)
+    epochs = [stream.gate_epoch(i) for i in range(stream.n_epochs)]
+    assert stream.epoch_solved.all()  # the drive solves every epoch: epoch i is feature group i
     for i in (0, 3, 17, 31, len(epochs) - 1):
         window = [e for e in epochs[:i] if e.t_gps_s >= epochs[i].t_gps_s - cfg.window_s]
         X, valid = epoch_features(epochs[i], window, cfg)

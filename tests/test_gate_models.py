@@ -14,7 +14,8 @@ from sklearn.svm import SVC
 from gate.base import GateEpoch, PredictedState, available_gates, make_gate
 from gate.classical import SvmClassifier, XgbClassifier, rbf_decision_function
 from gate.evaluate import classification_metrics, metrics_table
-from gate.features import FeatureConfig, features_from_log, gate_epochs
+from epochs.stream import epoch_stream
+from gate.features import FeatureConfig, features_from_log
 from gate.learned import (
     MODEL_KINDS,
     SHIPPED_MODEL_DIR,
@@ -272,7 +273,8 @@ def test_gate_run_over_a_drive_equals_whole_log_predictions(tmp_path, drives, dr
     gate = make_gate(kind, model=str(save_model(model, tmp_path / f"{kind}.npz")))
     p_all, _ = model.predict(fs)
     window = []
-    for ge in gate_epochs(drive_logs[1]):
+    stream = epoch_stream(drive_logs[1])
+    for ge in map(stream.gate_epoch, np.flatnonzero(stream.epoch_solved & stream.epoch_new_time).tolist()):
         d = gate.decide(ge, tuple(window), PredictedState.unknown(ge.t_gps_s))
         rows = np.flatnonzero(fs.group == ge.index)
         np.testing.assert_allclose(d.p_nlos, p_all[rows], atol=2e-5)

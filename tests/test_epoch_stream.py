@@ -1,0 +1,146 @@
+"""The epoch stream: one rule for labels, and training and running see the same gate inputs.
+
+The must-show of issue 14: a learned gate at run time (``fgo.run.run_fgo``: per epoch, a window
+of past GateEpochs, ``gate.features.EpochFeatureBuilder``) and its training data
+(``gate.features.features_from_log``) see identical candidates, features, step validity and
+labels, element by element, on a simulated drive (with epochs whose fix does not solve) and on
+the real smartLoc Berlin table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from epochs.labels import align_labels
+from epochs.stream import StreamConfig, epoch_stream
+from fgo.run import run_fgo
+from fgo.config import FgoConfig
+from gate.base import GateDecision
+from gate.features import EpochFeatureBuilder, FeatureConfig, features_from_log
+from gnss_io.sim.scenario import SimConfig, simulate
+from gnss_io.types import NlosLabels
+
+T0 = 1.4e9
+
+
+class _RecordingGate:
+    """Keeps every observation and records what a learned gate with ``config`` computes from each
+    (epoch, window) the run gives it, with the epoch's labels."""
+
+    name = "recording"
+    needs_labels = False
+
+    def __init__(self, config: FeatureConfig):
+        self.window_s = config.window_s
+        self._features = EpochFeatureBuilder(config)
+        self.seen: list[tuple] = []
+
+    def decide(self, epoch, window, predicted) -> GateDecision:
+        X, valid = self._features(epoch, window)
+        self.seen.append((epoch.index, epoch.spp_solved, epoch.sat_id.copy(), X, valid,
+                          np.asarray(epoch.nlos_label).copy(), np.asarray(epoch.label_pr_error_m).copy()))
+        return GateDecision(keep=np.ones(len(epoch), dtype=bool))
+
+
+def _run_and_train_inputs(log, config: FgoConfig = FgoConfig()):
+    """(what the run's gate saw at epochs with a fix, the training FeatureSet, epochs seen without a fix)."""
+    cfg = FeatureConfig(elevation_mask_deg=config.obs.elevation_mask_deg)
+    gate = _RecordingGate(cfg)
+    run_fgo(log, gate, config)
+    solved = [s for s in gate.seen if s[1]]
+    n_unsolved = sum(1 for s in gate.seen if not s[1] and len(s[2]))
+    return solved, features_from_log(log, cfg), n_unsolved
+
+
+def _assert_same(seen, fs) -> None:
+    group = np.concatenate([np.full(len(s[2]), s[0], dtype=np.int64) for s in seen])
+    np.testing.assert_array_equal(group, fs.group)  # the same epochs, the same number of candidates each
+    np.testing.assert_array_equal(np.concatenate([s[2] for s in seen]), fs.sat_id)
+    assert np.array_equal(np.concatenate([s[3] for s in seen]), fs.X)
+    assert np.array_equal(np.concatenate([s[4] for s in seen]), fs.step_valid)
+    assert np.array_equal(np.concatenate([s[5] for s in seen]), fs.nlos)
+    assert np.array_equal(np.concatenate([s[6] for s in seen]), fs.pr_error_m, equal_nan=True)
+
+
+def _without_fix(log, epochs: range, n_keep: int = 3):
+    """``log`` with only ``n_keep`` observations in ``epochs``: too few for a single-point fix."""
+    obs = log.obs
+    keep = np.ones(obs.n_obs, dtype=bool)
+    for i in epochs:
+        keep[obs.epoch_start[i] + n_keep:obs.epoch_start[i + 1]] = False
+    return replace(log, obs=obs.select(keep))
+
+
+def test_running_and_training_see_the_same_gate_inputs_on_a_simulated_drive():
+    log = simulate(SimConfig(preset="deep_urban", duration_s=60.0, seed=3, rate_hz=1.0)).log
+    log = _without_fix(log, range(30, 33))
+    seen, fs, n_unsolved = _run_and_train_inputs(log)
+    assert n_unsolved == 3  # the gate decided on them (at the prediction's geometry) ...
+    assert len(fs) > 500 and np.mean(fs.nlos >= 0) > 0.95
+    _assert_same(seen, fs)  # ... and later windows, like training, leave them out
+
+
+def test_running_and_training_see_the_same_gate_inputs_on_real_berlin(berlin_dir):
+    from gnss_io.convert import from_smartloc
+
+    log = from_smartloc(berlin_dir / "nlos_labels_rxm_rawx_first60s.csv",
+                        [berlin_dir / "brdc1580.16n", berlin_dir / "brdc1580.16g"])
+    seen, fs, _ = _run_and_train_inputs(log)
+    assert len(fs) > 3000 and np.mean(fs.nlos >= 0) > 0.9  # smartLoc labels nearly every candidate
+    _assert_same(seen, fs)
+
+
+def test_unsolved_epochs_are_candidates_without_the_mask_and_not_feature_rows():
+    log = simulate(SimConfig(preset="urban", duration_s=20.0, seed=4, rate_hz=1.0)).log
+    cut = _without_fix(log, range(5, 7))
+    s = epoch_stream(cut)
+    assert not s.epoch_solved[5:7].any() and s.epoch_solved[7:].all()
+    rows = np.r_[s.slice(5), s.slice(6)]
+    assert rows.size == 6 and not s.feature_row[rows].any()  # all three kept, none a training row
+    above = s.el_rad[s.epoch_solved[s.epoch]] >= np.deg2rad(StreamConfig().elevation_mask_deg)
+    assert above.all()
+
+
+def test_a_repeated_epoch_time_is_no_feature_row():
+    log = simulate(SimConfig(preset="urban", duration_s=10.0, seed=4, rate_hz=1.0)).log
+    t = log.obs.epoch_t_gps_s.copy()
+    t[4] = t[3]  # the receiver stamped epoch 4 with epoch 3's time
+    s = epoch_stream(replace(log, obs=replace(log.obs, epoch_t_gps_s=t)))
+    np.testing.assert_array_equal(np.flatnonzero(~s.epoch_new_time), [4])
+    assert not s.feature_row[s.slice(4)].any() and s.feature_row[s.slice(3)].all()
+
+
+def test_align_labels_by_time_satellite_and_signal():
+    t = T0 + np.array([0.0, 0.0, 0.0, 1.0, 2.0])
+    sat = np.array(["G01", "G01", "E11", "G01", "G01"])
+    sig = np.array(["1C", "2W", "1C", "1C", "1C"])
+    labels = NlosLabels(
+        t_gps_s=T0 + np.array([0.0, 0.004, 0.0, 1.05, 2.0]),
+        sat_id=np.array(["G01", "E11", "G01", "G01", "G02"]),
+        signal=np.array(["", "1C", "2W", "1C", ""]),
+        nlos=np.array([1, 0, 0, 1, 1], dtype=np.int8),
+        pr_error_m=np.array([30.0, 0.5, 1.0, 40.0, 9.0]),
+    )
+    nlos, err = align_labels(t, sat, sig, labels, tolerance_s=0.01)
+    # G01 1C at 0 s: "any signal" label; G01 2W: its own label wins; E11 within 4 ms;
+    # G01 at 1 s: 50 ms off, outside the tolerance; G01 at 2 s: only G02 is labelled
+    np.testing.assert_array_equal(nlos, [1, 0, 0, -1, -1])
+    np.testing.assert_allclose(err, [30.0, 1.0, 0.5, np.nan, np.nan])
+
+
+@pytest.mark.parametrize("std", [0.4, np.nan])
+def test_stream_sigmas_follow_the_noise_rule(std):
+    """The receiver's std with the floor where it reports one, else the elevation/C/N0 model."""
+    log = simulate(SimConfig(preset="open_sky", duration_s=5.0, seed=1, rate_hz=1.0)).log
+    log = replace(log, obs=replace(log.obs, pr_std_m=np.full(log.obs.n_obs, std)))
+    s = epoch_stream(log)
+    sin_el = np.clip(np.sin(s.el_rad), 0.1, 1.0)
+    if np.isfinite(std):
+        expected = np.hypot(std, 0.7 / sin_el)
+    else:
+        cn0 = np.where(np.isfinite(s.table.cn0_dbhz), s.table.cn0_dbhz, 45.0)
+        expected = 3.0 / sin_el * 10.0 ** (np.maximum(45.0 - cn0, 0.0) / 20.0)
+    np.testing.assert_allclose(s.pr_sigma_m, expected, rtol=1e-12)
