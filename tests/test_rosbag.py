@@ -250,7 +250,8 @@ def _gnss_comm_messages(log: GnssLog, ros_version: int, *, codes: bool = True) -
             r = rows[obs.sat_id[rows] == sat]
             meas.append(T["gnss_comm/msg/GnssObsMsg"](
                 time=t, sat=_SAT_OFFSET[sat[0]] + int(sat[1:]), freqs=obs.freq_hz[r], CN0=obs.cn0_dbhz[r],
-                LLI=obs.lli[r].astype(np.uint8), code=np.array([code[s] if codes else 0 for s in obs.signal[r]], np.uint8),
+                LLI=obs.lli[r].astype(np.uint8),
+                code=np.array([code[s] if codes else 0 for s in obs.signal[r]], np.uint8),
                 psr=obs.pr_m[r], psr_std=obs.pr_std_m[r], cp=np.nan_to_num(obs.cp_cyc[r], nan=0.0),
                 cp_std=obs.cp_std_cyc[r], dopp=obs.doppler_hz[r], dopp_std=obs.doppler_std_hz[r],
                 status=np.where(np.isfinite(obs.cp_cyc[r]), 7, 5).astype(np.uint8)))
@@ -343,6 +344,31 @@ def test_bag_without_gnss_observations(tmp_path: Path, capsys: pytest.CaptureFix
     bag = _write_bag(tmp_path / "imu_only.bag", 1, _imu_messages(lines, 1))
     assert convert_main(["rosbag", str(bag), "-o", str(tmp_path / "x.mcap")]) == 1
     assert "no GNSS observations" in _one_error_line(capsys)
+
+
+def test_other_gnss_comm_definition(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    # a bag carries its own definitions; one whose GnssObsMsg names the pseudorange otherwise
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    from gnss_io.readers.rosbag import GNSS_COMM_MSGS
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    for name, text in GNSS_COMM_MSGS.items():
+        store.register(get_types_from_msg(text.replace("float64[] psr\n", "float64[] pseudorange\n"), name))
+    T = store.types
+    obs = T["gnss_comm/msg/GnssObsMsg"](
+        time=T["gnss_comm/msg/GnssTimeMsg"](week=2382, tow=300.0), sat=5, freqs=np.array([1575.42e6]),
+        CN0=np.array([45.0]), LLI=np.zeros(1, np.uint8), code=np.ones(1, np.uint8), pseudorange=np.array([2.2e7]),
+        psr_std=np.ones(1), cp=np.zeros(1), cp_std=np.zeros(1), dopp=np.zeros(1), dopp_std=np.zeros(1),
+        status=np.ones(1, np.uint8))
+    bag = tmp_path / "other.bag"
+    with Writer(bag) as w:
+        conn = w.add_connection("/gnss", "gnss_comm/msg/GnssMeasMsg", typestore=store)
+        w.write(conn, 10**18, store.serialize_ros1(T["gnss_comm/msg/GnssMeasMsg"](meas=[obs]),
+                                                   "gnss_comm/msg/GnssMeasMsg"))
+    assert convert_main(["rosbag", str(bag), "-o", str(tmp_path / "x.mcap")]) == 1
+    assert "lacks a field this reader needs" in _one_error_line(capsys)
 
 
 def test_unknown_topic_override(gvins_bag: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

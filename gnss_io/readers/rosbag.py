@@ -21,13 +21,15 @@ kind           message type                           becomes
 ``fix``        ``sensor_msgs/msg/NavSatFix``          reference (antenna; fixes with status ≥ 0)
 =============  =====================================  =======================================
 
-u-blox messages are turned into the records of the UBX reader (RAWX fields -> the arrays of
+u-blox messages are turned into the records of the UBX reader (RAWX -> the arrays of
 :func:`gnss_io.readers.ubx.decode_rawx_payloads`, SFRBX fields -> the SFRBX payload) and go
 through :func:`gnss_io.readers.ubx.contents_from_records`: one decoding of observations and
-navigation words for UBX files and bags. Field names are matched case- and
-underscore-insensitively, so the ROS 1 ``ublox_msgs`` (``rcvTOW``, ``gnssId``) and its ROS 2
-port (``rcv_tow``, ``gnss_id``) read alike; definitions without ``sigId``/``version`` (older
-drivers) are RAWX version 0. A SFRBX message's receive time is that of the last RAWX message
+navigation words for UBX files and bags. RAWX and Imu messages of the standard definitions
+are cut from their serialised bytes (RAWX straight into UBX payloads), not deserialised: the
+134-s walk (23k messages) reads in ~1 s instead of ~5 s; other definitions go field by field.
+Field names are matched case- and underscore-insensitively, so the ROS 1 ``ublox_msgs``
+(``rcvTOW``, ``gnssId``) and its ROS 2 port (``rcv_tow``, ``gnss_id``) read alike; definitions
+without ``sigId``/``version`` (older drivers) are RAWX version 0. A SFRBX message's receive time is that of the last RAWX message
 recorded before it (as in a UBX stream).
 
 Times (converted once, here):
@@ -364,6 +366,17 @@ def read_rosbag(path: Path, *, topics: Mapping[str, str] | None = None,
         text = " ".join(str(err).split()) or type(err).__name__
         raise InputError(f"{path}: not a readable ROS bag ({text}); damaged or cut short?") from None
 
+    try:
+        return _contents(path, records, chosen, rawx_bytes=rawx_bytes, imu_bytes=imu_bytes, cdr=reader.is2,
+                         mounting=mounting)
+    except AttributeError as err:  # a definition without a field read here (another version of its package)
+        raise InputError(f"{path}: a message lacks a field this reader needs ({err}); its package defines it "
+                         "otherwise than gnss_io.readers.rosbag expects") from None
+
+
+def _contents(path: Path, records: dict[str, list], chosen: dict[str, str], *, rawx_bytes: bool, imu_bytes: bool,
+              cdr: bool, mounting: ImuMounting) -> RosbagContents:
+    """The messages read, per kind -> RosbagContents (see :func:`read_rosbag`)."""
     source = "rawx" if "rawx" in chosen else "gnss_meas"
     if not records[source]:
         raise InputError(f"{path}: the observation topic {chosen[source]} holds no messages")
@@ -384,7 +397,7 @@ def read_rosbag(path: Path, *, topics: Mapping[str, str] | None = None,
         iono = iono or _klobuchar(records["iono"][-1], path)
     imu = None
     if records.get("imu"):
-        arrays = (_imu_from_bytes(records["imu"], cdr=reader.is2, path=path) if imu_bytes
+        arrays = (_imu_from_bytes(records["imu"], cdr=cdr, path=path) if imu_bytes
                   else _imu_from_messages(records["imu"]))
         imu = _imu_samples(*arrays, path=path, mounting=mounting, leap_seconds=leap)
     truth = _fix_samples(records["fix"], path, leap) if records.get("fix") else None
@@ -513,8 +526,10 @@ def _sfrbx_payload(msg) -> bytes:
     """RxmSFRBX message -> the UBX-RXM-SFRBX payload (8 header bytes + little-endian words)."""
     gnss, sv, sig, freq, version = _fields(msg, "gnssid", "svid", "sigid|reserved0", "freqid", "version")
     words = np.asarray(msg.dwrd, dtype="<u4")
-    head = struct.pack("<8B", getattr(msg, gnss), getattr(msg, sv), getattr(msg, sig) if sig else 0,
-                       getattr(msg, freq), words.size, 0, getattr(msg, version) if version else 0, 0)
+    # a missing gnssId/svId/freqId is an AttributeError naming it (read_rosbag's error line)
+    head = struct.pack("<8B", getattr(msg, gnss or "gnssId"), getattr(msg, sv or "svId"),
+                       getattr(msg, sig) if sig else 0, getattr(msg, freq or "freqId"), words.size, 0,
+                       getattr(msg, version) if version else 0, 0)
     return head + words.tobytes()
 
 
