@@ -157,3 +157,28 @@ def test_thresholds_in_the_wrong_order_are_refused(sim_path, tmp_path, capsys):
                  "--nlos-above-m", "2", "--los-below-m", "4"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--los-below-m" in err[0]
+
+
+def _label_message(**extra):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(gps_week=2400, gps_tow_s=100.0, sat_id=["G01"], signal=["1C"], nlos=[1], pr_error_m=[12.0],
+                           **extra)
+
+
+def test_label_messages_of_an_older_schema_read_as_unknown_source():
+    from gnss_io.log import _labels_from_msgs
+
+    # a log written before the field existed decodes with its own schema: no `source` attribute
+    assert _labels_from_msgs([_label_message()]).source is LabelSource.UNKNOWN
+    assert _labels_from_msgs([_label_message(source="reference-residual")]).source is LabelSource.REFERENCE_RESIDUAL
+
+
+def test_labels_of_two_sources_in_one_log_are_refused():
+    from gnss_io.log import _labels_from_msgs
+    from plumbing.errors import InputError
+
+    with pytest.raises(InputError, match="different sources"):
+        _labels_from_msgs([_label_message(source="simulator-raytrace"), _label_message(source="receiver-tracking")])
+    with pytest.raises(InputError, match="unknown label source"):
+        _labels_from_msgs([_label_message(source="map")])
