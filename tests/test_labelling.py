@@ -13,7 +13,7 @@ import pytest
 from sklearn.metrics import balanced_accuracy_score
 
 from epochs.cli import main
-from epochs.labelling import LabelConfig, label_log
+from epochs.labelling import label_log
 from gnss_io.log import read_log, write_log
 from gnss_io.readers.truth import static_truth
 from gnss_io.sim.scenario import SimConfig, simulate
