@@ -25,7 +25,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from fgo.cli import main as fgo_run  # noqa: E402
+from evaluation.run_cli import main as fgo_run  # noqa: E402
 from gnss_io.cli import spp_main  # noqa: E402
 from gnss_io.log import write_log  # noqa: E402
 from gnss_io.sim.scenario import SimConfig, simulate  # noqa: E402

@@ -137,7 +137,7 @@ def make_fixture(root: Path, tools: tuple[str, ...] = ("run", "spp"), *, in_proc
             t0 = time.perf_counter()
             argv = _tool_args(tool, log, d, args, force=True)
             if in_process:
-                from fgo.cli import main as run_main
+                from evaluation.run_cli import main as run_main
                 from gnss_io.cli import spp_main
 
                 if (run_main if tool == "run" else spp_main)(argv[1:]) != 0:

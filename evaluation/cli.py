@@ -56,7 +56,7 @@ figures/report_*.png. --work holds the simulated logs, feature cache and trained
 
 def _add_smoother_options(p: argparse.ArgumentParser) -> None:
     # fgo-run's own definition (names, defaults, help), so fgo-compare builds the identical
-    # FgoConfig (fgo.cli.RunConfig.from_args does the conversion for both).
+    # FgoConfig (fgo.cli.smoother_config does the conversion for both).
     from fgo.cli import add_smoother_options
 
     add_smoother_options(p.add_argument_group("smoother (as fgo-run)"))
@@ -119,10 +119,10 @@ def compare_config(args: Namespace):
     """(FgoConfig, settings dict) from the smoother options, exactly as ``fgo-run`` builds them.
 
     Starts from ``fgo-run``'s own defaults (its parser), so options fgo-compare does not
-    expose keep fgo-run's defaults, then applies ours; :meth:`fgo.cli.RunConfig.from_args`
+    expose keep fgo-run's defaults, then applies ours; :meth:`evaluation.run_cli.RunConfig.from_args`
     does the conversion.
     """
-    from fgo.cli import RunConfig, build_parser
+    from evaluation.run_cli import RunConfig, build_parser
 
     ns = build_parser().parse_args([str(args.log), "--gate", "passthrough", "--no-viewer", "--no-progress"])
     for dest in _SMOOTHER_DESTS:

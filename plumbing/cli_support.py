@@ -155,7 +155,7 @@ def fgo_sim() -> int:
 
 
 def fgo_run() -> int:
-    return _launch("fgo-run", "fgo.cli", "main")
+    return _launch("fgo-run", "evaluation.run_cli", "main")
 
 
 def fgo_train() -> int:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fgo.cli import main
+from evaluation.run_cli import main
 from gnss_io.convert import SideInputs, from_rinex, from_ubx
 from gnss_io.log import write_log
 from gnss_io.readers.imu import ImuCsvFormat

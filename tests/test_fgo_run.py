@@ -9,9 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fgo.cli import main
-from epochs.stream import epoch_stream
-from fgo.run import run_fgo
+from evaluation.run_cli import main
+from fgo.run import align_labels, run_fgo
 from fgo.config import FgoConfig
 from fgo.summary import divergence, run_errors_m, truth_point
 from gnss_io.metrics import error_stats_m
@@ -55,9 +54,8 @@ def test_oracle_beats_passthrough_in_deep_urban(deep_log):
 
 
 def test_labels_align_with_observations(deep_log):
-    stream = epoch_stream(deep_log)
-    nlos, err = stream.nlos, stream.label_pr_error_m
-    assert (nlos >= 0).mean() > 0.9  # the simulator labels nearly every candidate
+    nlos, err = align_labels(deep_log.obs, deep_log.labels)
+    assert (nlos >= 0).mean() > 0.9  # the simulator labels nearly every observation
     assert np.nanmean(np.abs(err[nlos == 1])) > 3 * np.nanmean(np.abs(err[nlos == 0]))
 
 
@@ -165,7 +163,7 @@ def test_without_out_or_save_results_and_recording_go_beside_the_log(open_sky_lo
 
 
 def test_default_output_folder_names_log_and_gate():
-    from fgo.cli import default_output_dir
+    from evaluation.run_cli import default_output_dir
 
     assert default_output_dir(Path("/d/berlin.mcap"), "attn_lstm") == Path("/d/berlin_attn_lstm")
     assert default_output_dir(Path("berlin.mcap"), "examples.custom_gate:MyGate") == Path("berlin_examples.custom_gate_MyGate")

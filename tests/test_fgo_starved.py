@@ -4,7 +4,7 @@ One simulated urban drive (90 s at 1 Hz, GPS + Galileo + ..., MEMS IMU) is damag
 the way real receivers damage logs: a 20 s outage (epochs without observations), a longer one,
 2-satellite epochs, no Doppler, a 1 ms receiver clock jump (299,792 m on every pseudorange),
 GPS only, a duplicated epoch, a satellite seen for one epoch, and all of them at once. Each
-run must complete (library and ``fgo.cli.main``), report the counts the damage implies, and
+run must complete (library and ``evaluation.run_cli.main``), report the counts the damage implies, and
 come back to the undamaged run's accuracy once the damage is over.
 """
 
@@ -16,7 +16,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from fgo.cli import main
+from evaluation.run_cli import main
 from fgo.run import run_fgo
 from fgo.config import FgoConfig, SmootherConfig, SolverKind
 from fgo.engines import FixedLagEngine, SmootherFailure

@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from evaluation.cli import compare_main
-from fgo.cli import main
+from evaluation.run_cli import main
 from gnss_io.log import read_log, write_log
 from gnss_io.sim.scenario import SimConfig, simulate
 from gnss_io.types import OBS_COLUMNS

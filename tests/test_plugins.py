@@ -24,7 +24,7 @@ import pytest
 import gate.base as gate_base
 from evaluation.cli import compare_main
 from examples.custom_gate import MyGate
-from fgo.cli import main as run_main
+from evaluation.run_cli import main as run_main
 from fgo.run import run_fgo
 from fgo.config import FgoConfig
 from gate.base import available_gates, make_gate

@@ -536,7 +536,7 @@ def test_berlin_fgo_run_on_an_sp3_only_log_matches_broadcast(berlin_dir, tmp_pat
     import json
     from dataclasses import replace
 
-    from fgo.cli import main
+    from evaluation.run_cli import main
     from gnss_io.convert import SideInputs, from_rinex
 
     d = berlin_dir

@@ -55,7 +55,7 @@ ENTRY_POINTS = {
     "fgo-convert": ("gnss_io.cli", "convert_main"),
     "fgo-spp": ("gnss_io.cli", "spp_main"),
     "fgo-sim": ("gnss_io.sim.cli", "main"),
-    "fgo-run": ("fgo.cli", "main"),
+    "fgo-run": ("evaluation.run_cli", "main"),
     "fgo-train": ("gate.cli", "train_main"),
     "fgo-eval": ("gate.cli", "eval_main"),
     "fgo-compare": ("evaluation.cli", "compare_main"),

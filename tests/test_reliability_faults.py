@@ -230,7 +230,7 @@ def test_unwritable_output_is_one_error_line_before_the_work(fx, capsys):
 
 
 def test_save_to_a_folder_fails_before_the_work(fx, tmp_path, capsys):
-    from fgo.cli import main
+    from evaluation.run_cli import main
 
     (tmp_path / "rec.rrd").mkdir()
     assert main(["--gate", "passthrough", str(fx.log), "--out", str(tmp_path / "o"), "--no-progress",
@@ -260,7 +260,7 @@ def test_ctrl_c_while_the_command_imports_is_one_line(fx, tmp_path, offset_s):
     t_end = time.monotonic() + 30
     while not _handler_installed(proc.pid) and time.monotonic() < t_end and proc.poll() is None:
         time.sleep(0.002)
-    time.sleep(offset_s)  # fgo.cli, then numpy, GTSAM and the gate load for about a second
+    time.sleep(offset_s)  # evaluation.run_cli, then numpy, GTSAM and the gate load for about a second
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
     assert (proc.returncode, err.strip().splitlines()) == (130, ["fgo-run: interrupted"])
