@@ -123,7 +123,12 @@ def _clock_models(q_drift: float, q_bias: float, dt_s: float) -> tuple:
     if out is None:
         sigma_d = float(np.sqrt(q_drift * dt_s))
         sigma_b = float(np.sqrt(q_bias * dt_s))
-        out = (gtsam.noiseModel.Isotropic.Sigma(1, sigma_d), gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_b])),
+        # Isotropic, not Diagonal.Sigmas: GTSAM's "smart" Diagonal.Sigmas makes any sigma
+        # below 1e-8 a Constrained model (sigma_b is 1e-9 s at 10 Hz), and every clique holding
+        # one (and the marginals made from it) is then eliminated by Constrained::QR, a
+        # column-by-column Gram-Schmidt (measured 8 % of a 10 Hz run). Same weights, same
+        # trajectories to the last digit, faster.
+        out = (gtsam.noiseModel.Isotropic.Sigma(1, sigma_d), gtsam.noiseModel.Isotropic.Sigma(1, sigma_b),
                np.array([[-dt_s]]))
         if len(_CLOCK_MODELS) > 10_000:  # irregular intervals: bounded
             _CLOCK_MODELS.clear()
