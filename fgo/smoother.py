@@ -92,11 +92,6 @@ class EpochObservations:
     doppler_sigma_mps: NDArray[np.float64]
     spp_clk_m: NDArray[np.float64]
 
-    @property
-    def n_factors(self) -> int:
-        """Pseudorange plus Doppler rows (the GNSS factors the epoch adds, Doppler permitting)."""
-        return int(self.pr_corrected_m.shape[0] + self.doppler_hz.shape[0])
-
     def without_gnss(self) -> "EpochObservations":
         """The same epoch with no pseudorange or Doppler row (a restart on priors alone)."""
         return EpochObservations(**{f.name: getattr(self, f.name) if f.name == "spp_clk_m" else getattr(self, f.name)[:0]
