@@ -178,6 +178,10 @@ def fgo_export() -> int:
     return _launch("fgo-export", "evaluation.export_cli", "main")
 
 
+def fgo_label() -> int:
+    return _launch("fgo-label", "epochs.cli", "main")
+
+
 def run_cli(prog: str, work: Callable[[], None], *, debug: bool = False, verbose: bool = False) -> int:
     """Run ``work``; return the process exit code."""
     import logging  # here, not at the top: this module runs before everything else, keep it light

@@ -18,6 +18,7 @@ PARSERS = {
     "fgo-compare": ("evaluation.cli", "build_compare_parser"),
     "fgo-report": ("evaluation.cli", "build_report_parser"),
     "fgo-export": ("evaluation.export_cli", "build_parser"),
+    "fgo-label": ("epochs.cli", "build_parser"),
 }
 
 
