@@ -86,7 +86,7 @@ class FixedLagEngine:
     def __init__(self, config: SmootherConfig, systems: tuple[str, ...]):
         self.config = config
         self.systems = systems
-        self._isam = gtsam.ISAM2(self._make_params(config, systems))
+        self._isam = gtsam.ISAM2(self._make_params(config))
         self._window: dict[int, tuple[float, list[int]]] = {}  # epoch k -> (t, keys) still in the smoother
         self._latest_t = -math.inf
         self._t0: float | None = None
@@ -97,13 +97,13 @@ class FixedLagEngine:
         self.batch_values = gtsam.Values()
 
     @staticmethod
-    def _make_params(c: SmootherConfig, systems: tuple[str, ...]) -> gtsam.ISAM2Params:
+    def _make_params(c: SmootherConfig) -> gtsam.ISAM2Params:
         p = gtsam.ISAM2Params()
         th = gtsam.ISAM2ThresholdMap()
         th.insert((STATE_SYMBOLS["pose"], np.array([c.relinearize_rotation_rad] * 3 + [c.relinearize_position_m] * 3)))
         th.insert((STATE_SYMBOLS["velocity"], np.full(3, c.relinearize_velocity_mps)))
         th.insert((STATE_SYMBOLS["bias"], np.array([c.relinearize_accel_bias_mps2] * 3 + [c.relinearize_gyro_bias_radps] * 3)))
-        th.insert(("z", np.full(6, 1.0)))
+        th.insert((STATE_SYMBOLS["zero_bias"], np.full(6, 1.0)))
         th.insert((STATE_SYMBOLS["zero_clock"], np.array([1.0])))
         # Clock states enter linearly (seconds): never worth relinearising.
         th.insert((STATE_SYMBOLS["drift"], np.array([1.0])))
@@ -242,7 +242,7 @@ class IflEngine(FixedLagEngine):
 
     def __init__(self, config: SmootherConfig, systems: tuple[str, ...]):
         super().__init__(config, systems)
-        self._ifl = gtsam.IncrementalFixedLagSmoother(config.lag_s, self._make_params(config, systems))
+        self._ifl = gtsam.IncrementalFixedLagSmoother(config.lag_s, self._make_params(config))
         self._isam = None
 
     def dropped_by_update(self, t_gps_s: float) -> list[int]:

@@ -30,10 +30,10 @@ __all__ = ["EpochKeys", "ZERO_BIAS_KEY", "ZERO_CLOCK_KEY", "CLOCK_SYMBOLS", "STA
 
 #: Receiver-clock constellations and the symbol character of their clock keys.
 CLOCK_SYMBOLS = {"G": "G", "R": "R", "E": "E", "C": "C"}
-#: Symbol characters of the per-epoch states other than clocks.
-STATE_SYMBOLS = {"pose": "x", "velocity": "v", "bias": "b", "drift": "d", "zero_clock": "w"}
-ZERO_BIAS_KEY: int = gtsam.symbol("z", 0)
-ZERO_CLOCK_KEY: int = gtsam.symbol("w", 0)
+#: Symbol characters of the states other than clocks (per epoch, and the two constants).
+STATE_SYMBOLS = {"pose": "x", "velocity": "v", "bias": "b", "drift": "d", "zero_bias": "z", "zero_clock": "w"}
+ZERO_BIAS_KEY: int = gtsam.symbol(STATE_SYMBOLS["zero_bias"], 0)
+ZERO_CLOCK_KEY: int = gtsam.symbol(STATE_SYMBOLS["zero_clock"], 0)
 
 
 def clock_symbol(system: str) -> str:
@@ -52,19 +52,19 @@ class EpochKeys:
 
     @property
     def pose(self) -> int:
-        return gtsam.symbol("x", self.k)
+        return gtsam.symbol(STATE_SYMBOLS["pose"], self.k)
 
     @property
     def velocity(self) -> int:
-        return gtsam.symbol("v", self.k)
+        return gtsam.symbol(STATE_SYMBOLS["velocity"], self.k)
 
     @property
     def bias(self) -> int:
-        return gtsam.symbol("b", self.k)
+        return gtsam.symbol(STATE_SYMBOLS["bias"], self.k)
 
     @property
     def drift(self) -> int:
-        return gtsam.symbol("d", self.k)
+        return gtsam.symbol(STATE_SYMBOLS["drift"], self.k)
 
     def clock(self, system: str) -> int:
         return gtsam.symbol(clock_symbol(system), self.k)
