@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nwall: --jobs 1 {walls[1]:.1f} s, --jobs 2 {walls[2]:.1f} s (speed-up {walls[1] / walls[2]:.2f})")
         if "attn_lstm" in comp.keys:
             pt, at = comp.run("passthrough").summary, comp.run("attn_lstm").summary
-            rows.append((seed, pt["h_rmse_m"], at["h_rmse_m"], pt["diverged"], at["diverged"]))
+            rows.append((seed, pt.h_rmse_m, at.h_rmse_m, pt.diverged, at.diverged))
     if rows:
         print("\n| seed | passthrough h_rmse m | attn_lstm h_rmse m | ratio | passthrough diverged | attn_lstm diverged |")
         print("|---|---:|---:|---:|---|---|")

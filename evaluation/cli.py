@@ -159,10 +159,10 @@ def _compare(args: Namespace) -> None:
     t0 = time.perf_counter()
 
     def done(run) -> None:
-        s = run.summary
-        err = f"h_rmse {s['h_rmse_m']:.2f} m" if s.get("h_rmse_m") is not None else "no reference"
-        print(f"fgo-compare: {run.key}: {err}, {100 * s['excluded_fraction']:.1f} % excluded "
-              f"({s['wall_s']:.1f} s)", file=sys.stderr)
+        h_rmse = run.summary.h_rmse_m
+        err = f"h_rmse {h_rmse:.2f} m" if h_rmse is not None else "no reference"
+        print(f"fgo-compare: {run.key}: {err}, {100 * run.scores.excluded_fraction:.1f} % excluded "
+              f"({run.summary.wall_s:.1f} s)", file=sys.stderr)
 
     comp = compare_gates(log, specs, config, jobs=args.jobs, log_path=str(args.log), settings=settings,
                          skipped=skipped, on_done=done)
@@ -208,7 +208,8 @@ def build_report_parser() -> argparse.ArgumentParser:
 
 
 def _report(args: Namespace, argv: list[str] | None) -> None:
-    from evaluation.report import REPORT_PRODUCTS, ReportConfig, run_report
+    from evaluation.experiments import ReportConfig
+    from evaluation.report import REPORT_PRODUCTS, run_report
 
     if args.jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {args.jobs}")

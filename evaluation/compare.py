@@ -4,41 +4,35 @@
 ``jobs > 1``: each run is independent and single-threaded, so two gates on two cores take
 the time of one) and scores every run the same way:
 
-- the ``fgo-run`` summary (:func:`fgo.summary.summarize`: h_rmse_m, h_p95_m, h_max_m,
-  diverged, ...);
+- the ``fgo-run`` summary (:func:`fgo.summary.summarize`, a :class:`~fgo.summary.RunSummary`:
+  h_rmse_m, h_p95_m, h_max_m, diverged, ...);
 - ``t_first_divergence_s``: seconds from the log's first epoch to the start of the first
-  excursion that makes the run diverge (fgo's definition, :mod:`fgo.summary`: horizontal
+  excursion that makes the run diverge (the toolkit's definition, :mod:`gnss_io.metrics`: horizontal
   error above 30 m for longer than 3 s), None when it never diverges;
 - ``excluded_fraction``: share of the candidate observations the gate excluded;
 - where the log has NLOS labels, ``exclusion_precision`` / ``exclusion_recall``: the
-  exclusions scored as NLOS predictions against the labels (:func:`gate.evaluate.
-  classification_metrics`, labelled observations only).
+  exclusions scored as NLOS predictions against the labels (:func:`gnss_io.metrics.
+  classification_metrics`, labelled observations only); these are :class:`GateScores`.
 
 :func:`resolve_gates` turns gate names into :class:`GateSpec` s and decides what happens to
 gates that cannot run here (a learned gate without its model file, the oracle on a log
 without labels): named explicitly by the user they are an error naming all of them; taken
 from the default list they are skipped with a warning (and listed in ``comparison.md``).
 
-Workers (:class:`WorkerPool`, :func:`parallel_map`) are spawned processes, at most
-:data:`MAX_JOBS`; the log is pickled to them with each job and the
+The runs go through a :class:`plumbing.pool.Executor` (local worker processes by default, at
+most :data:`plumbing.pool.MAX_WORKERS`); the log is pickled to them with each job and the
 :class:`~fgo.run.RunResult` comes back. A worker that dies (a crash in native code) costs
-only its own job: the unfinished jobs run again one per fresh process, and a gate whose run
-kills that one too is listed as skipped with the reason.
+only its own job: it is retried once alone, and a gate whose run kills that process too is
+listed as skipped with the reason.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
-import multiprocessing
-import os
 import re
-import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -48,19 +42,19 @@ from numpy.typing import NDArray
 from epochs.labels import align_labels
 from fgo.run import RunResult, run_fgo
 from fgo.config import FgoConfig
-from fgo.summary import (DIVERGENCE_MIN_DURATION_S, DIVERGENCE_THRESHOLD_M, OUTPUT_FILES, divergence, run_errors_m,
-                         summarize, write_outputs)
+from fgo.summary import OUTPUT_FILES, RunSummary, run_errors_m, summarize, write_outputs
 from gate.base import available_gates, is_known_gate, make_gate
-from gate.evaluate import classification_metrics
 from plumbing.errors import FgoError, InputError
+from plumbing.pool import MAX_WORKERS, Executor, JobFailure, n_workers, parallel_map
 from plumbing.products import write_json
+from gnss_io.metrics import DIVERGENCE_MIN_DURATION_S, DIVERGENCE_THRESHOLD_M, classification_metrics
 from gnss_io.types import GnssLog
 
 __all__ = [
     "DEFAULT_GATES",
-    "MAX_JOBS",
     "MIN_PARALLEL_EPOCHS",
     "GateSpec",
+    "GateScores",
     "GateRun",
     "Comparison",
     "parse_gate_list",
@@ -68,24 +62,17 @@ __all__ = [
     "run_gate",
     "compare_gates",
     "compare_many",
-    "worker_pool",
-    "WorkerPool",
-    "WorkerCrash",
     "exclusion_scores",
     "comparison_table_md",
     "comparison_products",
     "write_comparison",
-    "parallel_map",
     "entity_name",
-    "with_label",
 ]
 
 logger = logging.getLogger(__name__)
 
 #: Gates ``fgo-compare`` runs without ``--gates`` (the paper's models and the two baselines).
 DEFAULT_GATES = ("passthrough", "raim", "svm", "xgboost", "lstm", "attn_lstm")
-#: Most worker processes (the target machine has two cores; more only adds contention).
-MAX_JOBS = 2
 
 
 @dataclass(frozen=True)
@@ -110,25 +97,50 @@ class GateSpec:
 
 
 @dataclass(frozen=True)
+class GateScores:
+    """What ``fgo-compare`` adds to a run's summary (``comparison.json``, per gate).
+
+    ``label``: the run's label; ``gate_params``: the gate's parameters as text;
+    ``t_first_divergence_s``: s from the first epoch to the start of the first excursion that
+    makes the run diverge (None if it never does or without reference); ``excluded_fraction``:
+    share of the candidate observations the gate excluded; ``exclusion_precision`` /
+    ``exclusion_recall``: the exclusions as NLOS detections against the labels, over
+    ``n_labelled`` labelled observations (None, None, 0 without labels).
+    """
+
+    label: str
+    gate_params: dict[str, str]
+    t_first_divergence_s: float | None
+    excluded_fraction: float
+    exclusion_precision: float | None
+    exclusion_recall: float | None
+    n_labelled: int
+
+
+@dataclass(frozen=True)
 class GateRun:
     """One gate's run and its scores.
 
-    ``summary``: the ``fgo-run`` summary plus ``label``, ``t_first_divergence_s``,
-    ``excluded_fraction``, ``exclusion_precision``, ``exclusion_recall``, ``n_labelled``
-    (the last three None without labels). ``h_err_m`` (E,): horizontal error of the final
-    trajectory per epoch (NaN without reference). ``nlos_label`` (M,): label of every
-    candidate observation of ``result`` (−1 unknown; all −1 without labels).
+    ``summary``: the ``fgo-run`` summary; ``scores``: what the comparison adds.
+    ``h_err_m`` (E,): horizontal error of the final trajectory per epoch (NaN without
+    reference). ``nlos_label`` (M,): label of every candidate observation of ``result``
+    (−1 unknown; all −1 without labels).
     """
 
     spec: GateSpec
     result: RunResult
-    summary: dict[str, Any]
+    summary: RunSummary
+    scores: GateScores
     h_err_m: NDArray[np.float64]
     nlos_label: NDArray[np.int8]
 
     @property
     def key(self) -> str:
         return self.spec.key
+
+    def to_dict(self) -> dict[str, Any]:
+        """The run's ``summary.json`` / ``comparison.json`` entry: the summary, then the scores."""
+        return {**self.summary.to_dict(), **asdict(self.scores)}
 
 
 @dataclass(frozen=True)
@@ -153,8 +165,8 @@ class Comparison:
         raise KeyError(key)
 
     def summaries(self) -> dict[str, dict[str, Any]]:
-        """``comparison.json`` content: gate label -> summary."""
-        return {r.key: r.summary for r in self.runs}
+        """``comparison.json`` content: gate label -> :meth:`GateRun.to_dict`."""
+        return {r.key: r.to_dict() for r in self.runs}
 
 
 # --------------------------------------------------------------------------- gate lists
@@ -213,7 +225,7 @@ def resolve_gates(names: Sequence[str], *, explicit: bool, params: dict[str, dic
             continue
         own = getattr(gate, "name", n)
         if isinstance(own, str) and own != n and own not in taken:  # a plugin's own name labels its run
-            spec = with_label(spec, own)
+            spec = replace(spec, label=own)
             taken.add(own)
         if log is not None and getattr(gate, "needs_labels", False) and not has_labels:
             bad.append((n, "needs NLOS labels (/labels/nlos) and the log has none"))
@@ -254,17 +266,13 @@ def _score(spec: GateSpec, result: RunResult, log: GnssLog, log_path: str, setti
         nlos = np.full(result.obs_row.shape, -1, dtype=np.int8)
     prec, rec, n_lab = exclusion_scores(result.keep, nlos)
     n_obs = int(result.keep.size)
-    has_truth = bool(np.any(np.isfinite(h_err)))
-    summary.update({
-        "label": spec.key,
-        "gate_params": {k: str(v) for k, v in spec.params},
-        "t_first_divergence_s": divergence(result.t_gps_s, h_err).first_s if has_truth else None,
-        "excluded_fraction": (n_obs - int(result.keep.sum())) / n_obs if n_obs else float("nan"),
-        "exclusion_precision": prec,
-        "exclusion_recall": rec,
-        "n_labelled": n_lab,
-    })
-    return GateRun(spec, result, summary, h_err, nlos)
+    # summarize's divergence is of the same errors (its first_s is None when none are finite)
+    first = summary.accuracy.divergence.first_s if summary.accuracy is not None else None
+    scores = GateScores(
+        label=spec.key, gate_params={k: str(v) for k, v in spec.params}, t_first_divergence_s=first,
+        excluded_fraction=(n_obs - int(result.keep.sum())) / n_obs if n_obs else float("nan"),
+        exclusion_precision=prec, exclusion_recall=rec, n_labelled=n_lab)
+    return GateRun(spec, result, summary, scores, h_err, nlos)
 
 
 # --------------------------------------------------------------------------- running
@@ -277,218 +285,6 @@ def run_gate(log: GnssLog, spec: GateSpec, config: FgoConfig = FgoConfig(), *, l
     return _score(spec, result, log, log_path, settings)
 
 
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """Make this worker stop when the process that started it dies, even by SIGKILL.
-
-    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` (via ctypes; the kernel sends the signal when
-    the parent exits). The parent may already have died before this ran, so the parent pid
-    is checked afterwards. Elsewhere a daemon thread polls ``os.getppid()`` once a second.
-    """
-    import signal
-    import threading
-
-    # The parent handles Ctrl-C (the terminal sends SIGINT to the whole process group) and
-    # stops the workers itself; a worker printing its own KeyboardInterrupt traceback would
-    # only add noise.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-    armed = False
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            libc = ctypes.CDLL(None, use_errno=True)
-            armed = libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
-        except (OSError, AttributeError):
-            armed = False
-    if os.getppid() != parent_pid:
-        os._exit(1)
-    if not armed:
-        def watch() -> None:
-            while os.getppid() == parent_pid:
-                time.sleep(1.0)
-            os._exit(1)
-
-        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
-def _worker_init(n_threads: int, parent_pid: int | None = None) -> None:
-    if parent_pid is not None:
-        _die_with_parent(parent_pid)
-    # Each worker runs one single-threaded job at a time: torch's own pool would only
-    # contend with the other worker for the same two cores.
-    try:
-        import torch
-
-        torch.set_num_threads(n_threads)
-    except ImportError:  # the rule gates do not need torch
-        pass
-    logging.basicConfig(level=logging.WARNING, format="%(processName)s: %(levelname)s: %(message)s")
-
-
-def _n_workers(jobs: int, n_items: int | None = None) -> int:
-    n = min(max(int(jobs), 1), os.cpu_count() or 1, MAX_JOBS)
-    return n if n_items is None else min(n, max(n_items, 1))
-
-
-@dataclass(frozen=True)
-class WorkerCrash:
-    """Stands in for the result of a job whose worker process died (e.g. a segmentation
-    fault in a native library) twice: once in the shared pool, once alone."""
-
-    reason: str
-
-
-_CRASH = ("worker process died (a crash in native code, e.g. GTSAM, or out of memory); "
-          "run this job alone with --jobs 1 to see it")
-
-
-class WorkerPool:
-    """Up to ``jobs`` (≤ :data:`MAX_JOBS`) spawned worker processes shared by several
-    :func:`parallel_map` calls; a context manager.
-
-    Spawned, not forked: a fork of a process that already runs GTSAM or torch threads can
-    deadlock. Each worker limits torch to one thread (two workers on two cores). When a
-    worker dies, the executor is replaced for the next call.
-    """
-
-    def __init__(self, jobs: int = MAX_JOBS):
-        self.jobs = _n_workers(jobs)
-        self._executor: ProcessPoolExecutor | None = None
-
-    @property
-    def parallel(self) -> bool:
-        return self.jobs > 1
-
-    def executor(self) -> ProcessPoolExecutor:
-        if self._executor is None:
-            self._executor = _spawn_executor(self.jobs)
-        return self._executor
-
-    def reset(self) -> None:
-        if self._executor is not None:
-            self._executor.shutdown(wait=False, cancel_futures=True)
-            self._executor = None
-
-    def terminate(self) -> None:
-        """Stop the workers now (running jobs are lost): on an error or a signal in the parent."""
-        if self._executor is not None:
-            _terminate(self._executor)
-            self._executor = None
-
-    def __enter__(self) -> "WorkerPool":
-        return self
-
-    def __exit__(self, exc_type: object, *exc: object) -> None:
-        if exc_type is not None:  # e.g. Interrupted (SIGTERM/SIGINT): do not wait minutes for the jobs
-            self.terminate()
-        elif self._executor is not None:
-            self._executor.shutdown(wait=True, cancel_futures=True)
-            self._executor = None
-
-
-def _terminate(ex: ProcessPoolExecutor) -> None:
-    procs = list((getattr(ex, "_processes", None) or {}).values())
-    for p in procs:
-        with contextlib.suppress(Exception):
-            p.terminate()
-    ex.shutdown(wait=False, cancel_futures=True)
-    for p in procs:
-        with contextlib.suppress(Exception):
-            p.join(timeout=2.0)
-            if p.is_alive():
-                p.kill()
-
-
-def _spawn_executor(n: int) -> ProcessPoolExecutor:
-    ctx = multiprocessing.get_context("spawn")
-    return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init, initargs=(1, os.getpid()))
-
-
-def _submit(ex: ProcessPoolExecutor, fn: Callable, *args: Any):
-    """``ex.submit`` with SIGINT blocked while workers may be started: the mask is inherited,
-    so a Ctrl-C during a worker's start-up cannot print a traceback there (the worker then
-    ignores SIGINT and unblocks it; the parent's own SIGINT arrives right after)."""
-    import signal
-
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        return ex.submit(fn, *args)
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
-def worker_pool(jobs: int = MAX_JOBS) -> WorkerPool:
-    """A :class:`WorkerPool` (use as ``with worker_pool(2) as pool: ...``)."""
-    return WorkerPool(jobs)
-
-
-def _run_isolated(fn: Callable, item: tuple) -> Any:
-    ex = _spawn_executor(1)
-    try:
-        return _submit(ex, fn, *item).result()
-    except BrokenProcessPool:
-        return WorkerCrash(_CRASH)
-    except BaseException:
-        _terminate(ex)
-        raise
-    finally:
-        ex.shutdown(wait=True)
-
-
-def parallel_map(fn: Callable, items: Sequence, *, jobs: int = MAX_JOBS, pool: WorkerPool | None = None,
-                 on_done: Callable[[int, Any], None] | None = None) -> list:
-    """``[fn(*item) for item in items]`` in worker processes; results in input order.
-
-    Uses ``pool`` when given (see :func:`worker_pool`), else a pool of up to ``jobs``
-    workers for this call; one job or one item runs in this process. ``on_done(i, result)``
-    is called as each item finishes. ``fn`` must be a module-level function and the items
-    must pickle. Exceptions raised by ``fn`` propagate; if a worker process dies, the
-    unfinished items run again one at a time, each in a fresh process, and an item that
-    kills that one too gets a :class:`WorkerCrash` as its result.
-    """
-    items = list(items)
-    if not items:
-        return []
-    if pool is None:
-        if _n_workers(jobs, len(items)) <= 1:
-            pool = WorkerPool(1)
-        else:
-            with WorkerPool(_n_workers(jobs, len(items))) as own:
-                return parallel_map(fn, items, pool=own, on_done=on_done)
-    if not pool.parallel:
-        out = []
-        for i, it in enumerate(items):
-            out.append(fn(*it))
-            if on_done is not None:
-                on_done(i, out[-1])
-        return out
-    pending = object()
-    results: list = [pending] * len(items)
-    try:
-        ex = pool.executor()
-        futures = {_submit(ex, fn, *it): i for i, it in enumerate(items)}
-        for fut in as_completed(futures):
-            i = futures[fut]
-            results[i] = fut.result()
-            if on_done is not None:
-                on_done(i, results[i])
-    except BrokenProcessPool:
-        pool.reset()
-        missing = [i for i, r in enumerate(results) if r is pending]
-        logger.warning("a worker process died; running %d unfinished job(s) again, one process each", len(missing))
-        for i in missing:
-            results[i] = _run_isolated(fn, items[i])
-            if isinstance(results[i], WorkerCrash):
-                logger.error("job %d of %s: %s", i, getattr(fn, "__name__", "?"), results[i].reason)
-            if on_done is not None:
-                on_done(i, results[i])
-    return results
-
-
 def _check_specs(specs: Sequence[GateSpec]) -> None:
     if not specs:
         raise InputError("no gates to compare")
@@ -498,15 +294,15 @@ def _check_specs(specs: Sequence[GateSpec]) -> None:
         raise InputError(f"gate labels must be unique, {', '.join(dup)} given twice")
 
 
-#: Below this many epochs × gates a comparison without a given pool runs in this process:
+#: Below this many epochs × gates a comparison without a given executor runs in this process:
 #: starting a worker (importing GTSAM and torch) takes 2–3 s, about what 1000 epochs of a
 #: rule gate cost, so small comparisons would only get slower.
 MIN_PARALLEL_EPOCHS = 2000
 
 
 def compare_gates(log: GnssLog, specs: Sequence[GateSpec], config: FgoConfig = FgoConfig(), *,
-                  jobs: int = MAX_JOBS, log_path: str = "", settings: dict | None = None,
-                  skipped: Sequence[tuple[str, str]] = (), pool: WorkerPool | None = None,
+                  jobs: int = MAX_WORKERS, log_path: str = "", settings: dict | None = None,
+                  skipped: Sequence[tuple[str, str]] = (), executor: Executor | None = None,
                   min_parallel_epochs: int = MIN_PARALLEL_EPOCHS,
                   on_done: Callable[[GateRun], None] | None = None) -> Comparison:
     """Run every gate of ``specs`` on ``log`` (in parallel processes when ``jobs > 1`` and the
@@ -514,26 +310,26 @@ def compare_gates(log: GnssLog, specs: Sequence[GateSpec], config: FgoConfig = F
 
     Raises InputError when ``specs`` is empty or two specs share a label.
     """
-    comps = compare_many({"log": (log, list(specs), log_path)}, config, jobs=jobs, settings=settings, pool=pool,
-                         min_parallel_epochs=min_parallel_epochs,
+    comps = compare_many({"log": (log, list(specs), log_path)}, config, jobs=jobs, settings=settings,
+                         executor=executor, min_parallel_epochs=min_parallel_epochs,
                          on_done=None if on_done is None else (lambda _name, run: on_done(run)))
     return replace(comps["log"], skipped=tuple(skipped) + comps["log"].skipped)
 
 
 def compare_many(plan: dict[str, tuple[GnssLog, Sequence[GateSpec], str]], config: FgoConfig = FgoConfig(), *,
-                 jobs: int = MAX_JOBS, settings: dict | None = None, pool: WorkerPool | None = None,
+                 jobs: int = MAX_WORKERS, settings: dict | None = None, executor: Executor | None = None,
                  min_parallel_epochs: int = MIN_PARALLEL_EPOCHS,
                  on_done: Callable[[str, GateRun], None] | None = None) -> dict[str, Comparison]:
     """Several comparisons at once: ``plan`` maps a name to (log, specs, log path).
 
     All (log, gate) runs share the workers, so a short log does not leave one idle. Without
-    a ``pool``, fewer than ``min_parallel_epochs`` epochs × gates run in this process.
+    an ``executor``, fewer than ``min_parallel_epochs`` epochs × gates run in this process.
     Returns name -> :class:`Comparison` (``wall_s``: elapsed time of the whole call).
     """
     for _log, specs, _p in plan.values():
         _check_specs(list(specs))
     work = sum(log.obs.n_epochs * len(specs) for log, specs, _p in plan.values())
-    if pool is None and work < min_parallel_epochs:
+    if executor is None and work < min_parallel_epochs:
         jobs = 1
     t0 = time.perf_counter()
     items, where = [], []
@@ -541,16 +337,16 @@ def compare_many(plan: dict[str, tuple[GnssLog, Sequence[GateSpec], str]], confi
         for s in specs:
             items.append((log, s, config, path, settings))
             where.append(name)
-    runs = parallel_map(_run_gate_item, items, jobs=jobs, pool=pool,
+    runs = parallel_map(_run_gate_item, items, jobs=jobs, executor=executor,
                         on_done=None if on_done is None else
                     (lambda i, r: on_done(where[i], r) if isinstance(r, GateRun) else None))
     wall = time.perf_counter() - t0
-    n_jobs = pool.jobs if pool is not None else _n_workers(jobs, len(items))
+    n_jobs = executor.workers if executor is not None else n_workers(jobs, len(items))
     out = {}
     for name, (_log, _specs, path) in plan.items():
         mine = [(it[1], r) for it, r, w in zip(items, runs, where) if w == name]
         out[name] = Comparison(path, tuple(r for _s, r in mine if isinstance(r, GateRun)),
-                               tuple((s.key, r.reason) for s, r in mine if isinstance(r, WorkerCrash)), wall, n_jobs,
+                               tuple((s.key, r.reason) for s, r in mine if isinstance(r, JobFailure)), wall, n_jobs,
                                dict(settings or {}))
         if not out[name].runs:
             raise FgoError(f"{path or name}: every gate run failed ({out[name].skipped[0][1]})")
@@ -582,8 +378,8 @@ def _fmt(v: Any, digits: int = 2, *, pct: bool = False) -> str:
 def comparison_table_md(comp: Comparison) -> str:
     """The comparison as one Markdown table (columns depend on reference and labels)."""
     runs = comp.runs
-    has_truth = any(r.summary.get("h_rmse_m") is not None for r in runs)
-    has_labels = any(r.summary.get("n_labelled") for r in runs)
+    has_truth = any(r.summary.accuracy is not None for r in runs)
+    has_labels = any(r.scores.n_labelled for r in runs)
     head = ["gate"]
     if has_truth:
         head += ["h_rmse m", "h_p95 m", "h_max m", "diverged", "first divergence s"]
@@ -593,15 +389,15 @@ def comparison_table_md(comp: Comparison) -> str:
     head += ["wall s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
     for r in runs:
-        s = r.summary
+        a, sc = r.summary.accuracy, r.scores
         row = [r.key]
         if has_truth:
-            row += [_fmt(s.get("h_rmse_m")), _fmt(s.get("h_p95_m")), _fmt(s.get("h_max_m")),
-                    _fmt(s.get("diverged")), _fmt(s.get("t_first_divergence_s"), 1)]
-        row += [_fmt(s.get("excluded_fraction"), pct=True)]
+            row += ([_fmt(a.final.h_rmse_m), _fmt(a.final.h_p95_m), _fmt(a.final.h_max_m),
+                     _fmt(a.divergence.diverged), _fmt(sc.t_first_divergence_s, 1)] if a is not None else ["—"] * 5)
+        row += [_fmt(sc.excluded_fraction, pct=True)]
         if has_labels:
-            row += [_fmt(s.get("exclusion_precision")), _fmt(s.get("exclusion_recall"))]
-        row += [_fmt(s.get("wall_s"), 1)]
+            row += [_fmt(sc.exclusion_precision), _fmt(sc.exclusion_recall)]
+        row += [_fmt(r.summary.wall_s, 1)]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
@@ -614,15 +410,15 @@ def _comparison_md(comp: Comparison, log: GnssLog) -> str:
              f"({comp.jobs} worker process{'es' if comp.jobs > 1 else ''}).", ""]
     lines.append(comparison_table_md(comp))
     notes = []
-    if any(r.summary.get("h_rmse_m") is not None for r in comp.runs):
+    if any(r.summary.accuracy is not None for r in comp.runs):
         notes.append(f"Horizontal error of the final trajectory against the log's reference; diverged: above "
                      f"{DIVERGENCE_THRESHOLD_M:g} m for more than {DIVERGENCE_MIN_DURATION_S:g} s; first divergence: "
                      "seconds from the first epoch to the start of that excursion.")
     else:
         notes.append("The log has no reference trajectory: no accuracy or divergence figures.")
-    if any(r.summary.get("n_labelled") for r in comp.runs):
+    if any(r.scores.n_labelled for r in comp.runs):
         notes.append(f"Exclusions scored as NLOS detections against the log's labels "
-                     f"({first.summary['n_labelled']} labelled candidate observations).")
+                     f"({first.scores.n_labelled} labelled candidate observations).")
     if comp.skipped:
         notes.append("Skipped (not available here): " + "; ".join(f"{n}: {why}" for n, why in comp.skipped) + ".")
     lines += [f"- {n}" for n in notes]
@@ -655,11 +451,7 @@ def write_comparison(out_dir: Path, comp: Comparison, log: GnssLog) -> list[Path
     for r in comp.runs:
         d = out_dir / entity_name(r.key)
         d.mkdir(exist_ok=True)
-        write_outputs(d, r.result, log, r.summary)
+        write_outputs(d, r.result, log, r.to_dict())
         written += [d / f for f in OUTPUT_FILES]
     return written
 
-
-def with_label(spec: GateSpec, label: str) -> GateSpec:
-    """``spec`` under another label."""
-    return replace(spec, label=label)

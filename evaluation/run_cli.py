@@ -157,8 +157,7 @@ def run_pipeline(cfg: RunConfig) -> dict:
         task = bar.add_task("run", total=log.obs.n_epochs)
         result = run_fgo(log, gate, cfg.fgo, path=str(cfg.log_path),
                          progress=lambda done, total: bar.update(task, completed=done))
-    summary = summarize(result, log, log_path=str(cfg.log_path), settings=cfg.settings)
-    summary["read_s"] = read_s
+    summary = summarize(result, log, log_path=str(cfg.log_path), settings=cfg.settings, read_s=read_s).to_dict()
     if out is not None or cfg.save_rrd is not None or cfg.mcap_out is not None:
         with outs.writing():
             if out is not None:

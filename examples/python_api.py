@@ -48,9 +48,9 @@ def main(argv: list[str] | None = None) -> int:
     # 4. evaluation: horizontal error per epoch against the reference, then its statistics
     h_err_m, _online = run_errors_m(result, log)
     stats = error_stats_m(h_err_m)
-    summary = summarize(result, log)  # the same dict fgo-run writes as summary.json
-    print(f"gate {summary['gate']}: {summary['epochs']} epochs, {summary['n_excluded']} of "
-          f"{summary['n_obs']} observations excluded")
+    summary = summarize(result, log)  # fgo-run writes summary.to_dict() as summary.json
+    print(f"gate {summary.gate}: {summary.epochs} epochs, {summary.n_excluded} of "
+          f"{summary.n_obs} observations excluded")
     if stats.n_matched:
         print(f"h_rmse_m {stats.h_rmse_m:.2f}  h_p50_m {stats.h_p50_m:.2f}  h_p95_m {stats.h_p95_m:.2f}  "
               f"h_max_m {stats.h_max_m:.2f}  ({stats.n_matched} epochs with a reference)")

@@ -39,7 +39,8 @@ sys.path.insert(0, str(REPO))
 from gate.cli import eval_main, train_main  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gate.evaluate import classification_metrics, metrics_table  # noqa: E402
+from gate.evaluate import metrics_table  # noqa: E402
+from gnss_io.metrics import classification_metrics  # noqa: E402
 from gnss_io.cli import convert_main  # noqa: E402
 from gnss_io.sim.cli import main as sim_main  # noqa: E402
 

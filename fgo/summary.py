@@ -1,9 +1,6 @@
 """Scoring a run against the log's reference, and the result files of ``fgo-run``.
 
-Divergence (the definition used everywhere in this toolkit, see docs/fgo.md): a run
-**diverged** when its horizontal error stays above ``DIVERGENCE_THRESHOLD_M`` (30 m) for longer
-than ``DIVERGENCE_MIN_DURATION_S`` (3 s) without interruption, i.e. the estimate left the road
-for several seconds rather than jumped once.
+The metrics themselves (horizontal error, divergence) are :mod:`gnss_io.metrics`.
 """
 
 from __future__ import annotations
@@ -11,24 +8,22 @@ from __future__ import annotations
 import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 from numpy.typing import NDArray
 
-from gnss_io.metrics import error_stats_m, horizontal_errors_m
+from gnss_io.metrics import Divergence, HorizontalErrorStats, divergence, error_stats_m, horizontal_errors_m
 from fgo.run import RunResult
+from gnss_io.reference import truth_point
 from gnss_io.trajectory_csv import write_trajectory_csv
 from plumbing.products import write_columns_csv, write_json
 from gnss_io.types import GnssLog, gps_week_tow
 
 __all__ = [
-    "DIVERGENCE_THRESHOLD_M",
-    "DIVERGENCE_MIN_DURATION_S",
-    "Divergence",
-    "divergence",
-    "truth_point",
     "run_errors_m",
+    "Accuracy",
+    "RunSummary",
     "summarize",
     "EpochCounts",
     "epoch_counts",
@@ -38,61 +33,7 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-DIVERGENCE_THRESHOLD_M = 30.0
-DIVERGENCE_MIN_DURATION_S = 3.0
 OUTPUT_FILES = ["trajectory.csv", "excluded.csv", "summary.json"]
-
-
-@dataclass(frozen=True)
-class Divergence:
-    """``diverged``: some excursion above the threshold lasted longer than the minimum duration.
-    ``longest_s``: longest such excursion (0 if none); ``total_s``: summed duration of all
-    excursions above the threshold (of any length); ``first_s``: seconds from the first epoch
-    to the start of the first excursion that counts as divergence (None if none)."""
-
-    diverged: bool
-    longest_s: float
-    total_s: float
-    threshold_m: float
-    min_duration_s: float
-    first_s: float | None = None
-
-
-def divergence(t_gps_s: NDArray, h_err_m: NDArray, *, threshold_m: float = DIVERGENCE_THRESHOLD_M,
-               min_duration_s: float = DIVERGENCE_MIN_DURATION_S) -> Divergence:
-    """Excursions of the horizontal error ``h_err_m`` (E,) above ``threshold_m``.
-
-    An excursion is a run of consecutive epochs above the threshold; its duration runs from
-    its first such epoch to the first epoch after it (so one epoch at 1 Hz lasts 1 s).
-    Epochs without a reference (NaN) end an excursion.
-    """
-    t = np.asarray(t_gps_s, dtype=np.float64)
-    with np.errstate(invalid="ignore"):
-        above = np.asarray(h_err_m, dtype=np.float64) > threshold_m  # NaN compares False
-    if t.size == 0 or not above.any():
-        return Divergence(False, 0.0, 0.0, threshold_m, min_duration_s)
-    step = np.median(np.diff(t)) if t.size > 1 else 0.0
-    edges = np.diff(np.concatenate([[0], above.astype(np.int8), [0]]))
-    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # ends: first epoch after
-    t_end = np.where(ends < t.size, t[np.minimum(ends, t.size - 1)], t[-1] + step)
-    durations = t_end - t[starts]
-    longest = float(durations.max())
-    counted = np.flatnonzero(durations > min_duration_s)
-    first = float(t[starts[counted[0]]] - t[0]) if counted.size else None
-    return Divergence(first is not None, longest, float(durations.sum()), threshold_m, min_duration_s, first)
-
-
-def truth_point(log: GnssLog) -> str:
-    """Which point of the platform the log's reference describes: ``"body"`` or ``"antenna"``.
-
-    Read from the metadata key ``x.truth_point`` when present; simulated logs (``fgo-sim``)
-    reference the body origin (IMU); everything else here is a GNSS antenna solution
-    (RTK of the same antenna, or a reference receiver whose lever arm the log does not carry).
-    """
-    declared = log.info.extra.get("truth_point", "")
-    if declared in ("body", "antenna"):
-        return declared
-    return "body" if log.info.source == "fgo-sim" else "antenna"
 
 
 def run_errors_m(result: RunResult, log: GnssLog) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -162,47 +103,127 @@ def epoch_counts(result: RunResult) -> EpochCounts:
         clock_jumps=int(result.clock_jumps))
 
 
-def summarize(result: RunResult, log: GnssLog, *, log_path: str = "", settings: dict[str, Any] | None = None
-              ) -> dict[str, Any]:
-    """The ``summary.json`` content (keys in docs/fgo.md)."""
-    wall = result.wall_s
-    n_obs = int(result.keep.size)
-    counts = epoch_counts(result)
-    summary: dict[str, Any] = {
-        "gate": result.gate,
-        "log": log_path,
-        "epochs": result.n_epochs,
-        **asdict(counts),
-        "duration_s": result.duration_s,
-        "wall_s": wall,
-        "epochs_per_s": result.n_epochs / wall if wall > 0 else float("inf"),
-        "realtime_factor": result.duration_s / wall if wall > 0 else float("inf"),
-        "n_obs": n_obs,
-        "n_kept": int(result.keep.sum()),
-        "n_excluded": int(n_obs - result.keep.sum()),
-        "resets": result.resets,
-        "systems": list(result.systems),
-        "timings_s": dict(result.timings_s),
-    }
+@dataclass(frozen=True)
+class Accuracy:
+    """A run against the log's reference (``summary.json``: ``truth_point``, ``h_*_m``,
+    ``*_online_m``, ``diverged``, ``divergence_*``; docs/fgo.md).
+
+    ``truth_point``: which point the reference describes (:func:`truth_point`); ``final`` /
+    ``online``: horizontal errors (m) of the final (smoothed) and the online trajectory;
+    ``divergence``: of the final trajectory (:func:`gnss_io.metrics.divergence`).
+    """
+
+    truth_point: str
+    final: HorizontalErrorStats
+    online: HorizontalErrorStats
+    divergence: Divergence
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"truth_point": self.truth_point, **asdict(self.final)}
+        out.update({f"{k[:-2]}_online_m" if k.endswith("_m") else f"{k}_online": v
+                    for k, v in asdict(self.online).items()})
+        d = self.divergence
+        out.update({"diverged": d.diverged, "divergence_longest_s": d.longest_s, "divergence_total_s": d.total_s,
+                    "divergence_threshold_m": d.threshold_m, "divergence_min_duration_s": d.min_duration_s})
+        return out
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What ``fgo-run`` reports about one run (``summary.json`` is :meth:`to_dict`; keys in docs/fgo.md).
+
+    gate, log : the gate's name and the log's path. epochs : epochs of the run.
+    counts : what happened to them (:class:`EpochCounts`). duration_s : GPS time spanned, s.
+    wall_s : the run's wall time, s; timings_s splits it. n_obs / n_kept : candidate
+    observations, those the gate kept. resets : GTSAM failures recovered locally.
+    systems : constellations with a clock state. accuracy : against the log's reference
+    (None without one). settings : the options of the run (``fgo-run``), None if not given.
+    read_s : time to read the log, s (``fgo-run`` only).
+    """
+
+    gate: str
+    log: str
+    epochs: int
+    counts: EpochCounts
+    duration_s: float
+    wall_s: float
+    n_obs: int
+    n_kept: int
+    resets: int
+    systems: tuple[str, ...]
+    timings_s: dict[str, float]
+    accuracy: Accuracy | None = None
+    settings: dict[str, Any] | None = None
+    read_s: float | None = None
+
+    @property
+    def epochs_per_s(self) -> float:
+        return self.epochs / self.wall_s if self.wall_s > 0 else float("inf")
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.duration_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+    @property
+    def n_excluded(self) -> int:
+        return self.n_obs - self.n_kept
+
+    @property
+    def h_rmse_m(self) -> float | None:
+        """Horizontal RMSE of the final trajectory, m; None without a reference."""
+        return None if self.accuracy is None else self.accuracy.final.h_rmse_m
+
+    @property
+    def diverged(self) -> bool | None:
+        """The final trajectory diverged (:mod:`gnss_io.metrics`); None without a reference."""
+        return None if self.accuracy is None else self.accuracy.divergence.diverged
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``summary.json`` content, keys in their documented order."""
+        out: dict[str, Any] = {
+            "gate": self.gate,
+            "log": self.log,
+            "epochs": self.epochs,
+            **asdict(self.counts),
+            "duration_s": self.duration_s,
+            "wall_s": self.wall_s,
+            "epochs_per_s": self.epochs_per_s,
+            "realtime_factor": self.realtime_factor,
+            "n_obs": self.n_obs,
+            "n_kept": self.n_kept,
+            "n_excluded": self.n_excluded,
+            "resets": self.resets,
+            "systems": list(self.systems),
+            "timings_s": dict(self.timings_s),
+        }
+        if self.accuracy is not None:
+            out.update(self.accuracy.to_dict())
+        if self.settings:
+            out["settings"] = self.settings
+        if self.read_s is not None:
+            out["read_s"] = self.read_s
+        return out
+
+
+def summarize(result: RunResult, log: GnssLog, *, log_path: str = "", settings: dict[str, Any] | None = None,
+              read_s: float | None = None) -> RunSummary:
+    """The :class:`RunSummary` of ``result`` on ``log`` (``read_s``: time to read the log, s)."""
+    accuracy = None
     if log.truth is not None and len(log.truth) >= 2:
         err, err_online = run_errors_m(result, log)
-        summary["truth_point"] = truth_point(log)
-        summary.update(asdict(error_stats_m(err)))
-        online = error_stats_m(err_online)
-        summary.update({f"{k[:-2]}_online_m" if k.endswith("_m") else f"{k}_online": v
-                        for k, v in asdict(online).items()})
-        div = divergence(result.t_gps_s, err)
-        summary.update({"diverged": div.diverged, "divergence_longest_s": div.longest_s,
-                        "divergence_total_s": div.total_s, "divergence_threshold_m": div.threshold_m,
-                        "divergence_min_duration_s": div.min_duration_s})
-    if settings:
-        summary["settings"] = settings
-    return summary
+        accuracy = Accuracy(truth_point(log), error_stats_m(err), error_stats_m(err_online),
+                            divergence(result.t_gps_s, err))
+    return RunSummary(
+        gate=result.gate, log=log_path, epochs=result.n_epochs, counts=epoch_counts(result),
+        duration_s=result.duration_s, wall_s=result.wall_s, n_obs=int(result.keep.size),
+        n_kept=int(result.keep.sum()), resets=result.resets, systems=tuple(result.systems),
+        timings_s=dict(result.timings_s), accuracy=accuracy, settings=settings, read_s=read_s)
 
 
-def write_outputs(out_dir: Path, result: RunResult, log: GnssLog, summary: dict[str, Any]) -> None:
+def write_outputs(out_dir: Path, result: RunResult, log: GnssLog, summary: Mapping[str, Any]) -> None:
     """``trajectory.csv`` (one row per epoch), ``excluded.csv`` (one row per excluded
-    observation) and ``summary.json`` in ``out_dir`` (which must exist)."""
+    observation) and ``summary.json`` (``summary``: its content, e.g. :meth:`RunSummary.to_dict`)
+    in ``out_dir`` (which must exist)."""
     out_dir = Path(out_dir)
     err, _ = run_errors_m(result, log)
     v_enu = _ecef_to_enu_vectors(result.v_ecef_mps, result.p_ecef_m)

@@ -1,10 +1,7 @@
-"""Evaluation of NLOS models: the paper's metrics, its table layout, permutation importance.
+"""Evaluation of NLOS models: scoring a model, the paper's table layout, permutation importance.
 
-:func:`classification_metrics` gives, over the labelled observations (label 0 or 1; rows
-labelled −1 "no information" are left out), precision / recall / F1 of both classes,
-accuracy, balanced accuracy (mean of the two recalls: what a constant answer scores 0.5
-on, whatever the class ratio), and the mean absolute error of the predicted pseudorange
-error where both a prediction and a labelled error exist.
+The metrics are :func:`gnss_io.metrics.classification_metrics` (precision / recall / F1 of
+both classes, accuracy, balanced accuracy, error MAE over the labelled observations).
 
 :func:`metrics_table` writes the paper's Tables II–V layout (one LOS and one NLOS row per
 model, accuracy per model) as Markdown, with balanced accuracy and the number of
@@ -26,69 +23,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gate.features import FEATURE_NAMES, FeatureSet
+from gnss_io.metrics import classification_metrics
 from plumbing.errors import InputError
 
-__all__ = ["METRIC_KEYS", "classification_metrics", "evaluate_model", "metrics_table", "permutation_importance",
+__all__ = ["evaluate_model", "metrics_table", "permutation_importance",
            "plot_importance", "EvalResult"]
 
 logger = logging.getLogger(__name__)
-
-METRIC_KEYS = ("nlos_precision", "nlos_recall", "nlos_f1", "los_precision", "los_recall", "los_f1", "accuracy",
-               "balanced_accuracy", "error_mae_m", "n_obs")
-
-
-def _safe_div(a: float, b: float) -> float:
-    return float(a) / float(b) if b > 0 else 0.0
-
-
-def classification_metrics(y_true: NDArray, p_nlos: NDArray, *, threshold: float = 0.5,
-                           error_true_m: NDArray | None = None,
-                           error_pred_m: NDArray | None = None) -> dict[str, float | int | None]:
-    """Metrics of :data:`METRIC_KEYS` (plus ``n_nlos``, ``nlos_fraction``, ``threshold``).
-
-    Parameters
-    ----------
-    y_true : (n,) labels, 1 NLOS, 0 LOS, −1 unknown (ignored).
-    p_nlos : (n,) predicted probability of NLOS; predicted NLOS where > ``threshold``.
-    error_true_m, error_pred_m : (n,) labelled and predicted pseudorange errors, m;
-        ``error_mae_m`` is None when either is missing everywhere.
-
-    A class that is never predicted has precision 0 (scikit-learn's ``zero_division=0``).
-    """
-    y = np.asarray(y_true)
-    p = np.asarray(p_nlos, dtype=np.float64)
-    if y.shape != p.shape:
-        raise InputError(f"labels {y.shape} and predictions {p.shape} differ in shape")
-    lab = y >= 0
-    yt = y[lab] == 1
-    yp = p[lab] > threshold
-    tp = int(np.sum(yt & yp))
-    fp = int(np.sum(~yt & yp))
-    fn = int(np.sum(yt & ~yp))
-    tn = int(np.sum(~yt & ~yp))
-    n = tp + fp + fn + tn
-    out: dict[str, float | int | None] = {}
-    for cls, (t_, f_p, f_n) in {"nlos": (tp, fp, fn), "los": (tn, fn, fp)}.items():
-        prec = _safe_div(t_, t_ + f_p)
-        rec = _safe_div(t_, t_ + f_n)
-        out[f"{cls}_precision"] = prec
-        out[f"{cls}_recall"] = rec
-        out[f"{cls}_f1"] = _safe_div(2 * t_, 2 * t_ + f_p + f_n)
-    out["accuracy"] = _safe_div(tp + tn, n)
-    out["balanced_accuracy"] = 0.5 * (out["nlos_recall"] + out["los_recall"])
-    mae = None
-    if error_true_m is not None and error_pred_m is not None:
-        et = np.asarray(error_true_m, dtype=np.float64)
-        ep = np.asarray(error_pred_m, dtype=np.float64)
-        ok = np.isfinite(et) & np.isfinite(ep)
-        if ok.any():
-            mae = float(np.mean(np.abs(et[ok] - ep[ok])))
-    out["error_mae_m"] = mae
-    out["n_obs"] = int(n)
-    out["n_nlos"] = int(tp + fn)
-    out["nlos_fraction"] = _safe_div(tp + fn, n)
-    out["threshold"] = float(threshold)
-    return out
 
 
 @dataclass(frozen=True)

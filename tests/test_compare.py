@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 
 from evaluation.cli import compare_main
-from evaluation.compare import (GateSpec, WorkerCrash, compare_gates, exclusion_scores,
-                                parallel_map, parse_gate_list, resolve_gates)
-from fgo.summary import divergence
+from evaluation.compare import GateSpec, compare_gates, exclusion_scores, parse_gate_list, resolve_gates
+from gnss_io.metrics import divergence
 from plumbing.errors import InputError
 from gnss_io.log import read_log, write_log
 
@@ -127,23 +126,23 @@ def test_every_gate_runs_on_the_same_epochs(comparison, deep_log):
 
 
 def test_oracle_exclusions_are_the_labels(comparison):
-    s = comparison.run("oracle").summary
+    s = comparison.run("oracle").scores
     # the oracle excludes exactly the observations labelled NLOS: both scores are 1 by construction
-    assert s["exclusion_precision"] == 1.0 and s["exclusion_recall"] == 1.0
-    assert s["n_labelled"] > 500
+    assert s.exclusion_precision == 1.0 and s.exclusion_recall == 1.0
+    assert s.n_labelled > 500
 
 
 def test_passthrough_excludes_nothing(comparison):
-    s = comparison.run("passthrough").summary
-    assert s["excluded_fraction"] == 0.0 and s["n_excluded"] == 0
-    assert s["exclusion_recall"] == 0.0
+    run = comparison.run("passthrough")
+    assert run.scores.excluded_fraction == 0.0 and run.summary.n_excluded == 0
+    assert run.scores.exclusion_recall == 0.0
 
 
 def test_removing_nlos_beats_keeping_it(comparison):
     # NLOS delays in the high-rise preset are tens of metres, the LOS noise about a metre:
     # without them the error must shrink several-fold (measured 16.9 m vs 1.6 m on this drive).
-    pt = comparison.run("passthrough").summary["h_rmse_m"]
-    orc = comparison.run("oracle").summary["h_rmse_m"]
+    pt = comparison.run("passthrough").summary.h_rmse_m
+    orc = comparison.run("oracle").summary.h_rmse_m
     assert orc < 0.5 * pt
 
 
@@ -159,8 +158,8 @@ def test_log_without_reference_gives_exclusions_only(deep_log, tmp_path):
 
     log = replace(deep_log, truth=None)
     comp = compare_gates(log, [GateSpec("raim")], jobs=1)
-    s = comp.run("raim").summary
-    assert "h_rmse_m" not in s and s["t_first_divergence_s"] is None
+    run = comp.run("raim")
+    assert run.summary.accuracy is None and run.scores.t_first_divergence_s is None
     header = comparison_table_md(comp).splitlines()[0]
     assert "h_rmse" not in header and "excluded %" in header
     write_comparison(tmp_path, comp, log)  # plots say "no reference" instead of failing
@@ -170,20 +169,6 @@ def test_log_without_reference_gives_exclusions_only(deep_log, tmp_path):
 def test_duplicate_labels_are_refused(deep_log):
     with pytest.raises(InputError, match="given twice"):
         compare_gates(deep_log, [GateSpec("raim"), GateSpec("raim")], jobs=1)
-
-
-def _square_or_die(x: int) -> int:
-    if x == 1:
-        import os
-
-        os._exit(3)  # what a segmentation fault in native code looks like to the pool
-    return x * x
-
-
-def test_a_dying_worker_costs_only_its_own_job():
-    res = parallel_map(_square_or_die, [(0,), (1,), (2,), (3,)], jobs=2)
-    assert res[0] == 0 and res[2] == 4 and res[3] == 9
-    assert isinstance(res[1], WorkerCrash) and "worker process died" in res[1].reason
 
 
 # --------------------------------------------------------------------------- command line
@@ -308,8 +293,8 @@ def test_real_berlin_labels(berlin_dir, tmp_path):
                         [berlin_dir / "brdc1580.16n", berlin_dir / "brdc1580.16g"])
     comp = compare_gates(log, [GateSpec("passthrough"), GateSpec("oracle")], jobs=1, log_path="berlin")
     o = comp.run("oracle")
-    assert o.summary["exclusion_precision"] == 1.0 and o.summary["exclusion_recall"] == 1.0
+    assert o.scores.exclusion_precision == 1.0 and o.scores.exclusion_recall == 1.0
     lab = o.nlos_label
     # the oracle excludes the labelled-NLOS share of the candidates (smartLoc: 2574 of 4355 rows NLOS)
-    assert o.summary["excluded_fraction"] == pytest.approx(np.mean(lab == 1), abs=1e-12)
+    assert o.scores.excluded_fraction == pytest.approx(np.mean(lab == 1), abs=1e-12)
     assert 0.5 < np.mean(lab[lab >= 0] == 1) < 0.65

@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 
 from evaluation.run_cli import main
-from fgo.run import align_labels, run_fgo
+from epochs.stream import epoch_stream
+from fgo.run import run_fgo
 from fgo.config import FgoConfig
-from fgo.summary import divergence, run_errors_m, truth_point
-from gnss_io.metrics import error_stats_m
+from fgo.summary import run_errors_m
+from gnss_io.metrics import divergence, error_stats_m
+from gnss_io.reference import truth_point
 from gate.base import make_gate
 from gnss_io.log import write_log
 from gnss_io.sim.scenario import SimConfig, simulate
@@ -54,8 +56,9 @@ def test_oracle_beats_passthrough_in_deep_urban(deep_log):
 
 
 def test_labels_align_with_observations(deep_log):
-    nlos, err = align_labels(deep_log.obs, deep_log.labels)
-    assert (nlos >= 0).mean() > 0.9  # the simulator labels nearly every observation
+    stream = epoch_stream(deep_log)
+    nlos, err = stream.nlos, stream.label_pr_error_m
+    assert (nlos >= 0).mean() > 0.9  # the simulator labels nearly every candidate
     assert np.nanmean(np.abs(err[nlos == 1])) > 3 * np.nanmean(np.abs(err[nlos == 0]))
 
 

@@ -132,7 +132,7 @@ def reference(drive):
 
 def run(log: GnssLog, gate: str = "passthrough", config: FgoConfig = FgoConfig()):
     result = run_fgo(log, make_gate(gate), config)
-    return result, summarize(result, log), run_errors_m(result, log)[0]
+    return result, summarize(result, log).to_dict(), run_errors_m(result, log)[0]
 
 
 def after(rel_s: np.ndarray, t_s: float) -> np.ndarray:

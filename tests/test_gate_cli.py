@@ -8,7 +8,7 @@ from dataclasses import replace
 import pytest
 
 from gate.cli import eval_main, train_main
-from gate.evaluate import METRIC_KEYS
+from gnss_io.metrics import METRIC_KEYS
 from gnss_io.log import write_log
 from gnss_io.sim.scenario import SimConfig, simulate
 

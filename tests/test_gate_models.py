@@ -13,7 +13,8 @@ from sklearn.svm import SVC
 
 from gate.base import GateEpoch, PredictedState, available_gates, make_gate
 from gate.classical import SvmClassifier, XgbClassifier, rbf_decision_function
-from gate.evaluate import classification_metrics, metrics_table
+from gate.evaluate import metrics_table
+from gnss_io.metrics import classification_metrics
 from epochs.stream import epoch_stream
 from gate.features import FeatureConfig, features_from_log
 from gate.learned import (

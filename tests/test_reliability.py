@@ -1053,7 +1053,7 @@ def test_option_types_at_their_bounds(conv: str, text: str, ok: bool) -> None:
     (1e309 overflows to inf in float())."""
     import argparse
 
-    from gnss_io import cli_types
+    from plumbing import cli_types
 
     fn = getattr(cli_types, conv)
     if ok:

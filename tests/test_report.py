@@ -9,7 +9,9 @@ import re
 import pytest
 
 from evaluation.cli import report_main
-from evaluation.report import PAPER, SECTIONS, DriveSet, ReportConfig, paper_table_md
+from evaluation.experiments import DriveSet, ReportConfig
+from evaluation.paper import PAPER
+from evaluation.report_md import SECTIONS, paper_table_md
 from plumbing.errors import InputError
 
 

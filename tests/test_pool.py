@@ -1,0 +1,41 @@
+"""plumbing.pool: the executor fgo-compare and fgo-report run their jobs on."""
+
+from __future__ import annotations
+
+import os
+
+from plumbing.pool import JobFailure, LocalExecutor, parallel_map
+
+
+def _square_or_die(x: int) -> int:
+    if x == 1:
+        os._exit(3)  # what a segmentation fault in native code looks like to the pool
+    return x * x
+
+
+def _square_and_pid(x: int) -> tuple[int, int]:
+    return x * x, os.getpid()
+
+
+def test_a_dying_worker_costs_only_its_own_job():
+    res = parallel_map(_square_or_die, [(0,), (1,), (2,), (3,)], jobs=2)
+    assert res[0] == 0 and res[2] == 4 and res[3] == 9
+    assert isinstance(res[1], JobFailure) and "worker process died" in res[1].reason
+
+
+def test_one_worker_runs_in_this_process_in_order():
+    with LocalExecutor(1) as ex:
+        res = ex.map(_square_and_pid, [(3,), (1,), (2,)])
+    assert [r for r, _pid in res] == [9, 1, 4]
+    assert {pid for _r, pid in res} == {os.getpid()}
+
+
+def test_progress_counts_every_job_once():
+    seen: list[tuple[int, int]] = []
+    done: list[int] = []
+    with LocalExecutor(2) as ex:
+        res = ex.map(_square_and_pid, [(i,) for i in range(5)], on_done=lambda i, r: done.append(i),
+                     progress=lambda n, total: seen.append((n, total)))
+    assert [r for r, _pid in res] == [0, 1, 4, 9, 16]  # input order, whichever worker finished first
+    assert os.getpid() not in {pid for _r, pid in res}
+    assert seen == [(n, 5) for n in range(1, 6)] and sorted(done) == list(range(5))
