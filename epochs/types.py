@@ -138,9 +138,16 @@ class GateDecision:
     """A gate's verdict on one epoch, arrays aligned with the epoch's observations ``(n,)``.
 
     ``keep``: use the observation. ``p_nlos``: probability of NLOS reception (or None).
-    ``sigma_m``: predicted pseudorange error magnitude, metres (or None).
+    ``sigma_m``: predicted pseudorange error magnitude, metres (or None); the smoother's
+    sigma with ``--weighting predicted``.
+    ``bias_m``: predicted pseudorange bias, metres (measured minus modelled, as the labels'
+    ``pr_error_m``), or None; the run subtracts it from the corrected pseudorange (NaN: none).
+    ``extra_sigma_m``: an error std, metres, the run adds in quadrature to the observation's
+    sigma (de-weighting; NaN or None: none).
     """
 
     keep: NDArray[np.bool_]
     p_nlos: FloatArray | None = None
     sigma_m: FloatArray | None = None
+    bias_m: FloatArray | None = None
+    extra_sigma_m: FloatArray | None = None

@@ -21,7 +21,7 @@ import logging
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Callable
 
@@ -277,10 +277,17 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
             if config.obs.weighting is Weighting.PREDICTED:
                 s = np.asarray(decision.sigma_m, dtype=np.float64)
                 sigma_used[sl] = np.where(np.isfinite(s), np.maximum(s, config.obs.min_sigma_m), sigma_used[sl])
+        if decision.extra_sigma_m is not None:  # de-weighting: the predicted error in quadrature
+            extra = np.asarray(decision.extra_sigma_m, dtype=np.float64)
+            sigma_used[sl] = np.where(np.isfinite(extra), np.hypot(sigma_used[sl], extra), sigma_used[sl])
         if window_s > 0:
-            window.append(ge)
+            window.append(ge)  # the window keeps the epoch as observed: the gate's inputs never see its own bias
             while window and window[0].t_gps_s < t - window_s:
                 window.popleft()
+        if decision.bias_m is not None:  # the predicted bias out of the pseudoranges the factors use
+            bias = np.asarray(decision.bias_m, dtype=np.float64)
+            ge = replace(ge, pr_corrected_m=ge.pr_corrected_m - np.where(np.isfinite(bias), bias, 0.0))
+            pr_corr_all[sl] = ge.pr_corrected_m
 
         epoch_obs = _epoch_observations(ge, keep, mask, sigma_used[sl], stream, sl, sol, i, config).finite()
         n_factors[i] = epoch_obs.pr_corrected_m.shape[0] + (epoch_obs.doppler_hz.shape[0] if config.use_doppler else 0)
@@ -377,8 +384,6 @@ def _ready(est: FgoEstimator, v: NDArray, v_sigma: float, t: float, cfg: FgoConf
 def _with_status(result: RunResult, est: FgoEstimator, k_of_epoch: NDArray, n_factors: NDArray,
                  skip_reason: NDArray, copy_of: NDArray, restarts: int, restarts_diverged: int) -> RunResult:
     """The per-epoch status (see :data:`EPOCH_STATUS`); duplicated epochs copy their twin."""
-    from dataclasses import replace
-
     status = result.source.astype("<U9")
     fgo = result.source == TrajectorySource.FGO.value
     status[fgo & (n_factors == 0)] = "predicted"

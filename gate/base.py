@@ -283,8 +283,16 @@ def check_decision(decision: GateDecision, n: int, gate_name: str) -> GateDecisi
     if keep.shape != (n,) or keep.dtype != np.bool_:
         raise FgoError(f"gate {gate_name!r} returned keep of shape {keep.shape} dtype {keep.dtype}, "
                        f"expected ({n},) bool")
-    for field_name in ("p_nlos", "sigma_m"):
+    for field_name in ("p_nlos", "sigma_m", "bias_m", "extra_sigma_m"):
         v = getattr(decision, field_name)
         if v is not None and np.shape(v) != (n,):
             raise FgoError(f"gate {gate_name!r} returned {field_name} of shape {np.shape(v)}, expected ({n},)")
+    # the two fields the run applies to the factors: a number that reaches the smoother must be finite
+    # (NaN means "none"), a std must not be negative
+    if decision.bias_m is not None and np.any(np.isinf(np.asarray(decision.bias_m, dtype=np.float64))):
+        raise FgoError(f"gate {gate_name!r} returned an infinite bias_m")
+    if decision.extra_sigma_m is not None:
+        extra = np.asarray(decision.extra_sigma_m, dtype=np.float64)
+        if np.any(np.isinf(extra) | (extra < 0)):
+            raise FgoError(f"gate {gate_name!r} returned extra_sigma_m that is negative or infinite")
     return decision

@@ -118,8 +118,12 @@ class SvmClassifier(_Classical):
         self.seed = seed
 
     def fit(self, X: NDArray, y: NDArray, *, groups: NDArray | None = None, error_m: NDArray | None = None,
-            progress: Callable[[int, int, dict], None] | None = None, **_: object) -> "SvmClassifier":
-        """Train on labelled rows of ``X`` (n, T, 5) / ``y`` (n,) (rows with y < 0 are ignored)."""
+            sample_weight: NDArray | None = None, progress: Callable[[int, int, dict], None] | None = None,
+            **_: object) -> "SvmClassifier":
+        """Train on labelled rows of ``X`` (n, T, 5) / ``y`` (n,) (rows with y < 0 are ignored).
+
+        ``sample_weight`` (n,) ≥ 0: per-row weight of the SVM's penalty and of the Platt fit
+        (checked by :func:`gate.train.row_weights`)."""
         from sklearn.linear_model import LogisticRegression
         from sklearn.svm import SVC
 
@@ -146,7 +150,8 @@ class SvmClassifier(_Classical):
         if n_fit < lab.size:
             logger.warning("svm: kernel SVM training is O(n^2): subsampled %d of %d labelled rows", n_fit, lab.size)
         svc = SVC(C=float(self.C), kernel="rbf", gamma=self.gamma, random_state=int(self.seed))
-        svc.fit(Z, y[fit_rows].astype(np.int64))
+        w = None if sample_weight is None else np.asarray(sample_weight, np.float64)
+        svc.fit(Z, y[fit_rows].astype(np.int64), sample_weight=None if w is None else w[fit_rows])
         if list(svc.classes_) != [0, 1]:
             raise InputError(f"SVM classes must be 0/1, got {svc.classes_}")
         self.support_vectors_ = svc.support_vectors_.astype(np.float32)
@@ -154,7 +159,8 @@ class SvmClassifier(_Classical):
         self.intercept_ = float(svc.intercept_[0])
         self.gamma_ = float(svc._gamma)
         f_cal = self.decision_function(np.asarray(X)[cal_rows])
-        lr = LogisticRegression(C=1e6).fit(f_cal[:, None], y[cal_rows].astype(np.int64))
+        lr = LogisticRegression(C=1e6).fit(f_cal[:, None], y[cal_rows].astype(np.int64),
+                                           sample_weight=None if w is None else w[cal_rows])
         self.platt_a_ = float(lr.coef_[0, 0])
         self.platt_b_ = float(lr.intercept_[0])
         self.fit_info_ = {"n_train_rows": int(n_fit), "n_labelled_rows": int(lab.size),
@@ -216,8 +222,10 @@ class XgbClassifier(_Classical):
         self.seed = seed
 
     def fit(self, X: NDArray, y: NDArray, *, groups: NDArray | None = None, error_m: NDArray | None = None,
-            progress: Callable[[int, int, dict], None] | None = None, **_: object) -> "XgbClassifier":
-        """Train on labelled rows of ``X`` (n, T, 5) / ``y`` (n,) (rows with y < 0 are ignored)."""
+            sample_weight: NDArray | None = None, progress: Callable[[int, int, dict], None] | None = None,
+            **_: object) -> "XgbClassifier":
+        """Train on labelled rows of ``X`` (n, T, 5) / ``y`` (n,) (rows with y < 0 are ignored);
+        ``sample_weight`` (n,) ≥ 0: per-row weight in the boosting loss."""
         import xgboost as xgb
 
         y = np.asarray(y)
@@ -228,7 +236,9 @@ class XgbClassifier(_Classical):
         clf = xgb.XGBClassifier(n_estimators=int(self.n_estimators), learning_rate=float(self.learning_rate),
                                 max_depth=int(self.max_depth), n_jobs=int(self.n_jobs), random_state=int(self.seed),
                                 tree_method="hist")
-        clf.fit(_flatten(self.scaler_, np.asarray(X)[lab]), y[lab].astype(np.int64))
+        w = None if sample_weight is None else np.asarray(sample_weight, np.float64)
+        clf.fit(_flatten(self.scaler_, np.asarray(X)[lab]), y[lab].astype(np.int64),
+                sample_weight=None if w is None else w[lab])
         self.booster_ = clf.get_booster()
         self.booster_.set_param({"nthread": int(self.n_jobs)})
         self.fit_info_ = {"n_train_rows": int(lab.size)}

@@ -38,6 +38,13 @@ examples:
   fgo-train --model xgboost du_1*.mcap -o xgb.npz
   fgo-train --model svm --balanced du_1*.mcap -o svm_star.npz
 
+  # real drives labelled by fgo-label mixed in, each of their observations weighing twice a simulated one
+  fgo-label berlin.mcap -o berlin_labelled.mcap
+  fgo-train --model xgboost du_1*.mcap berlin_labelled.mcap --source-weight reference-residual=2 -o xgb_real.npz
+
+  # fine-tune the shipped network on them (its weights and feature scaler as the start)
+  fgo-train --model attn_lstm --init attn_lstm du_101.mcap hk_labelled.mcap --epochs 8 --lr 5e-4 -o attn_hk.npz
+
   # then run it as a gate
   fgo-run --gate attn_lstm --model my_attn_lstm.npz drive.mcap
 """
@@ -80,6 +87,15 @@ def build_train_parser() -> argparse.ArgumentParser:
     p.add_argument("--val", type=Path, nargs="+", action="extend", default=[], metavar="VAL.mcap",
                    help="validation log(s) (default: time blocks cut from the training logs)")
     p.add_argument("-o", "--out", type=Path, required=True, metavar="MODEL.npz", help="model file to write")
+    g = p.add_argument_group("mixing and fine-tuning")
+    g.add_argument("--source-weight", action="append", default=[], metavar="SOURCE=W",
+                   help="weight of every observation whose log's labels come from SOURCE (simulator-raytrace, "
+                        "receiver-tracking, reference-residual; as recorded in /labels/nlos; repeatable; default 1)")
+    g.add_argument("--init", metavar="NAME|PATH",
+                   help="networks: start from this model's weights (a shipped model's name or a file) and keep its "
+                        "feature scaler and architecture")
+    g.add_argument("--refit-scaler", action="store_true",
+                   help="with --init: normalise the features by the new training data instead of the model's scaler")
     g = p.add_argument_group("features")
     g.add_argument("--steps", type=int_in(1, 600), default=5, metavar="T", help="window length in steps (default %(default)s)")
     g.add_argument("--step-s", type=float_in(0.01, 600.0), default=1.0, metavar="S", help="step spacing, s (default %(default)s)")
@@ -153,6 +169,18 @@ def _net_params(args: argparse.Namespace) -> dict:
 
 
 def _params(args: argparse.Namespace) -> dict:
+    if args.init is not None:
+        if args.model not in ("attn_lstm", "lstm"):
+            raise InputError(f"--init fine-tunes a network (attn_lstm, lstm); train {args.model} afresh on the "
+                             f"mixed logs")
+        arch = [o for o, v in (("--hidden", args.hidden), ("--heads", args.heads)) if v is not None]
+        arch += [o for o, v in (("--no-attention", args.no_attention), ("--no-bilstm", args.no_bilstm)) if v]
+        arch += [o for o, v in (("--steps", args.steps != 5), ("--step-s", args.step_s != 1.0),
+                                ("--elevation-mask", args.elevation_mask != 10.0)) if v]
+        if arch:
+            raise InputError(f"{', '.join(arch)}: the architecture and feature window come from the --init model")
+    elif args.refit_scaler:
+        raise InputError("--refit-scaler applies with --init only")
     if args.model in ("attn_lstm", "lstm"):
         if args.model == "lstm" and (args.no_attention or args.no_bilstm or args.heads is not None):
             raise InputError("--no-attention, --no-bilstm and --heads apply to attn_lstm only")
@@ -182,12 +210,18 @@ def _train(args: argparse.Namespace) -> None:
     import torch
 
     from gate.features import load_feature_sets
-    from gate.learned import save_model
-    from gate.train import plot_loss_curves, train_model
+    from gate.learned import load_model, save_model
+    from gate.train import label_source_of, parse_source_weights, plot_loss_curves, row_weights, train_model
 
     torch.set_num_threads(max(1, args.threads))
     params = _params(args)
+    if args.init is not None:
+        params = {k: v for k, v in params.items() if k not in ("attention", "bilstm")}  # the model's own
+    source_weights = parse_source_weights(args.source_weight)
+    init = load_model(args.init) if args.init is not None else None
     cfg = _feature_config(args)
+    if init is not None:  # the model's window (and elevation mask unless given)
+        cfg = init.features
     _check_inputs(args.train + args.val)
     out = args.out if args.out.suffix == ".npz" else args.out.with_name(args.out.name + ".npz")
     png = out.with_name(out.stem + "_loss.png")
@@ -201,6 +235,8 @@ def _train(args: argparse.Namespace) -> None:
     cache = dict(cache_dir=args.cache_dir, use_cache=not args.no_cache, require_labels=True)
     train = load_feature_sets(args.train, cfg, **cache)
     val = load_feature_sets(args.val, cfg, **cache) if args.val else None
+    log_sources = [label_source_of(p) for p in args.train]
+    weight = row_weights(train, log_sources, source_weights)
     t_feat = time.perf_counter() - t0
     n_ep = int(params.get("epochs", 30)) if args.model in ("attn_lstm", "lstm") else 1
     with _progress_bar(n_ep, f"fgo-train {args.model}", args.no_progress) as bar:
@@ -208,7 +244,12 @@ def _train(args: argparse.Namespace) -> None:
             bar.set_postfix({k: f"{v:.4g}" for k, v in stats.items()})
             bar.update(done - bar.n)
         model, report = train_model(args.model, train, val, params=params, val_fraction=args.val_fraction,
-                                    val_block_s=args.val_block_s, seed=args.seed, progress=progress)
+                                    val_block_s=args.val_block_s, seed=args.seed, sample_weight=weight, init=init,
+                                    refit_scaler=args.refit_scaler, progress=progress)
+    model.meta["training"].update(
+        label_sources={Path(p).name: s.value or "unknown" for p, s in zip(args.train, log_sources)},
+        source_weights={s.value: w for s, w in source_weights.items()},
+        init=None if init is None else {"model": str(args.init), **model.meta["training"].get("init", {})})
     with outs.writing():
         save_model(model, outs.path(out), force=args.force)
         if report.history.get("train_loss"):

@@ -16,6 +16,12 @@ Each model is an :class:`~gate.base.ObservationGate`: it excludes an observation
 p(NLOS) > ``threshold``, reports ``p_nlos``, and for the networks ``sigma_m`` = |predicted
 pseudorange error| floored at ``min_sigma_m`` (used by ``--weighting predicted``).
 ``window_s`` is the model's feature window.
+
+The networks' predicted error can also act on the observations they keep (gate options, so
+``fgo-compare`` can put them side by side with exclusion and the robust kernels):
+``deweight=K`` adds K·|predicted error| in quadrature to each kept observation's sigma
+(``GateDecision.extra_sigma_m``), ``correct_bias=true`` subtracts the predicted error from
+its pseudorange (``GateDecision.bias_m``). ``threshold=1`` turns exclusion off.
 """
 
 from __future__ import annotations
@@ -49,6 +55,7 @@ __all__ = [
     "NlosModel",
     "make_estimator",
     "resolve_model_path",
+    "shipped_model_names",
     "save_model",
     "load_model",
     "library_versions",
@@ -136,13 +143,20 @@ class NlosModel:
 
 # --------------------------------------------------------------------------- files
 
+def shipped_model_names() -> tuple[str, ...]:
+    """Names of the models in ``gate/models``: the sim-only defaults (:data:`MODEL_KINDS`) and
+    the real-trained ones (``<kind>_sim_hk``, ... see ``examples/train_real_models.py``)."""
+    return tuple(sorted(p.stem for p in SHIPPED_MODEL_DIR.glob("*.npz")))
+
+
 def resolve_model_path(name_or_path: str | Path) -> Path:
     """A shipped model's name -> its file in ``gate/models``; otherwise the path itself.
 
     Raises :class:`InputError` when the file does not exist.
     """
     text = str(name_or_path)
-    if text in MODEL_KINDS and not Path(text).exists():
+    named = "/" not in text and Path(text).suffix == "" and not Path(text).exists()
+    if named and (text in MODEL_KINDS or (SHIPPED_MODEL_DIR / f"{text}.npz").is_file()):
         path = SHIPPED_MODEL_DIR / f"{text}.npz"
         if not path.is_file():
             raise InputError(f"shipped model {text!r} is missing ({path}); "
@@ -150,7 +164,7 @@ def resolve_model_path(name_or_path: str | Path) -> Path:
         return path
     path = Path(text)
     if not path.is_file():
-        hint = f"; shipped models: {', '.join(MODEL_KINDS)}" if path.suffix == "" else ""
+        hint = f"; shipped models: {', '.join(shipped_model_names())}" if path.suffix == "" else ""
         raise InputError(f"{path}: no such model file{hint}")
     return path
 
@@ -390,6 +404,10 @@ class LearnedGate:
         this gate's kind). The file must hold a model of this gate's kind.
     threshold : exclusion threshold on p(NLOS).
     min_sigma_m : floor of the predicted error magnitude reported as ``sigma_m``.
+    deweight : K ≥ 0; with K > 0 (networks only) each observation's sigma grows by K·|predicted
+        error| in quadrature (``extra_sigma_m``).
+    correct_bias : (networks only) report the predicted error as ``bias_m``: the run subtracts it
+        from the pseudorange.
     threads : CPU threads of the per-epoch inference (torch's intra-op threads for the
         networks, XGBoost's ``nthread``). One epoch is ~20 sequences: splitting that work
         across threads costs more in synchronisation than it saves (XGBoost: 0.3 ms with
@@ -407,21 +425,30 @@ class LearnedGate:
         "threshold": ("float", 0.0, 1.0, False, False),
         "min_sigma_m": ("float", 0.0, None, True, False),
         "threads": ("int", 1, 256, False, False),
+        "deweight": ("float", 0.0, None, False, False),
+        "correct_bias": ("bool",),
         "model": ("str",),
     }
 
     def __init__(self, *, model: str | Path | None = None, threshold: float = 0.5, min_sigma_m: float = 0.5,
-                 threads: int = 1):
+                 deweight: float = 0.0, correct_bias: bool = False, threads: int = 1):
         self.model = model
         self.threshold = threshold
         self.min_sigma_m = min_sigma_m
+        self.deweight = deweight
+        self.correct_bias = correct_bias
         self.threads = threads
         if not 0.0 <= float(threshold) <= 1.0:
             raise FgoError(f"{self.kind}: threshold must be in [0, 1], got {threshold}")
+        if not float(deweight) >= 0.0:
+            raise FgoError(f"{self.kind}: deweight must be >= 0, got {deweight}")
         self.model_ = load_model(self.kind if model is None else model)
         if self.model_.kind != self.kind:
             raise FgoError(f"{model}: holds a model of kind {self.model_.kind!r}, not {self.kind!r} "
                            f"(use --gate {self.model_.kind})")
+        if (float(deweight) > 0 or correct_bias) and not self.model_.predicts_error:
+            raise FgoError(f"{self.kind}: deweight and correct_bias need a model that predicts the pseudorange "
+                           f"error (attn_lstm, lstm)")
         self.window_s = self.model_.features.window_s
         self._features = EpochFeatureBuilder(self.model_.features)
         if self.kind in ("attn_lstm", "lstm"):
@@ -435,14 +462,17 @@ class LearnedGate:
     def decide(self, epoch: GateEpoch, window: Sequence[GateEpoch], predicted: PredictedState) -> GateDecision:
         n = len(epoch)
         if n == 0:
-            empty = np.zeros(0)
-            return GateDecision(keep=np.zeros(0, dtype=bool), p_nlos=empty,
-                                sigma_m=empty.copy() if self.model_.predicts_error else None)
-        X, _ = self._features(epoch, window)
-        p, err = self.model_.predict_epoch(X)
+            err = np.zeros(0) if self.model_.predicts_error else None
+            p = np.zeros(0)
+        else:
+            X, _ = self._features(epoch, window)
+            p, err = self.model_.predict_epoch(X)
         keep = ~(p > float(self.threshold))
-        sigma = None if err is None else np.maximum(np.abs(err), float(self.min_sigma_m))
-        return GateDecision(keep=keep, p_nlos=p, sigma_m=sigma)
+        if err is None:
+            return GateDecision(keep=keep, p_nlos=p)
+        extra = float(self.deweight) * np.abs(err) if float(self.deweight) > 0 else None
+        return GateDecision(keep=keep, p_nlos=p, sigma_m=np.maximum(np.abs(err), float(self.min_sigma_m)),
+                            bias_m=err.copy() if self.correct_bias else None, extra_sigma_m=extra)
 
 
 @register_gate("attn_lstm")

@@ -360,7 +360,8 @@ class NetEstimator:
     # -- fitting -------------------------------------------------------------------------
     def fit(self, X: NDArray, y: NDArray, *, groups: NDArray, error_m: NDArray | None = None,
             X_val: NDArray | None = None, y_val: NDArray | None = None, groups_val: NDArray | None = None,
-            error_val_m: NDArray | None = None,
+            error_val_m: NDArray | None = None, sample_weight: NDArray | None = None,
+            init: "NetEstimator | None" = None, refit_scaler: bool = False,
             progress: Callable[[int, int, dict], None] | None = None) -> "NetEstimator":
         """Train on sequences ``X`` (n, T, 5) in physical units with labels ``y`` (n,) (1 NLOS,
         0 LOS, −1 unknown: no classification loss) and epoch ids ``groups`` (n,).
@@ -369,6 +370,12 @@ class NetEstimator:
         validation set the weights of the epoch with the lowest validation loss are kept;
         ``history_`` holds the loss curves. ``progress(epoch, epochs, stats)`` is called
         after every epoch.
+
+        ``sample_weight`` (n,) ≥ 0 weighs each observation in both losses (a weighted mean
+        per batch; None: the plain mean). ``init``: a fitted estimator of the same network
+        whose weights training starts from (fine-tuning); its feature scaler is kept unless
+        ``refit_scaler`` (then the inputs are normalised by this data's statistics, which the
+        learned weights did not see). The validation loss is unweighted.
         """
         X = np.asarray(X)
         if X.ndim != 3 or X.shape[2] != N_FEATURES:
@@ -376,12 +383,21 @@ class NetEstimator:
         torch.set_num_threads(int(self.n_threads))
         torch.manual_seed(int(self.seed))
         rng = np.random.default_rng(int(self.seed))
-        self.scaler_ = FeatureScaler.fit(X)
+        self.scaler_ = FeatureScaler.fit(X) if init is None or refit_scaler else init.scaler_
         self.n_steps_ = int(X.shape[1])
         self.net_ = self._build()
+        if init is not None:
+            if int(init.n_steps_) != self.n_steps_:
+                raise InputError(f"the initial {init.kind} model reads windows of {init.n_steps_} steps, "
+                                 f"the training features have {self.n_steps_}")
+            try:
+                self.net_.load_state_dict(init.net_.state_dict())
+            except RuntimeError as err:
+                raise InputError(f"the initial model's weights do not fit this {self.kind} network: "
+                                 f"{str(err).splitlines()[0]}") from None
         # new weights: any earlier inference graph or compiled path is stale
         self.onnx_epoch_, self._ort, self._epoch_fn = None, None, None
-        train = _Packed.build(self.scaler_(X), y, groups, error_m, self.error_scale_m)
+        train = _Packed.build(self.scaler_(X), y, groups, error_m, self.error_scale_m, sample_weight)
         val = None
         if X_val is not None and len(X_val):
             val = _Packed.build(self.scaler_(X_val), y_val, groups_val, error_val_m, self.error_scale_m)
@@ -445,9 +461,13 @@ class NetEstimator:
         logit, err = self.net_(b.x, b.g, b.s, b.n_groups, b.n_slots)
         p = torch.sigmoid(logit)
         lab = b.y >= 0
-        l_cls = ((p[lab] - b.y[lab]) ** 2).mean() if bool(lab.any()) else p.sum() * 0.0
         has_e = torch.isfinite(b.e)
-        l_err = (err[has_e] - b.e[has_e]).abs().mean() if bool(has_e.any()) else err.sum() * 0.0
+        if b.w is None:
+            l_cls = ((p[lab] - b.y[lab]) ** 2).mean() if bool(lab.any()) else p.sum() * 0.0
+            l_err = (err[has_e] - b.e[has_e]).abs().mean() if bool(has_e.any()) else err.sum() * 0.0
+        else:
+            l_cls = _weighted_mean((p[lab] - b.y[lab]) ** 2, b.w[lab], p)
+            l_err = _weighted_mean((err[has_e] - b.e[has_e]).abs(), b.w[has_e], err)
         loss = l_cls + float(self.error_weight) * l_err
         return loss, float(l_cls.detach()), float(l_err.detach())
 
@@ -720,31 +740,44 @@ class LstmClassifier(NetEstimator):
 
 # --------------------------------------------------------------------------- batching
 
-class _Batch:
-    __slots__ = ("x", "g", "s", "y", "e", "n_groups", "n_slots")
+def _weighted_mean(v: torch.Tensor, w: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """mean(w·v) with weights of mean 1 over the training rows (:meth:`_Packed.build`): an
+    observation of weight 2 counts twice across batches, not only within its own batch; a zero
+    that keeps the graph when the batch has no such rows."""
+    return (w * v).mean() if v.numel() else like.sum() * 0.0
 
-    def __init__(self, x, g, s, y, e, n_groups, n_slots):
-        self.x, self.g, self.s, self.y, self.e, self.n_groups, self.n_slots = x, g, s, y, e, n_groups, n_slots
+
+class _Batch:
+    __slots__ = ("x", "g", "s", "y", "e", "w", "n_groups", "n_slots")
+
+    def __init__(self, x, g, s, y, e, w, n_groups, n_slots):
+        self.x, self.g, self.s, self.y, self.e, self.w = x, g, s, y, e, w
+        self.n_groups, self.n_slots = n_groups, n_slots
 
 
 class _Packed:
     """Training rows sorted by epoch, so a batch of epochs is a few contiguous slices."""
 
-    def __init__(self, x, y, e, g, s, starts, counts):
-        self.x, self.y, self.e, self.g, self.s = x, y, e, g, s
+    def __init__(self, x, y, e, w, g, s, starts, counts):
+        self.x, self.y, self.e, self.w, self.g, self.s = x, y, e, w, g, s
         self.starts, self.counts = starts, counts
         self.n_groups = int(starts.size)
 
     @staticmethod
-    def build(Z: NDArray, y: NDArray, groups: NDArray, error_m: NDArray | None, scale_m: float) -> "_Packed":
+    def build(Z: NDArray, y: NDArray, groups: NDArray, error_m: NDArray | None, scale_m: float,
+              weight: NDArray | None = None) -> "_Packed":
         g, s, _, _ = pack_groups(np.asarray(groups))
         order = np.lexsort((s, g))
         counts = np.bincount(g, minlength=int(g.max()) + 1 if g.size else 0)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
         e = np.full(len(y), np.nan) if error_m is None else np.asarray(error_m, np.float64) / scale_m
+        w = None
+        if weight is not None:  # finite, >= 0, not all zero (gate.train.row_weights)
+            weight = np.asarray(weight, np.float64)
+            w = torch.from_numpy((weight / weight.mean()).astype(np.float32)[order])
         return _Packed(torch.from_numpy(np.ascontiguousarray(Z[order])),
                        torch.from_numpy(np.asarray(y, np.float32)[order]),
-                       torch.from_numpy(e[order].astype(np.float32)),
+                       torch.from_numpy(e[order].astype(np.float32)), w,
                        g[order], s[order], starts, counts)
 
     def batch(self, groups: NDArray) -> _Batch:
@@ -754,4 +787,5 @@ class _Packed:
         rows_t = torch.from_numpy(rows)
         g_local = np.repeat(np.arange(groups.size), counts)
         return _Batch(self.x[rows_t], torch.from_numpy(g_local), torch.from_numpy(self.s[rows]), self.y[rows_t],
-                      self.e[rows_t], int(groups.size), int(counts.max()) if counts.size else 0)
+                      self.e[rows_t], None if self.w is None else self.w[rows_t], int(groups.size),
+                      int(counts.max()) if counts.size else 0)
