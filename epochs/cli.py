@@ -10,8 +10,8 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
-from plumbing.cli_support import install_signal_handlers, parse_triplet, run_cli
-from plumbing.cli_types import FgoArgumentParser, UsageError, finite_triplet, float_in, positive_float
+from plumbing.cli_support import cli_main, parse_triplet
+from plumbing.cli_types import FgoArgumentParser, finite_triplet, float_in, positive_float
 from plumbing.errors import InputError
 
 __all__ = ["build_parser", "main"]
@@ -107,12 +107,7 @@ def _run(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-label``; returns the exit code (1 on bad input, one error line)."""
-    install_signal_handlers("fgo-label")  # first: a Ctrl-C while the rest loads is one line too
-    try:
-        args = build_parser().parse_args(argv)
-    except UsageError:  # a bad option: its one error line is printed
-        return 1
-    return run_cli("fgo-label", lambda: _run(args), debug=args.debug, verbose=args.verbose)
+    return cli_main("fgo-label", build_parser, _run, argv)
 
 
 if __name__ == "__main__":

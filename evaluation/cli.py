@@ -13,9 +13,9 @@ import time
 from argparse import Namespace
 from pathlib import Path
 
-from plumbing.cli_support import install_signal_handlers, parse_value, run_cli
+from plumbing.cli_support import cli_main, parse_value
 from gate.params import check_gate_params
-from plumbing.cli_types import FgoArgumentParser, UsageError, int_in
+from plumbing.cli_types import FgoArgumentParser, int_in
 from plumbing.errors import InputError
 
 __all__ = ["compare_main", "report_main", "build_compare_parser", "build_report_parser", "compare_config"]
@@ -230,22 +230,12 @@ def _report(args: Namespace, argv: list[str] | None) -> None:
 
 def compare_main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-compare``."""
-    install_signal_handlers("fgo-compare")  # first: a Ctrl-C during the imports below is one line too
-    try:
-        args = build_compare_parser().parse_args(argv)
-    except UsageError:  # a bad option: its one error line is printed
-        return 1
-    return run_cli("fgo-compare", lambda: _compare(args), debug=args.debug, verbose=args.verbose)
+    return cli_main("fgo-compare", build_compare_parser, _compare, argv)
 
 
 def report_main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-report``."""
-    install_signal_handlers("fgo-report")  # first: a Ctrl-C during the imports below is one line too
-    try:
-        args = build_report_parser().parse_args(argv)
-    except UsageError:  # a bad option: its one error line is printed
-        return 1
-    return run_cli("fgo-report", lambda: _report(args, argv), debug=args.debug, verbose=args.verbose)
+    return cli_main("fgo-report", build_report_parser, lambda args: _report(args, argv), argv)
 
 
 if __name__ == "__main__":

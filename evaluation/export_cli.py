@@ -6,8 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from plumbing.cli_support import install_signal_handlers, run_cli
-from plumbing.cli_types import FgoArgumentParser, UsageError
+from plumbing.cli_support import cli_main
+from plumbing.cli_types import FgoArgumentParser
 
 __all__ = ["main", "build_parser"]
 
@@ -59,33 +59,29 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    install_signal_handlers("fgo-export")  # first: a Ctrl-C during the imports below is one line too
-    try:
-        args = build_parser().parse_args(argv)
-    except UsageError:  # a bad option: its one error line is printed
-        return 1
+    """Entry point of ``fgo-export``."""
+    return cli_main("fgo-export", build_parser, _export, argv)
 
-    def work() -> None:
-        from evaluation.export import parse_formats, read_trajectory, write_export
-        from plumbing.products import OutputSet
 
-        formats = parse_formats(args.format)
-        # The input first: a typo in its path is the likelier mistake, and nothing is created.
-        track = read_trajectory(args.run)
-        out_dir = args.out if args.out is not None else track.source.parent
-        names = {f: f"{track.source.stem}.{f.value}" for f in formats}
-        outs = OutputSet(force=args.force)
-        outs.folder(out_dir, list(names.values()))
-        run_name = track.source.parent.name or track.source.stem
-        with outs.writing():
-            write_export(track, {f: outs.path(out_dir / n) for f, n in names.items()}, name=run_name,
-                         kml_points=args.kml_points)
-        skipped = track.n_rows - len(track)
-        print(f"wrote {', '.join(str(out_dir / names[f]) for f in formats)} "
-              f"({len(track)} epochs; {skipped} of {track.n_rows} rows without a position or repeated, left out)",
-              file=sys.stderr)
+def _export(args: argparse.Namespace) -> None:
+    from evaluation.export import parse_formats, read_trajectory, write_export
+    from plumbing.products import OutputSet
 
-    return run_cli("fgo-export", work, debug=args.debug, verbose=args.verbose)
+    formats = parse_formats(args.format)
+    # The input first: a typo in its path is the likelier mistake, and nothing is created.
+    track = read_trajectory(args.run)
+    out_dir = args.out if args.out is not None else track.source.parent
+    names = {f: f"{track.source.stem}.{f.value}" for f in formats}
+    outs = OutputSet(force=args.force)
+    outs.folder(out_dir, list(names.values()))
+    run_name = track.source.parent.name or track.source.stem
+    with outs.writing():
+        write_export(track, {f: outs.path(out_dir / n) for f, n in names.items()}, name=run_name,
+                     kml_points=args.kml_points)
+    skipped = track.n_rows - len(track)
+    print(f"wrote {', '.join(str(out_dir / names[f]) for f in formats)} "
+          f"({len(track)} epochs; {skipped} of {track.n_rows} rows without a position or repeated, left out)",
+          file=sys.stderr)
 
 
 if __name__ == "__main__":  # python -m evaluation.export_cli

@@ -17,8 +17,8 @@ from pathlib import Path
 
 from fgo.cli import add_smoother_options, smoother_config
 from gate.params import check_gate_params
-from plumbing.cli_support import install_signal_handlers, parse_value, run_cli
-from plumbing.cli_types import FgoArgumentParser, UsageError
+from plumbing.cli_support import cli_main, parse_value
+from plumbing.cli_types import FgoArgumentParser
 from plumbing.errors import InputError
 
 __all__ = ["main", "build_parser", "RunConfig", "run_pipeline"]
@@ -200,13 +200,7 @@ def run_pipeline(cfg: RunConfig) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-run`` (console script ``fgo-run = "plumbing.cli_support:fgo_run"``, which calls this)."""
-    install_signal_handlers("fgo-run")  # first: a Ctrl-C during the imports below is one line too
-    try:
-        args = build_parser().parse_args(argv)
-    except UsageError:  # a bad option: its one error line is printed
-        return 1
-    return run_cli("fgo-run", lambda: run_pipeline(RunConfig.from_args(args)), debug=args.debug,
-                   verbose=args.verbose)
+    return cli_main("fgo-run", build_parser, lambda args: run_pipeline(RunConfig.from_args(args)), argv)
 
 
 if __name__ == "__main__":

@@ -40,8 +40,6 @@ import importlib.util
 import logging
 import os
 import sys
-from dataclasses import dataclass
-from enum import Enum
 from typing import Callable, Protocol, Sequence, runtime_checkable
 
 import numpy as np

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plumbing.cli_support import install_signal_handlers, run_cli
-from plumbing.cli_types import FgoArgumentParser, UsageError, float_in, int_in, positive_float, probability
+from plumbing.cli_support import cli_main
+from plumbing.cli_types import FgoArgumentParser, float_in, int_in, positive_float
 from plumbing.errors import InputError
 
 __all__ = ["train_main", "eval_main", "build_train_parser", "build_eval_parser"]
@@ -310,19 +310,9 @@ def _eval(args: argparse.Namespace) -> None:
 
 def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-train``."""
-    install_signal_handlers("fgo-train")  # first: a Ctrl-C during the imports below is one line too
-    try:
-        args = build_train_parser().parse_args(argv)
-    except UsageError:  # a bad option: its one error line is printed
-        return 1
-    return run_cli("fgo-train", lambda: _train(args), debug=args.debug, verbose=args.verbose)
+    return cli_main("fgo-train", build_train_parser, _train, argv)
 
 
 def eval_main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-eval``."""
-    install_signal_handlers("fgo-eval")  # first: a Ctrl-C during the imports below is one line too
-    try:
-        args = build_eval_parser().parse_args(argv)
-    except UsageError:  # a bad option: its one error line is printed
-        return 1
-    return run_cli("fgo-eval", lambda: _eval(args), debug=args.debug, verbose=args.verbose)
+    return cli_main("fgo-eval", build_eval_parser, _eval, argv)

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plumbing.cli_support import install_signal_handlers, parse_triplet, run_cli
-from plumbing.cli_types import FgoArgumentParser, UsageError, finite_float, finite_triplet, float_in
+from plumbing.cli_support import cli_main, parse_triplet
+from plumbing.cli_types import FgoArgumentParser, finite_float, finite_triplet, float_in
 from plumbing.errors import InputError
 from gnss_io.readers.imu import ImuCsvFormat
 from gnss_io.readers.truth import TRUTH_FORMATS, TruthFormat, parse_truth_columns
@@ -229,49 +229,45 @@ def _side_inputs(args: argparse.Namespace):
 
 
 def convert_main(argv: list[str] | None = None) -> int:
-    install_signal_handlers("fgo-convert")  # first: a Ctrl-C during the imports below is one line too
-    try:
-        args = build_convert_parser().parse_args(argv)
-    except UsageError:  # a bad option: its one error line is printed
-        return 1
+    """Entry point of ``fgo-convert``."""
+    return cli_main("fgo-convert", build_convert_parser, _convert, argv)
 
-    def work() -> None:
-        from rich.console import Console
 
-        from gnss_io import convert
-        from gnss_io.log import check_output_path, write_log
+def _convert(args: argparse.Namespace) -> None:
+    from rich.console import Console
 
-        check_output_path(args.out, force=args.force)
-        side = _side_inputs(args)
-        console = Console(stderr=True, soft_wrap=True)  # a line stays one line in a pipe or a log file
-        t0 = time.perf_counter()
-        with console.status(f"reading {args.format} input..."):
-            if args.format == "rinex":
-                log = convert.from_rinex(args.obs, args.nav, side, accept_truncated=args.accept_truncated)
-            elif args.format == "ubx":
-                log = convert.from_ubx(args.ubx, args.nav, side, accept_truncated=args.accept_truncated)
-            elif args.format == "rosbag":
-                log = convert.from_rosbag(args.bag, args.nav, side, topics=_topic_overrides(args.topic),
+    from gnss_io import convert
+    from gnss_io.log import check_output_path, write_log
+
+    check_output_path(args.out, force=args.force)
+    side = _side_inputs(args)
+    console = Console(stderr=True, soft_wrap=True)  # a line stays one line in a pipe or a log file
+    t0 = time.perf_counter()
+    with console.status(f"reading {args.format} input..."):
+        if args.format == "rinex":
+            log = convert.from_rinex(args.obs, args.nav, side, accept_truncated=args.accept_truncated)
+        elif args.format == "ubx":
+            log = convert.from_ubx(args.ubx, args.nav, side, accept_truncated=args.accept_truncated)
+        elif args.format == "rosbag":
+            log = convert.from_rosbag(args.bag, args.nav, side, topics=_topic_overrides(args.topic),
+                                      accept_truncated=args.accept_truncated)
+        elif args.format == "android":
+            log = convert.from_android(args.txt, args.nav, side, gsdc_satellites=args.gsdc_satellites,
+                                       accept_truncated=args.accept_truncated)
+        else:
+            log = convert.from_smartloc(args.table, args.nav, side,
                                           accept_truncated=args.accept_truncated)
-            elif args.format == "android":
-                log = convert.from_android(args.txt, args.nav, side, gsdc_satellites=args.gsdc_satellites,
-                                           accept_truncated=args.accept_truncated)
-            else:
-                log = convert.from_smartloc(args.table, args.nav, side,
-                                              accept_truncated=args.accept_truncated)
-        t_read = time.perf_counter() - t0
-        with console.status(f"writing {args.out} ({log.obs.n_epochs} epochs)..."):
-            write_log(args.out, log, force=args.force)
-        dt = time.perf_counter() - t0
-        parts = [f"{log.obs.n_epochs} epochs", f"{log.obs.n_obs} observations", f"{len(log.ephemerides)} ephemerides"]
-        for name in ("truth", "imu", "odometry", "labels", "precise_orbits", "precise_clocks"):
-            item = getattr(log, name)
-            if item is not None:
-                parts.append(f"{len(item)} {name.replace('_', ' ')}")
-        console.print(f"wrote {args.out}: {', '.join(parts)} in {dt:.2f} s "
-                      f"({log.obs.n_epochs / dt:.0f} epochs/s; reading {t_read:.2f} s)")
-
-    return run_cli("fgo-convert", work, debug=args.debug, verbose=args.verbose)
+    t_read = time.perf_counter() - t0
+    with console.status(f"writing {args.out} ({log.obs.n_epochs} epochs)..."):
+        write_log(args.out, log, force=args.force)
+    dt = time.perf_counter() - t0
+    parts = [f"{log.obs.n_epochs} epochs", f"{log.obs.n_obs} observations", f"{len(log.ephemerides)} ephemerides"]
+    for name in ("truth", "imu", "odometry", "labels", "precise_orbits", "precise_clocks"):
+        item = getattr(log, name)
+        if item is not None:
+            parts.append(f"{len(item)} {name.replace('_', ' ')}")
+    console.print(f"wrote {args.out}: {', '.join(parts)} in {dt:.2f} s "
+                  f"({log.obs.n_epochs / dt:.0f} epochs/s; reading {t_read:.2f} s)")
 
 
 # --------------------------------------------------------------------------- fgo-spp
@@ -307,65 +303,62 @@ def build_spp_parser() -> argparse.ArgumentParser:
 
 
 def spp_main(argv: list[str] | None = None) -> int:
-    install_signal_handlers("fgo-spp")  # first: a Ctrl-C during the imports below is one line too
-    try:
-        args = build_spp_parser().parse_args(argv)
-    except UsageError:  # a bad option: its one error line is printed
-        return 1
+    """Entry point of ``fgo-spp``."""
+    return cli_main("fgo-spp", build_spp_parser, _spp, argv)
 
-    def work() -> None:
-        from rich.console import Console
-        from rich.table import Table
 
-        from gnss_io.metrics import error_stats_m, horizontal_errors_m
-        from gnss_io.log import SATELLITE_TOPICS, read_log
-        from gnss_io.precise import describe_source, orbit_source
-        from gnss_io.trajectory_csv import write_trajectory_csv
-        from plumbing.products import OutputSet, write_columns_csv, write_json
-        from gnss_io.spp import SppConfig, solve_spp
-        from gnss_io.types import gps_week_tow
+def _spp(args: argparse.Namespace) -> None:
+    from rich.console import Console
+    from rich.table import Table
 
-        systems = tuple(args.systems.upper())
-        if not systems or set(systems) - set("GREJC"):
-            raise InputError(f"--systems: letters from GREJC expected, got {args.systems!r}")
-        # Checked now (nothing created), claimed and written as one set at the end (plumbing.products).
-        outs = OutputSet(force=args.force)
-        out = outs.folder(args.out, ["trajectory.csv", "residuals.csv", "summary.json"])
-        console = Console(stderr=True, soft_wrap=True)  # a line stays one line in a pipe or a log file
-        t0 = time.perf_counter()
-        log = read_log(args.log, topics=("obs", *SATELLITE_TOPICS, "truth"))
-        read_s = time.perf_counter() - t0
-        config = SppConfig(elevation_mask_deg=args.elevation_mask_deg, cn0_mask_dbhz=args.cn0_mask_dbhz,
-                           systems=systems, use_ionosphere=not args.no_iono)
-        t1 = time.perf_counter()
-        table = orbit_source(log, name=args.log)
-        sol = solve_spp(log.obs, table, log.iono, config)
-        solve_s = time.perf_counter() - t1
-        extra = {f"clk_{s}_m": sol.clk_m[:, j] for j, s in enumerate(sol.systems)}
-        extra.update({"n_used": sol.n_used, "pdop": sol.pdop, "vx_ecef_mps": sol.v_ecef_mps[:, 0],
-                      "vy_ecef_mps": sol.v_ecef_mps[:, 1], "vz_ecef_mps": sol.v_ecef_mps[:, 2]})
-        week, tow = gps_week_tow(log.obs.t_gps_s)
-        summary = {"log": str(args.log), "epochs": log.obs.n_epochs, "epochs_solved": int(sol.solved.sum()),
-                   "epochs_per_s": log.obs.n_epochs / solve_s if solve_s > 0 else float("inf"),
-                   "solve_s": solve_s, "read_s": read_s, "n_obs": log.obs.n_obs, "n_used": int(sol.used.sum()),
-                   "systems": list(sol.systems), "orbits": describe_source(table), "config": asdict(config)}
-        if log.truth is not None:
-            stats = error_stats_m(horizontal_errors_m(sol.t_gps_s, sol.p_ecef_m, log.truth))
-            summary.update(asdict(stats))
-        with outs.writing():
-            write_trajectory_csv(outs.path(out / "trajectory.csv"), sol.t_gps_s, sol.p_ecef_m, extra=extra)
-            write_columns_csv(outs.path(out / "residuals.csv"), {
-                "gps_week": week, "gps_tow_s": tow, "sat_id": log.obs.sat_id, "signal": log.obs.signal,
-                "el_deg": np.rad2deg(sol.el_rad), "az_deg": np.rad2deg(sol.az_rad), "cn0_dbhz": log.obs.cn0_dbhz,
-                "residual_m": sol.residual_m, "used": sol.used})
-            write_json(outs.path(out / "summary.json"), summary)
-        tab = Table(title=f"fgo-spp {args.log.name}")
-        for k in ("epochs", "epochs_solved", "epochs_per_s", "h_rmse_m", "h_p50_m", "h_p95_m", "h_max_m"):
-            if k in summary:
-                v = summary[k]
-                tab.add_row(k, f"{v:.2f}" if isinstance(v, float) else str(v))
-        console.print(tab)
-        console.print(f"satellite states: {summary['orbits']}")
-        console.print(f"wrote {out}/trajectory.csv, residuals.csv, summary.json")
+    from gnss_io.metrics import error_stats_m, horizontal_errors_m
+    from gnss_io.log import SATELLITE_TOPICS, read_log
+    from gnss_io.precise import describe_source, orbit_source
+    from gnss_io.trajectory_csv import write_trajectory_csv
+    from plumbing.products import OutputSet, write_columns_csv, write_json
+    from gnss_io.spp import SppConfig, solve_spp
+    from gnss_io.types import gps_week_tow
 
-    return run_cli("fgo-spp", work, debug=args.debug, verbose=args.verbose)
+    systems = tuple(args.systems.upper())
+    if not systems or set(systems) - set("GREJC"):
+        raise InputError(f"--systems: letters from GREJC expected, got {args.systems!r}")
+    # Checked now (nothing created), claimed and written as one set at the end (plumbing.products).
+    outs = OutputSet(force=args.force)
+    out = outs.folder(args.out, ["trajectory.csv", "residuals.csv", "summary.json"])
+    console = Console(stderr=True, soft_wrap=True)  # a line stays one line in a pipe or a log file
+    t0 = time.perf_counter()
+    log = read_log(args.log, topics=("obs", *SATELLITE_TOPICS, "truth"))
+    read_s = time.perf_counter() - t0
+    config = SppConfig(elevation_mask_deg=args.elevation_mask_deg, cn0_mask_dbhz=args.cn0_mask_dbhz,
+                       systems=systems, use_ionosphere=not args.no_iono)
+    t1 = time.perf_counter()
+    table = orbit_source(log, name=args.log)
+    sol = solve_spp(log.obs, table, log.iono, config)
+    solve_s = time.perf_counter() - t1
+    extra = {f"clk_{s}_m": sol.clk_m[:, j] for j, s in enumerate(sol.systems)}
+    extra.update({"n_used": sol.n_used, "pdop": sol.pdop, "vx_ecef_mps": sol.v_ecef_mps[:, 0],
+                  "vy_ecef_mps": sol.v_ecef_mps[:, 1], "vz_ecef_mps": sol.v_ecef_mps[:, 2]})
+    week, tow = gps_week_tow(log.obs.t_gps_s)
+    summary = {"log": str(args.log), "epochs": log.obs.n_epochs, "epochs_solved": int(sol.solved.sum()),
+               "epochs_per_s": log.obs.n_epochs / solve_s if solve_s > 0 else float("inf"),
+               "solve_s": solve_s, "read_s": read_s, "n_obs": log.obs.n_obs, "n_used": int(sol.used.sum()),
+               "systems": list(sol.systems), "orbits": describe_source(table), "config": asdict(config)}
+    if log.truth is not None:
+        stats = error_stats_m(horizontal_errors_m(sol.t_gps_s, sol.p_ecef_m, log.truth))
+        summary.update(asdict(stats))
+    with outs.writing():
+        write_trajectory_csv(outs.path(out / "trajectory.csv"), sol.t_gps_s, sol.p_ecef_m, extra=extra)
+        write_columns_csv(outs.path(out / "residuals.csv"), {
+            "gps_week": week, "gps_tow_s": tow, "sat_id": log.obs.sat_id, "signal": log.obs.signal,
+            "el_deg": np.rad2deg(sol.el_rad), "az_deg": np.rad2deg(sol.az_rad), "cn0_dbhz": log.obs.cn0_dbhz,
+            "residual_m": sol.residual_m, "used": sol.used})
+        write_json(outs.path(out / "summary.json"), summary)
+    tab = Table(title=f"fgo-spp {args.log.name}")
+    for k in ("epochs", "epochs_solved", "epochs_per_s", "h_rmse_m", "h_p50_m", "h_p95_m", "h_max_m"):
+        if k in summary:
+            v = summary[k]
+            tab.add_row(k, f"{v:.2f}" if isinstance(v, float) else str(v))
+    console.print(tab)
+    console.print(f"satellite states: {summary['orbits']}")
+    console.print(f"wrote {out}/trajectory.csv, residuals.csv, summary.json")
+

@@ -18,11 +18,11 @@ import os
 import signal
 import sys
 import threading
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 from plumbing.errors import FgoError, InputError, Interrupted
 
-__all__ = ["run_cli", "install_signal_handlers", "deferred_signals", "parse_triplet", "parse_value"]
+__all__ = ["cli_main", "run_cli", "install_signal_handlers", "deferred_signals", "parse_triplet", "parse_value"]
 
 
 _SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -180,6 +180,23 @@ def fgo_export() -> int:
 
 def fgo_label() -> int:
     return _launch("fgo-label", "epochs.cli", "main")
+
+
+def cli_main(prog: str, build_parser: Callable[[], Any], work: Callable[[Any], None],
+             argv: list[str] | None = None) -> int:
+    """The body of every ``fgo-*`` entry point: signal handlers first (a Ctrl-C while the
+    command's imports load is one line too), then the options (a bad one: its one error line,
+    exit 1), then ``work(args)`` through :func:`run_cli` (``--debug``/``--verbose`` from the
+    options). ``build_parser`` returns the command's ``argparse`` parser."""
+    install_signal_handlers(prog)
+    from plumbing.cli_types import UsageError
+
+    try:
+        args = build_parser().parse_args(argv)
+    except UsageError:  # a bad option: its one error line is printed
+        return 1
+    return run_cli(prog, lambda: work(args), debug=getattr(args, "debug", False),
+                   verbose=getattr(args, "verbose", False))
 
 
 def run_cli(prog: str, work: Callable[[], None], *, debug: bool = False, verbose: bool = False) -> int:

@@ -54,7 +54,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from numpy.typing import NDArray
 
 from plumbing.errors import InputError
 from gnss_io.readers.compression import read_bytes

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plumbing.cli_support import install_signal_handlers, parse_triplet, run_cli
-from plumbing.cli_types import FgoArgumentParser, UsageError, float_in, int_in
+from plumbing.cli_support import cli_main, parse_triplet
+from plumbing.cli_types import FgoArgumentParser, float_in, int_in
 from plumbing.errors import InputError
 from gnss_io.log import check_output_path, write_log
 from gnss_io.sim.constellation import SYSTEMS
@@ -154,12 +154,7 @@ def _run(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``fgo-sim``; returns the exit code (1 on bad input, one error line)."""
-    install_signal_handlers("fgo-sim")  # first: a Ctrl-C while the rest loads is one line too
-    try:
-        args = build_parser().parse_args(argv)
-    except UsageError:  # a bad option: its one error line is printed
-        return 1
-    return run_cli("fgo-sim", lambda: _run(args), debug=args.debug, verbose=args.verbose)
+    return cli_main("fgo-sim", build_parser, _run, argv)
 
 
 if __name__ == "__main__":

@@ -480,7 +480,7 @@ def _receive(g: _Geometry, *, cfg: SimConfig, sp: SignalParams, rngs, sat_ids, g
     n_cand = len(g.epoch)
 
     r = np.flatnonzero(received)
-    ep, sat, sysr = g.epoch[r], g.sat[r], system[r]
+    ep, sat = g.epoch[r], g.sat[r]
     blocked, wall = g.blocked[r], g.refl.wall[r]
     nlos = blocked  # a received blocked signal is the reflection
     cn0, lam_r, freq_r, chip_r = cn0[r], lam[r], freq[r], chip[r]
