@@ -95,6 +95,10 @@ class RunResult:
     ``restarts_diverged``: restarts from a fix after the smoother stayed far from every fix
     (``FgoConfig.divergence_restart_m``); ``clock_jumps``.
 
+    ``p_sd_enu_m`` (E, 3): standard deviation of the final antenna position, east/north/up
+    in the local frame of each epoch (m), from the smoother's marginal covariance; NaN where
+    none was computed (single-point rows, no smoother state), None when the run computed none.
+
     ``wall_s``: processing time (single-point solution + gating + smoothing, not reading or
     writing files); ``timings_s`` splits it (``spp_s``, ``gate_s``) and gives the process CPU
     time ``cpu_s`` (a fairer figure on a machine shared with other jobs). ``origin_ecef_m``: navigation-frame origin (NaN if never started).
@@ -132,6 +136,7 @@ class RunResult:
     skip_reason: NDArray[np.str_] | None = None
     restarts: int = 0
     restarts_diverged: int = 0
+    p_sd_enu_m: NDArray[np.float64] | None = None
 
     @property
     def n_epochs(self) -> int:
