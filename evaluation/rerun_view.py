@@ -1,19 +1,33 @@
-"""Rerun logging of one ``fgo-run``: trajectories (map and ENU), reference, sky plot, residuals, errors.
+"""Rerun recordings of runs: one code path for ``fgo-run --save`` (one run) and
+``fgo-compare --save`` (every gate side by side); a single run is the comparison of one run.
 
-Entity tree (timeline ``gps_time``, a duration since the log's first epoch):
+Timelines (every entity is logged on both):
 
-- ``map/fgo``, ``map/reference`` — GeoPoints of the current position, GeoLineStrings (static)
-  of the whole path;
-- ``enu/fgo``, ``enu/reference`` — the same in ENU metres at the run's navigation origin;
-- ``sky/satellites`` — per epoch, satellites at (x, y) = (90° − el)·(sin az, cos az) (north
-  up), green used, red excluded by the gate; ``sky/grid`` static elevation rings;
-- ``residuals/<sat>`` — post-fit pseudorange residual per satellite (m);
-- ``p_nlos/<sat>`` — the gate's p(NLOS) per satellite (learned gates and oracle; absent
-  where the gate gives none);
-- ``error/horizontal_m`` — horizontal error against the reference (m).
+- ``gps_time`` — a timestamp: the epoch's GPS time as nanoseconds after 1970-01-01 on the
+  GPS scale (the MCAP log time of :func:`gnss_io.log.log_time_ns`; no leap seconds, so the
+  viewer's clock reads GPST, 18 s ahead of UTC since 2017);
+- ``elapsed`` — a duration: seconds since the first epoch of the (first) run.
 
-Everything is sent column-wise (``rr.send_columns``), so a 10-minute 10 Hz run logs in well
-under a second.
+Entity tree; ``<gate>`` is the run's label made path-safe (:func:`evaluation.compare.entity_name`):
+
+- ``map/reference/{path,position}``, ``map/<gate>/{path,position}``: GeoLineStrings (static,
+  the whole path) and GeoPoints (the current position) in WGS84;
+- ``enu/reference/path``, ``enu/<gate>/{path,position}``: the same in ENU metres at one origin
+  (the reference's first point, else the first run's navigation origin);
+- ``error/<gate>``: horizontal error against the reference (m), all gates in one plot, each
+  series named after its gate and coloured (static ``SeriesLines``);
+- ``sky/<gate>/used``, ``sky/<gate>/excluded``: per epoch the gate's used (green) and excluded
+  (red) satellites at (x, y) = (90° − el)·(sin az, −cos az) (north up), labelled with the
+  satellite id; epochs without exclusions log an empty list, so no stale points linger;
+  ``sky/<gate>/grid``: static 30°/60°/90° elevation rings, labelled;
+- ``residuals/<gate>/<sat>``: post-fit pseudorange residual per satellite (m), series named
+  by the satellite id;
+- ``p_nlos/<gate>/<sat>``: the gate's p(NLOS) per satellite, only for gates that give one
+  (learned gates, oracle); a rule gate has neither the entities nor the view.
+
+Blueprint: map and ENU views (every trajectory and the reference) on the left; on the right
+the error plot, one sky plot per gate, then residuals and p(NLOS) (a tab per gate). Everything
+is sent column-wise (``rr.send_columns``): a 10-minute 10 Hz run logs in well under a second.
 """
 
 from __future__ import annotations
@@ -21,25 +35,67 @@ from __future__ import annotations
 import logging
 import os
 import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pymap3d
 from numpy.typing import NDArray
 
+from gnss_io.types import GPS_UNIX_OFFSET_S, GnssLog
 from plumbing.errors import FgoError
 
-__all__ = ["log_run", "blueprint", "time_column", "lat_lon_deg", "enu_m"]
+__all__ = [
+    "ViewRun",
+    "blueprint",
+    "enu_m",
+    "gate_entities",
+    "gps_time_ns",
+    "lat_lon_deg",
+    "log_run",
+    "log_runs",
+    "time_columns",
+]
 
 logger = logging.getLogger(__name__)
 
 _GREEN = np.array([40, 200, 80], dtype=np.uint8)
 _RED = np.array([230, 50, 50], dtype=np.uint8)
+_REF = [120, 120, 120]
+_GRID = [90, 90, 90]
+_RINGS_DEG = (30.0, 60.0, 90.0)
 
 
-def time_column(rr, t_rel_s: NDArray) -> list:
-    """The ``gps_time`` timeline (seconds after the first epoch) as a Rerun index column."""
-    return [rr.TimeColumn("gps_time", duration=np.asarray(t_rel_s, dtype=np.float64))]
+@dataclass(frozen=True)
+class ViewRun:
+    """One run as the recording shows it: ``key`` its label, ``result`` a
+    :class:`~fgo.run.RunResult`, ``h_err_m`` (E,) horizontal error per epoch (m, NaN without
+    reference), ``color`` ``"#rrggbb"`` (None: :func:`evaluation.plots.gate_color`)."""
+
+    key: str
+    result: object
+    h_err_m: NDArray[np.float64]
+    color: str | None = None
+
+
+def gps_time_ns(t_gps_s: NDArray) -> NDArray[np.int64]:
+    """(N,) GPS seconds since 1980-01-06 -> (N,) ns after 1970-01-01 on the GPS scale, rounded to
+    the microsecond (a float64 ``t_gps_s`` resolves 0.24 µs today, so finer digits are float
+    noise: 10 Hz epochs show as .100000 s, not .099999905). Whole seconds and the fraction are
+    converted apart (no 1e18-sized float product)."""
+    t = np.asarray(t_gps_s, dtype=np.float64)
+    whole = np.floor(t)
+    return ((whole.astype(np.int64) + int(GPS_UNIX_OFFSET_S)) * 1_000_000_000
+            + np.round((t - whole) * 1e6).astype(np.int64) * 1000)
+
+
+def time_columns(rr, t_gps_s: NDArray, t0_gps_s: float) -> list:
+    """The ``gps_time`` (timestamp, GPS scale) and ``elapsed`` (duration since ``t0_gps_s``)
+    index columns for ``t_gps_s`` (GPS seconds since 1980-01-06)."""
+    t = np.asarray(t_gps_s, dtype=np.float64)
+    return [rr.TimeColumn("gps_time", timestamp=gps_time_ns(t).astype("datetime64[ns]")),
+            rr.TimeColumn("elapsed", duration=t - t0_gps_s)]
 
 
 def lat_lon_deg(p_ecef_m: NDArray) -> NDArray[np.float64]:
@@ -54,115 +110,202 @@ def enu_m(p_ecef_m: NDArray, origin_lla: tuple[float, float, float]) -> NDArray[
     return np.column_stack([e, n, u])
 
 
-def blueprint():
+def _entity(label: str) -> str:
+    from evaluation.compare import entity_name
+
+    return entity_name(label)
+
+
+def _has_p_nlos(result) -> bool:
+    return bool(np.isfinite(np.asarray(result.p_nlos, dtype=np.float64)).any())
+
+
+def gate_entities(label: str) -> tuple[str, ...]:
+    """Entity paths every run gets in the recording (what tests look for)."""
+    k = _entity(label)
+    return (f"map/{k}/path", f"map/{k}/position", f"enu/{k}/path", f"enu/{k}/position", f"error/{k}",
+            f"sky/{k}/used", f"sky/{k}/excluded")
+
+
+def blueprint(labels: Sequence[str], *, p_nlos: Sequence[str] = ()):
+    """Map + ENU on the left; error plot, one sky plot per gate, residuals and (for the gates
+    in ``p_nlos``) p(NLOS) on the right. ``labels``: the runs' labels in order."""
     import rerun.blueprint as rrb
 
+    def per_gate(prefix: str, title: str, keys: Sequence[str]):
+        views = [rrb.TimeSeriesView(origin=f"{prefix}/{_entity(k)}", name=f"{title}: {k}") for k in keys]
+        return views[0] if len(views) == 1 else rrb.Tabs(*views, name=title)
+
+    skies = [rrb.Spatial2DView(origin=f"sky/{_entity(k)}", name=f"sky: {k} (excluded red)") for k in labels]
+    right = [rrb.TimeSeriesView(origin="error", name="horizontal error (m)"),
+             skies[0] if len(skies) == 1 else rrb.Grid(*skies, grid_columns=2, name="sky plots: excluded red"),
+             per_gate("residuals", "residuals (m)", labels)]
+    shares = [1, 2, 1]
+    if p_nlos:
+        right.append(per_gate("p_nlos", "p(NLOS)", p_nlos))
+        shares.append(1)
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(rrb.MapView(origin="map", name="map"), rrb.Spatial3DView(origin="enu", name="ENU")),
-            rrb.Vertical(rrb.Spatial2DView(origin="sky", name="sky plot"),
-                         rrb.TimeSeriesView(origin="error", name="horizontal error"),
-                         rrb.TimeSeriesView(origin="residuals", name="residuals"),
-                         rrb.TimeSeriesView(origin="p_nlos", name="p(NLOS) per satellite")),
+            rrb.Vertical(*right, row_shares=shares),
         ),
         collapse_panels=True,
     )
 
 
-def log_run(result, log, h_err_m: NDArray | None = None, *, save: Path | None = None, spawn: bool = True,
+def log_run(result, log: GnssLog, h_err_m: NDArray | None = None, *, save: Path | None = None, spawn: bool = True,
             app_id: str = "fgo-run", recording_id: str | None = None) -> None:
-    """Send a :class:`~fgo.run.RunResult` (with its :class:`~gnss_io.types.GnssLog`) to Rerun.
+    """Send one :class:`~fgo.run.RunResult` (with its log) to Rerun: :func:`log_runs` of one run,
+    labelled with the gate's name. ``h_err_m`` (E,): horizontal error (m), None: no reference."""
+    err = np.full(result.n_epochs, np.nan) if h_err_m is None else np.asarray(h_err_m, dtype=np.float64)
+    log_runs([ViewRun(result.gate, result, err)], log, save=save, spawn=spawn, app_id=app_id,
+             recording_id=recording_id or f"{app_id}-{result.gate}")
 
-    With ``save`` write an ``.rrd`` file (reproducible: no log-time stamps); otherwise spawn
-    or connect to a viewer when ``spawn`` (a failure to start one is a warning, not an error).
+
+def log_runs(runs: Sequence[ViewRun], log: GnssLog, *, save: Path | None = None, spawn: bool = False,
+             app_id: str = "fgo-compare", recording_id: str | None = None) -> None:
+    """Send every run to one Rerun recording.
+
+    With ``save``: write an ``.rrd`` (without log-time stamps, so equal inputs give equal
+    files); otherwise spawn a viewer when ``spawn`` (no display, or a failure to start one, is a
+    warning: the run itself succeeded); otherwise do nothing.
     """
     import rerun as rr
 
-    rec = rr.RecordingStream(app_id, recording_id=recording_id or f"{app_id}-{result.gate}")
+    if not runs:
+        raise ValueError("log_runs: no runs")
+    rec = rr.RecordingStream(app_id, recording_id=recording_id or app_id)
+    bp = blueprint([r.key for r in runs], p_nlos=[r.key for r in runs if _has_p_nlos(r.result)])
     if save is not None:
         save = Path(save)
         if not save.parent.is_dir():
             raise FgoError(f"{save.parent}: folder for --save does not exist")
         rec.set_log_time_enabled(False)
         rec.set_log_tick_enabled(False)
-        rec.save(str(save), default_blueprint=blueprint())
+        rec.save(str(save), default_blueprint=bp)
     elif spawn:
         if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             # A viewer cannot open here; spawning one would leave a stray process behind.
             logger.warning("no display for the Rerun viewer; use --save FILE.rrd (or --no-viewer)")
             return
         try:
-            rec.spawn(default_blueprint=blueprint())
-        except Exception as err:  # no viewer binary / no display: the run itself succeeded
+            rec.spawn(default_blueprint=bp)
+        except Exception as err:  # noqa: BLE001 -- no viewer binary / no display: the run itself succeeded
             logger.warning("could not start the Rerun viewer (%s); use --save FILE.rrd", err)
             return
     else:
         return
-    _log_all(rr, rec, result, log, h_err_m)
+    _log_all(rr, rec, runs, log)
     rec.flush()
     if save is not None:
         rec.disconnect()
 
 
-def _log_all(rr, rec, result, log, h_err_m) -> None:
-    t0 = float(result.t_gps_s[0])
-    ok = np.all(np.isfinite(result.p_ecef_m), axis=1)
-    t_rel = result.t_gps_s - t0
-    origin = result.origin_ecef_m if np.all(np.isfinite(result.origin_ecef_m)) else (
-        result.p_ecef_m[ok][0] if ok.any() else None)
+def _rgb(hex_color: str) -> list[int]:
+    h = hex_color.lstrip("#")
+    return [int(h[i:i + 2], 16) for i in (0, 2, 4)]
+
+
+def _origin(runs: Sequence[ViewRun], log: GnssLog) -> NDArray | None:
+    if log.truth is not None and len(log.truth) > 0:
+        good = np.all(np.isfinite(log.truth.p_ecef_m), axis=1)
+        if good.any():
+            return log.truth.p_ecef_m[good][0]
+    for r in runs:
+        if np.all(np.isfinite(r.result.origin_ecef_m)):
+            return r.result.origin_ecef_m
+        ok = np.all(np.isfinite(r.result.p_ecef_m), axis=1)
+        if ok.any():
+            return r.result.p_ecef_m[ok][0]
+    return None
+
+
+def _log_all(rr, rec, runs: Sequence[ViewRun], log: GnssLog) -> None:
+    from evaluation.plots import gate_color
+
+    origin = _origin(runs, log)
     if origin is None:
+        logger.warning("no position in any run: nothing to log")
         return
+    t0 = float(runs[0].result.t_gps_s[0])
     origin_lla = tuple(pymap3d.ecef2geodetic(*origin))
 
     def tcol(t):
-        return time_column(rr, t)
-
-    geo = lat_lon_deg
+        return time_columns(rr, t, t0)
 
     def enu(p):
         return enu_m(p, origin_lla)
 
-    p = result.p_ecef_m[ok]
-    rec.log("map/fgo/path", rr.GeoLineStrings(lat_lon=[geo(p)], colors=[[60, 120, 255]], radii=rr.Radius.ui_points(2.0)),
-            static=True)
-    rec.send_columns("map/fgo/position", indexes=tcol(t_rel[ok]), columns=rr.GeoPoints.columns(positions=geo(p)))
-    rec.log("enu/fgo/path", rr.LineStrips3D([enu(p)], colors=[[60, 120, 255]]), static=True)
-    rec.send_columns("enu/fgo/position", indexes=tcol(t_rel[ok]), columns=rr.Points3D.columns(positions=enu(p)))
+    geo = lat_lon_deg
     if log.truth is not None and len(log.truth) > 1:
         tr = log.truth
         good = np.all(np.isfinite(tr.p_ecef_m), axis=1)
         pt = tr.p_ecef_m[good]
-        rec.log("map/reference/path", rr.GeoLineStrings(lat_lon=[geo(pt)], colors=[[120, 120, 120]]), static=True)
-        rec.send_columns("map/reference/position", indexes=tcol(tr.t_gps_s[good] - t0),
+        rec.log("map/reference/path", rr.GeoLineStrings(lat_lon=[geo(pt)], colors=[_REF]), static=True)
+        rec.send_columns("map/reference/position", indexes=tcol(tr.t_gps_s[good]),
                          columns=rr.GeoPoints.columns(positions=geo(pt)))
-        rec.log("enu/reference/path", rr.LineStrips3D([enu(pt)], colors=[[120, 120, 120]]), static=True)
+        rec.log("enu/reference/path", rr.LineStrips3D([enu(pt)], colors=[_REF]), static=True)
 
-    # Sky plot: per epoch a variable number of satellites (partitioned column).
-    el_deg, az = np.rad2deg(result.el_rad), result.az_rad
-    fin = np.isfinite(el_deg) & np.isfinite(az)
+    a = np.linspace(0.0, 2.0 * np.pi, 73)
+    rings = [np.column_stack([r_ * np.sin(a), -r_ * np.cos(a)]) for r_ in _RINGS_DEG]
+    ring_labels = [f"{90.0 - r_:.0f}°" for r_ in _RINGS_DEG]
+    for i, run in enumerate(runs):
+        k = _entity(run.key)
+        res = run.result
+        color = _rgb(run.color or gate_color(run.key, i))
+        ok = np.all(np.isfinite(res.p_ecef_m), axis=1)
+        if ok.any():
+            p = res.p_ecef_m[ok]
+            tiled = np.tile(color, (len(p), 1))
+            rec.log(f"map/{k}/path", rr.GeoLineStrings(lat_lon=[geo(p)], colors=[color],
+                                                       radii=rr.Radius.ui_points(2.0)), static=True)
+            rec.send_columns(f"map/{k}/position", indexes=tcol(res.t_gps_s[ok]),
+                             columns=rr.GeoPoints.columns(positions=geo(p), colors=tiled))
+            rec.log(f"enu/{k}/path", rr.LineStrips3D([enu(p)], colors=[color]), static=True)
+            rec.send_columns(f"enu/{k}/position", indexes=tcol(res.t_gps_s[ok]),
+                             columns=rr.Points3D.columns(positions=enu(p), colors=tiled))
+
+        rec.log(f"error/{k}", rr.SeriesLines(colors=[color], names=[run.key]), static=True)
+        m = np.isfinite(run.h_err_m)
+        if m.any():
+            rec.send_columns(f"error/{k}", indexes=tcol(res.t_gps_s[m]),
+                             columns=rr.Scalars.columns(scalars=run.h_err_m[m]))
+
+        _log_sky(rr, rec, f"sky/{k}", res, log, tcol)
+        rec.log(f"sky/{k}/grid", rr.LineStrips2D(rings, colors=[_GRID], labels=ring_labels), static=True)
+        _log_per_satellite(rr, rec, k, res, log, tcol)
+
+
+def _log_sky(rr, rec, base: str, res, log: GnssLog, tcol) -> None:
+    el_deg = np.rad2deg(res.el_rad)
+    fin = np.isfinite(el_deg) & np.isfinite(res.az_rad)
     r = 90.0 - np.clip(el_deg, 0.0, 90.0)
-    xy = np.column_stack([r * np.sin(az), -r * np.cos(az)])  # image y grows downwards: north up
-    colors = np.where(result.keep[:, None], _GREEN, _RED)
-    epochs = result.obs_epoch[fin]
-    lengths = np.bincount(epochs, minlength=result.n_epochs)
-    has = lengths > 0
-    rec.send_columns("sky/satellites", indexes=tcol(t_rel[has]),
-                     columns=rr.Points2D.columns(positions=xy[fin], colors=colors[fin],
-                                                 radii=np.full(int(fin.sum()), 2.0)).partition(lengths[has]))
-    rings = [np.column_stack([rr_ * np.sin(a), -rr_ * np.cos(a)]) for rr_ in (30.0, 60.0, 90.0)
-             for a in [np.linspace(0, 2 * np.pi, 73)]]
-    rec.log("sky/grid", rr.LineStrips2D(rings, colors=[[90, 90, 90]]), static=True)
+    xy = np.column_stack([r * np.sin(res.az_rad), -r * np.cos(res.az_rad)])  # image y grows down: north up
+    sat = log.obs.sat_id[res.obs_row].astype(str)
+    epochs_with_obs = np.bincount(res.obs_epoch, minlength=res.n_epochs) > 0
+    for name, sel, rgb in (("used", fin & res.keep, _GREEN), ("excluded", fin & ~res.keep, _RED)):
+        # every epoch that had candidates gets a (possibly empty) list: no stale points
+        lengths = np.bincount(res.obs_epoch[sel], minlength=res.n_epochs)[epochs_with_obs]
+        n = int(sel.sum())
+        rec.send_columns(f"{base}/{name}", indexes=tcol(res.t_gps_s[epochs_with_obs]),
+                         columns=rr.Points2D.columns(positions=xy[sel], colors=np.tile(rgb, (n, 1)),
+                                                     radii=np.full(n, 2.5), labels=sat[sel]).partition(lengths))
 
-    # Residuals and p(NLOS) per satellite, horizontal error.
-    sat = log.obs.sat_id[result.obs_row]
-    t_obs = t_rel[result.obs_epoch]
-    for prefix, values in (("residuals", result.residual_m), ("p_nlos", result.p_nlos)):
+
+def _log_per_satellite(rr, rec, k: str, res, log: GnssLog, tcol) -> None:
+    """``residuals/<k>/<sat>`` and ``p_nlos/<k>/<sat>``: one named series per satellite that has a value."""
+    sat = log.obs.sat_id[res.obs_row].astype(str)
+    t_obs = res.t_gps_s[res.obs_epoch]
+    for prefix, values in (("residuals", res.residual_m), ("p_nlos", res.p_nlos)):
         values = np.asarray(values, dtype=np.float64)
         finite = np.isfinite(values)
-        for s in np.unique(sat[finite]):  # one series per satellite with a value
-            m = finite & (sat == s)
-            rec.send_columns(f"{prefix}/{s}", indexes=tcol(t_obs[m]), columns=rr.Scalars.columns(scalars=values[m]))
-    if h_err_m is not None:
-        m = np.isfinite(h_err_m)
-        if m.any():
-            rec.send_columns("error/horizontal_m", indexes=tcol(t_rel[m]), columns=rr.Scalars.columns(scalars=h_err_m[m]))
+        if not finite.any():
+            continue  # e.g. a rule gate's p(NLOS): no entity, no view
+        order = np.argsort(sat[finite], kind="stable")
+        s_sorted, t_sorted, v_sorted = sat[finite][order], t_obs[finite][order], values[finite][order]
+        names, starts = np.unique(s_sorted, return_index=True)
+        ends = np.append(starts[1:], len(s_sorted))
+        for s, a, b in zip(names.tolist(), starts.tolist(), ends.tolist()):
+            path = f"{prefix}/{k}/{s}"
+            rec.log(path, rr.SeriesLines(names=[s]), static=True)
+            rec.send_columns(path, indexes=tcol(t_sorted[a:b]), columns=rr.Scalars.columns(scalars=v_sorted[a:b]))

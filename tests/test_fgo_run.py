@@ -89,8 +89,8 @@ def test_cli_saves_a_rerun_recording(open_sky_file, tmp_path):
     rrd = tmp_path / "run.rrd"
     assert main(["--gate", "passthrough", str(open_sky_file), "--save", str(rrd), "--no-progress"]) == 0
     paths = {c.entity_path for c in RrdReader(rrd).stream().to_chunks()}
-    for entity in ("/map/fgo/position", "/enu/fgo/position", "/sky/satellites", "/error/horizontal_m",
-                   "/map/reference/position"):
+    for entity in ("/map/passthrough/position", "/enu/passthrough/position", "/sky/passthrough/used",
+                   "/error/passthrough", "/map/reference/position"):
         assert entity in paths, entity
     assert not any(p.startswith("/p_nlos/") for p in paths)  # passthrough has no p(NLOS)
 
@@ -101,7 +101,7 @@ def test_rerun_recording_shows_the_learned_gates_p_nlos(open_sky_file, open_sky_
     rrd = tmp_path / "attn.rrd"
     assert main(["--gate", "attn_lstm", str(open_sky_file), "--save", str(rrd), "--no-progress"]) == 0
     paths = {c.entity_path for c in RrdReader(rrd).stream().to_chunks()}
-    sats = {p.removeprefix("/p_nlos/") for p in paths if p.startswith("/p_nlos/")}
+    sats = {p.removeprefix("/p_nlos/attn_lstm/") for p in paths if p.startswith("/p_nlos/attn_lstm/")}
     # one series per satellite the gate was asked about: a subset of the log's, most of them
     logged = set(np.unique(open_sky_log.obs.sat_id).tolist())
     assert sats and sats <= logged and len(sats) >= len(logged) // 2
