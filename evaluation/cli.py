@@ -176,7 +176,8 @@ def _compare(args: Namespace) -> None:
             from gnss_io.log import write_log_with_estimates
 
             write_log_with_estimates(outs.path(args.mcap_out), log,
-                                     {r.key: (r.result.t_gps_s, r.result.p_ecef_m) for r in comp.runs})
+                                     {r.key: (r.result.t_gps_s, r.result.p_ecef_m, r.result.p_sd_enu_m)
+                                      for r in comp.runs})
     print(comparison_table_md(comp), end="")
     for n, why in skipped:
         print(f"skipped {n}: {why}")

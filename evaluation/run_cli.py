@@ -165,7 +165,8 @@ def run_pipeline(cfg: RunConfig) -> dict:
             if cfg.mcap_out is not None:
                 from gnss_io.log import write_log_with_estimates
 
-                write_log_with_estimates(outs.path(cfg.mcap_out), log, {gate.name: (result.t_gps_s, result.p_ecef_m)})
+                write_log_with_estimates(outs.path(cfg.mcap_out), log,
+                                         {gate.name: (result.t_gps_s, result.p_ecef_m, result.p_sd_enu_m)})
             if cfg.save_rrd is not None:
                 from evaluation.rerun_view import log_run
 

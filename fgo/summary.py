@@ -223,7 +223,11 @@ def summarize(result: RunResult, log: GnssLog, *, log_path: str = "", settings: 
 def write_outputs(out_dir: Path, result: RunResult, log: GnssLog, summary: Mapping[str, Any]) -> None:
     """``trajectory.csv`` (one row per epoch), ``excluded.csv`` (one row per excluded
     observation) and ``summary.json`` (``summary``: its content, e.g. :meth:`RunSummary.to_dict`)
-    in ``out_dir`` (which must exist)."""
+    in ``out_dir`` (which must exist).
+
+    ``trajectory.csv`` carries ``sdn_m, sde_m, sdu_m`` (standard deviation of the final antenna
+    position, north/east/up, m; empty where none) when the run computed them
+    (``RunResult.p_sd_enu_m`` not None); ``fgo-export`` writes them to the ``.pos``."""
     out_dir = Path(out_dir)
     err, _ = run_errors_m(result, log)
     v_enu = _ecef_to_enu_vectors(result.v_ecef_mps, result.p_ecef_m)
@@ -234,6 +238,9 @@ def write_outputs(out_dir: Path, result: RunResult, log: GnssLog, summary: Mappi
         "z_body_ecef_m": result.p_body_ecef_m[:, 2],
         "ve_mps": v_enu[:, 0], "vn_mps": v_enu[:, 1], "vu_mps": v_enu[:, 2],
     }
+    if result.p_sd_enu_m is not None:  # RTKLIB's order: north, east, up (m); empty where none
+        sd = np.asarray(result.p_sd_enu_m, dtype=np.float64)
+        extra.update({"sdn_m": sd[:, 1], "sde_m": sd[:, 0], "sdu_m": sd[:, 2]})
     for j, s in enumerate(result.systems):
         extra[f"clk_{s}_m"] = result.clk_m[:, j]
     extra.update({"drift_mps": result.drift_mps, "n_candidates": result.n_candidates, "n_kept": result.n_kept,

@@ -121,7 +121,7 @@ def write_log(path: Path, log: GnssLog, *, force: bool = False) -> None:
 ESTIMATE_TOPIC_PREFIX = "/estimate/"
 
 
-def write_log_with_estimates(path: Path, log: GnssLog, estimates: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+def write_log_with_estimates(path: Path, log: GnssLog, estimates: dict[str, tuple[np.ndarray, ...]]) -> None:
     """Write ``log`` (every topic and the metadata, as :func:`write_log`) plus one
     ``/estimate/<label>`` topic of ``foxglove.LocationFix`` per estimated trajectory.
 
@@ -132,16 +132,19 @@ def write_log_with_estimates(path: Path, log: GnssLog, estimates: dict[str, tupl
         the write atomic and the overwrite check ``--force``'s).
     log : GnssLog
         The log the estimates were computed from (re-encoded; :func:`read_log` reads the result).
-    estimates : dict[str, tuple[ndarray, ndarray]]
-        Topic label (a gate name) -> ``(t_gps_s (E,), p_ecef_m (E, 3))``: GPS seconds since
-        1980-01-06 and antenna positions in ECEF (m). Rows with a NaN position are skipped.
+    estimates : dict[str, tuple]
+        Topic label (a gate name) -> ``(t_gps_s (E,), p_ecef_m (E, 3)[, p_sd_enu_m (E, 3) | None])``:
+        GPS seconds since 1980-01-06, antenna positions in ECEF (m) and, optionally, their
+        standard deviations east/north/up in the local frame of each position (m; NaN where
+        none, e.g. ``RunResult.p_sd_enu_m``). Rows with a NaN position are skipped.
 
     Notes
     -----
     Each message: ``frame_id`` "wgs84", ``timestamp`` and MCAP log time = the epoch's GPS time
     (:func:`log_time_ns`, as ``/ground_truth``), WGS-84 latitude/longitude (deg) and ellipsoidal
-    altitude (m). ``position_covariance_type`` is UNKNOWN (0) with a zero covariance: the
-    smoother does not export marginal covariances yet.
+    altitude (m). With a finite standard deviation, ``position_covariance`` is the diagonal
+    ENU covariance (m², row-major, as LocationFix defines it: a tangent plane at the position)
+    and ``position_covariance_type`` DIAGONAL_KNOWN (2); otherwise UNKNOWN (0) with zeros.
     """
     from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
 
@@ -150,19 +153,30 @@ def write_log_with_estimates(path: Path, log: GnssLog, estimates: dict[str, tupl
     with open(path, "xb") as f:
         writer = Writer(f)
         _write_contents(writer, log)
-        for label, (t_gps_s, p_ecef_m) in estimates.items():
-            t = np.asarray(t_gps_s, dtype=np.float64)
-            p = np.asarray(p_ecef_m, dtype=np.float64).reshape(-1, 3)
+        for label, est in estimates.items():
+            if len(est) not in (2, 3):
+                raise ValueError(f"estimate {label!r}: (t_gps_s, p_ecef_m[, p_sd_enu_m]) expected")
+            t = np.asarray(est[0], dtype=np.float64)
+            p = np.asarray(est[1], dtype=np.float64).reshape(-1, 3)
             if t.shape != (p.shape[0],):
                 raise ValueError(f"estimate {label!r}: {t.shape[0]} times for {p.shape[0]} positions")
+            sd = est[2] if len(est) == 3 else None
+            sd = np.full_like(p, np.nan) if sd is None else np.asarray(sd, dtype=np.float64).reshape(-1, 3)
+            if sd.shape != p.shape:
+                raise ValueError(f"estimate {label!r}: {sd.shape[0]} standard deviations for {p.shape[0]} positions")
             ok = np.isfinite(p).all(axis=1) & np.isfinite(t)
             lat, lon, h = pymap3d.ecef2geodetic(p[ok, 0], p[ok, 1], p[ok, 2])
+            var = sd[ok] ** 2
+            known = np.isfinite(var).all(axis=1)
+            cov = np.zeros((int(ok.sum()), 9))
+            cov[:, [0, 4, 8]] = np.where(known[:, None], var, 0.0)  # E, N, U on the diagonal
+            kind = np.where(known, LocationFix.DIAGONAL_KNOWN, LocationFix.UNKNOWN)
             topic = ESTIMATE_TOPIC_PREFIX + label
-            for ti, la, lo, hh in zip(t[ok].tolist(), np.atleast_1d(lat).tolist(), np.atleast_1d(lon).tolist(),
-                                      np.atleast_1d(h).tolist()):
+            for ti, la, lo, hh, c, k in zip(t[ok].tolist(), np.atleast_1d(lat).tolist(), np.atleast_1d(lon).tolist(),
+                                            np.atleast_1d(h).tolist(), cov.tolist(), kind.tolist()):
                 ns = log_time_ns(ti)
                 fix = LocationFix(frame_id="wgs84", latitude=la, longitude=lo, altitude=hh,
-                                  position_covariance_type=LocationFix.UNKNOWN)
+                                  position_covariance=c, position_covariance_type=k)
                 fix.timestamp.FromNanoseconds(ns)
                 writer.write_message(topic, fix, log_time=ns, publish_time=ns)
         writer.finish()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +15,13 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from evaluation.cli import compare_main
+from evaluation.export_cli import main as export_main
 from evaluation.run_cli import main
-from gnss_io.log import read_log, write_log
+from fgo.config import FgoConfig
+from fgo.run import run_fgo
+from fgo.summary import summarize, write_outputs
+from gate.base import make_gate
+from gnss_io.log import read_log, write_log, write_log_with_estimates
 from gnss_io.sim.scenario import SimConfig, simulate
 from gnss_io.types import OBS_COLUMNS
 
@@ -75,7 +81,9 @@ def test_estimate_positions_equal_the_trajectory_csv(run_out):
     # Both sides are the same float64 positions through WGS-84 conversions (~1e-9 m round trip);
     # 1 mm is the brief's bar and far below any real difference (an epoch off by one moves metres).
     assert np.abs(mcap_ecef - csv_ecef).max() < 1e-3
-    assert all(m.frame_id == "wgs84" and m.position_covariance_type == 0 for _, m in msgs)
+    # UNKNOWN covariance unless the run computed standard deviations (trajectory.csv sdn_m)
+    kind = 2 if "sdn_m" in rows[0] and rows[0]["sdn_m"] != "" else 0
+    assert all(m.frame_id == "wgs84" and m.position_covariance_type == kind for _, m in msgs)
     # the message timestamp and the MCAP log time are the same GPS-scale instant
     assert all(m.timestamp.ToNanoseconds() == t for t, m in msgs)
 
@@ -110,3 +118,48 @@ def test_mcap_out_a_folder_is_one_error_line(log_file, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1
     assert len(err) == 1 and err[0].startswith("fgo-run: error:") and "is a folder" in err[0]
+
+
+def test_position_sigmas_reach_trajectory_csv_pos_and_location_fix(log_file, tmp_path):
+    """``RunResult.p_sd_enu_m`` (filled here: the smoother does not fill it yet) goes to
+    trajectory.csv ``sdn_m/sde_m/sdu_m``, to fgo-export's ``.pos`` sdn/sde/sdu columns and to the
+    LocationFix ``position_covariance`` (ENU, DIAGONAL_KNOWN); single-point rows stay unknown."""
+    log = read_log(log_file)
+    res = run_fgo(log, make_gate("passthrough"), FgoConfig())
+    fgo_rows = res.source == "fgo"
+    assert fgo_rows.any() and (~fgo_rows).any()
+    # distinct sigmas per axis and epoch, so a swapped axis or a shifted row shows
+    i = np.arange(res.n_epochs, dtype=np.float64)
+    sd = np.column_stack([0.20 + 0.01 * i, 0.35 + 0.002 * i, 0.9 + 0.03 * i])
+    sd[~fgo_rows] = np.nan
+    res = replace(res, p_sd_enu_m=sd)
+    out = tmp_path / "run"
+    out.mkdir()
+    write_outputs(out, res, log, summarize(res, log).to_dict())
+
+    with open(out / "trajectory.csv") as f:
+        rows = list(csv.DictReader(f))
+    got = np.array([[float(r[k]) if r[k] != "" else np.nan for k in ("sde_m", "sdn_m", "sdu_m")] for r in rows])
+    np.testing.assert_allclose(got, sd, rtol=1e-9)  # the CSV's digits; NaN rows empty
+    assert np.array_equal(np.isnan(got), np.isnan(sd))
+
+    assert export_main([str(out), "--format", "pos", "--out", str(tmp_path / "exp")]) == 0
+    lines = [ln.split() for ln in (tmp_path / "exp" / "trajectory.pos").read_text().splitlines() if not ln.startswith("%")]
+    pos_sd = np.array([[float(ln[8]), float(ln[7]), float(ln[9])] for ln in lines])  # sde, sdn, sdu columns
+    has_p = np.isfinite(res.p_ecef_m).all(axis=1)
+    want = np.nan_to_num(sd[has_p], nan=0.0)  # RTKLIB writes 0 for what it did not estimate
+    assert pos_sd.shape == want.shape
+    assert np.abs(pos_sd - want).max() <= 0.5e-4  # %8.4f: half the last digit (0.05 mm)
+
+    mc = tmp_path / "sd.mcap"
+    write_log_with_estimates(mc, log, {"passthrough": (res.t_gps_s, res.p_ecef_m, res.p_sd_enu_m)})
+    _, _, fixes = read_mcap(mc)
+    msgs = sorted(fixes["/estimate/passthrough"], key=lambda m: m[0])
+    assert len(msgs) == int(has_p.sum())
+    cov = np.array([list(m.position_covariance) for _, m in msgs]).reshape(-1, 3, 3)
+    kinds = np.array([m.position_covariance_type for _, m in msgs])
+    known = fgo_rows[has_p]
+    assert np.array_equal(kinds, np.where(known, 2, 0))  # DIAGONAL_KNOWN / UNKNOWN
+    np.testing.assert_allclose(np.sqrt(np.diagonal(cov[known], axis1=1, axis2=2)), sd[has_p][known], rtol=1e-12)
+    assert not cov[known][:, ~np.eye(3, dtype=bool)].any()  # diagonal only
+    assert not cov[~known].any()
