@@ -34,3 +34,39 @@ def berlin_dir(shared_data: Path) -> Path:
 @pytest.fixture(scope="session")
 def walk_dir(shared_data: Path) -> Path:
     return shared_data / "walk_0827"
+
+
+def run_slow_tests(config: pytest.Config) -> bool:
+    """The slow tier runs with ``-m slow`` (or a marker expression naming it) or ``FGO_SLOW=1``."""
+    mark = config.getoption("-m") or ""
+    return os.environ.get("FGO_SLOW") == "1" or ("slow" in mark and "not slow" not in mark)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Tests marked ``slow`` (end-to-end runs of minutes, or spawning fresh interpreters that
+    import torch) are skipped by the default ``pytest -q``, which must stay within ~3 min on
+    two cores."""
+    if run_slow_tests(config):
+        return
+    skip = pytest.mark.skip(reason="slow case (run with -m slow or FGO_SLOW=1)")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)
+
+
+_SIMULATED: dict = {}
+
+
+@pytest.fixture(scope="session")
+def simulated():
+    """``simulated(SimConfig(...))`` -> the simulator's result, made once per test session:
+    modules that drive the same simulated scenario share it (equal configs give identical logs,
+    so sharing changes no test's data). Callers must not mutate what they get."""
+    from gnss_io.sim.scenario import simulate
+
+    def get(config):
+        if config not in _SIMULATED:
+            _SIMULATED[config] = simulate(config)
+        return _SIMULATED[config]
+
+    return get

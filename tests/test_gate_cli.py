@@ -14,10 +14,10 @@ from gnss_io.sim.scenario import SimConfig, simulate
 
 
 @pytest.fixture(scope="module")
-def logs(tmp_path_factory):
+def logs(tmp_path_factory, simulated):
     """A labelled simulated drive, another one, and a copy without labels."""
     d = tmp_path_factory.mktemp("logs")
-    a = simulate(SimConfig(preset="deep_urban", duration_s=90.0, seed=41, rate_hz=1.0)).log
+    a = simulated(SimConfig(preset="deep_urban", duration_s=90.0, seed=41, rate_hz=1.0)).log
     b = simulate(SimConfig(preset="deep_urban", duration_s=40.0, seed=42, rate_hz=1.0)).log
     write_log(d / "train.mcap", a)
     write_log(d / "test.mcap", b)

@@ -125,11 +125,8 @@ def test_fgo_compare_runs_the_plugin_beside_passthrough(log_path, candidates, tm
 
 
 @pytest.mark.slow  # ~9 s: two spawned workers import the toolkit
-def test_compare_workers_import_the_plugin(log_path, candidates, request):
+def test_compare_workers_import_the_plugin(log_path, candidates):
     # Spawned worker processes resolve the gate again from its module path.
-    mark = request.config.getoption("-m") or ""
-    if os.environ.get("FGO_SLOW") != "1" and ("slow" not in mark or "not slow" in mark):
-        pytest.skip("slow case (run with -m slow or FGO_SLOW=1)")
     from evaluation.compare import compare_gates, resolve_gates
 
     log = read_log(log_path)

@@ -45,6 +45,8 @@ from typing import Callable
 import numpy as np
 import pytest
 
+from conftest import run_slow_tests
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 __all__ = ["Case", "Outcome", "Workspace", "build_workspace", "build_cases", "run_case", "ENTRY_POINTS",
@@ -961,7 +963,7 @@ def workspace(tmp_path_factory: pytest.TempPathFactory, shared_data: Path, reque
               ) -> Workspace:
     root = tmp_path_factory.mktemp("reliability")
     os.environ.setdefault("FGO_CACHE_DIR", str(root / "fgo_cache"))  # no case touches ~/.cache
-    return build_workspace(root, shared_data, feature_cache=_run_slow(request.config))
+    return build_workspace(root, shared_data, feature_cache=run_slow_tests(request.config))
 
 
 def test_matrix_has_every_kind_of_case() -> None:
@@ -978,16 +980,9 @@ def test_matrix_has_every_kind_of_case() -> None:
     assert set(ACCEPTED_PARTIAL) <= ids
 
 
-def _run_slow(config: pytest.Config) -> bool:
-    mark = config.getoption("-m") or ""
-    return os.environ.get("FGO_SLOW") == "1" or ("slow" in mark and "not slow" not in mark)
-
-
 @pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c.slow else c for c in CASES],
                          ids=[c.id for c in CASES])
-def test_bad_input(case: Case, workspace: Workspace, request: pytest.FixtureRequest) -> None:
-    if case.slow and not _run_slow(request.config):
-        pytest.skip("slow case (run with -m slow or FGO_SLOW=1)")
+def test_bad_input(case: Case, workspace: Workspace) -> None:
     outcome = run_case(case, workspace)
     verdict = outcome.verdict(case)
     assert verdict == "clean", (f"{verdict}: exit {outcome.code}, stderr {outcome.stderr[-1500:]!r}, "
@@ -1003,9 +998,7 @@ SLOW_SUBPROCESS_CASES = ("fgo-run/model/huge_n_steps", "fgo-eval/model/cut50", "
 
 @pytest.mark.parametrize("case_id", [*SUBPROCESS_CASES,
                                      *(pytest.param(c, marks=pytest.mark.slow) for c in SLOW_SUBPROCESS_CASES)])
-def test_console_script_exit_code(case_id: str, workspace: Workspace, request: pytest.FixtureRequest) -> None:
-    if case_id in SLOW_SUBPROCESS_CASES and not _run_slow(request.config):
-        pytest.skip("slow case (run with -m slow or FGO_SLOW=1)")
+def test_console_script_exit_code(case_id: str, workspace: Workspace) -> None:
     case = next(c for c in CASES if c.id == case_id)
     exe = Path(sys.executable).parent / case.cmd
     if not exe.exists():

@@ -18,7 +18,7 @@ from gate.features import FeatureSet, features_from_log
 from gate.learned import MODEL_KINDS, SHIPPED_MODEL_DIR, load_model, resolve_model_path
 from gate.train import parse_source_weights, row_weights, train_model
 from gnss_io.metrics import error_stats_m
-from gnss_io.sim.scenario import SimConfig, simulate
+from gnss_io.sim.scenario import SimConfig
 from gnss_io.types import LabelSource
 from plumbing.errors import FgoError, InputError
 
@@ -27,8 +27,8 @@ SIM, REAL = LabelSource.SIMULATOR_RAYTRACE, LabelSource.REFERENCE_RESIDUAL
 
 
 @pytest.fixture(scope="module")
-def deep_log():
-    return simulate(SimConfig(preset="deep_urban", duration_s=90.0, seed=41, rate_hz=1.0)).log
+def deep_log(simulated):
+    return simulated(SimConfig(preset="deep_urban", duration_s=90.0, seed=41, rate_hz=1.0)).log
 
 
 @pytest.fixture(scope="module")
