@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import time
 from dataclasses import asdict
@@ -113,6 +114,8 @@ def _add_side_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clk", type=Path, nargs="+", action="extend", default=[], metavar="FILE",
                    help="RINEX clock files (30 s / 5 s satellite clocks, AS records); preferred over the SP3 "
                         "clocks where they cover a satellite (needs --sp3)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar or spinner (never drawn into a pipe or a file anyway)")
     p.add_argument("-v", "--verbose", action="store_true", help="log progress details (INFO) to stderr")
     p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
 
@@ -242,12 +245,17 @@ def _convert(args: argparse.Namespace) -> None:
     check_output_path(args.out, force=args.force)
     side = _side_inputs(args)
     console = Console(stderr=True, soft_wrap=True)  # a line stays one line in a pipe or a log file
+
+    def status(text: str):  # a spinner on a terminal only (rich draws none into a pipe), none with --no-progress
+        return contextlib.nullcontext() if args.no_progress else console.status(text)
+
     t0 = time.perf_counter()
-    with console.status(f"reading {args.format} input..."):
+    with status(f"reading {args.format} input..."):
         if args.format == "rinex":
             log = convert.from_rinex(args.obs, args.nav, side, accept_truncated=args.accept_truncated)
         elif args.format == "ubx":
-            log = convert.from_ubx(args.ubx, args.nav, side, accept_truncated=args.accept_truncated)
+            log = convert.from_ubx(args.ubx, args.nav, side, accept_truncated=args.accept_truncated,
+                                   progress=not args.no_progress)
         elif args.format == "rosbag":
             log = convert.from_rosbag(args.bag, args.nav, side, topics=_topic_overrides(args.topic),
                                       accept_truncated=args.accept_truncated)
@@ -258,7 +266,7 @@ def _convert(args: argparse.Namespace) -> None:
             log = convert.from_smartloc(args.table, args.nav, side,
                                           accept_truncated=args.accept_truncated)
     t_read = time.perf_counter() - t0
-    with console.status(f"writing {args.out} ({log.obs.n_epochs} epochs)..."):
+    with status(f"writing {args.out} ({log.obs.n_epochs} epochs)..."):
         write_log(args.out, log, force=args.force)
     dt = time.perf_counter() - t0
     parts = [f"{log.obs.n_epochs} epochs", f"{log.obs.n_obs} observations", f"{len(log.ephemerides)} ephemerides"]

@@ -88,15 +88,16 @@ def from_rinex(obs_path: Path, nav_paths: Sequence[Path], side: SideInputs = Sid
 
 
 def from_ubx(ubx_path: Path, nav_paths: Sequence[Path] = (), side: SideInputs = SideInputs(), *,
-             accept_truncated: bool = False) -> GnssLog:
+             accept_truncated: bool = False, progress: bool = True) -> GnssLog:
     """u-blox UBX stream (observations and broadcast subframes) (+ extra nav files) -> log.
 
     ``accept_truncated``: use the complete messages of a stream cut mid-frame (with a warning)
-    instead of refusing it (see :func:`gnss_io.readers.ubx.read_ubx`)."""
+    instead of refusing it (see :func:`gnss_io.readers.ubx.read_ubx`). ``progress``: a bar over
+    the file's bytes, on a terminal only."""
     from gnss_io.readers.ubx import read_ubx
 
     # No bar into a pipe or a log file (a failing run would leave its remains in the error output).
-    ubx = read_ubx(ubx_path, progress=sys.stderr.isatty(), accept_truncated=accept_truncated)
+    ubx = read_ubx(ubx_path, progress=progress and sys.stderr.isatty(), accept_truncated=accept_truncated)
     ephemerides, iono = _with_nav_files(ubx_path, "stream", ubx.ephemerides, ubx.iono, nav_paths, side,
                                         accept_truncated)
     info = LogInfo(source="ubx", source_files=tuple(str(Path(p).name) for p in [ubx_path, *nav_paths]),

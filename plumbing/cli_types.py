@@ -46,13 +46,35 @@ class UsageError(SystemExit):
     """
 
 
+def _whole_words(formatter_class: type) -> type:
+    """``formatter_class`` whose wrapped help lines break only between words: argparse's
+    ``textwrap`` defaults cut at hyphens and inside long words ("forward-right-" / "down",
+    "--truth-" / "format"), which a reader copying an option or a path cannot undo."""
+    if formatter_class._split_lines is not argparse.HelpFormatter._split_lines:
+        return formatter_class  # a raw formatter keeps its own lines
+
+    class WholeWords(formatter_class):
+        def _split_lines(self, text, width):
+            import textwrap
+
+            text = self._whitespace_matcher.sub(" ", text).strip()
+            return textwrap.wrap(text, width, break_on_hyphens=False, break_long_words=False)
+
+    WholeWords.__name__ = f"WholeWords{formatter_class.__name__}"
+    return WholeWords
+
+
 class FgoArgumentParser(argparse.ArgumentParser):
     """An ``ArgumentParser`` whose errors are one ``fgo-xxx: error: <message>`` line, exit 1.
 
     Sub-command parsers made by ``add_subparsers`` are of the same class (argparse uses the
     parent's type), and their messages carry the top-level program name only (``fgo-convert``,
-    not ``fgo-convert rinex``) so every error line starts the same way.
+    not ``fgo-convert rinex``) so every error line starts the same way. Help text wraps only
+    between words (:func:`_whole_words`).
     """
+
+    def __init__(self, *args, formatter_class: type = argparse.HelpFormatter, **kwargs) -> None:
+        super().__init__(*args, formatter_class=_whole_words(formatter_class), **kwargs)
 
     def error(self, message: str) -> NoReturn:
         prog = (self.prog or "fgo").split()[0]
