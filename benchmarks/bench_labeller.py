@@ -11,7 +11,9 @@ Berlin):
   separate from the receiver clock: the simulator's atmosphere errors have a common part), and
   the fitted clock against the simulator's receiver clock;
 - smartLoc Berlin, first 60 s (labels from a second receiver that did not track the satellite):
-  balanced accuracy, κ, coverage;
+  balanced accuracy, κ, coverage; satellites from the day's precise orbits and clocks
+  (``gbm19001.sp3``, as ``fgo-label --sp3``), and for comparison the broadcast records of the
+  first evaluation (0.786) and, for information, ``--nlos-sigma-factor 3``;
 - hk_tst_static_2020 (surveyed point) and the walk (RTK reference): NLOS rate and clock fit.
 
 Run: ``FGO_SHARED_DATA=../shared/data .venv/bin/python benchmarks/bench_labeller.py``
@@ -22,7 +24,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -126,10 +128,16 @@ def _reference_check(log: GnssLog, reference) -> str:
             f"(std E {enu[:, 0].std():.1f} N {enu[:, 1].std():.1f} m, {int(ok.sum())} epochs)")
 
 
-def real(name: str, log: GnssLog, config: LabelConfig, *, static_llh=None) -> str:
+def real(name: str, log: GnssLog, config: LabelConfig, *, static_llh=None, sp3=()) -> str:
+    """One real log: labels (with precise orbits and clocks ``sp3`` for the satellites, as
+    ``fgo-label --sp3``), the reference check, agreement with the log's own labels."""
+    from gnss_io.convert import SideInputs, _attach_precise
     from gnss_io.readers.truth import static_truth
 
     ref = static_truth(*static_llh, log.obs.epoch_t_gps_s) if static_llh is not None else None
+    if sp3:
+        log = _attach_precise(log, SideInputs(sp3=tuple(sp3)))
+        name += f" [satellites: {', '.join(p.name for p in sp3)}]"
     t0 = time.perf_counter()
     result, labels = label_log(log, config=config, reference=ref, name=name)
     dt = time.perf_counter() - t0
@@ -156,12 +164,16 @@ def main() -> None:
 
     data = Path(os.environ.get("FGO_SHARED_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
     b = data / "berlin_potsdamer_platz"
-    navs = [b / "brdc1580.16n", b / "brdc1580.16g"]
-    print(real("berlin smartLoc first 60 s", convert.from_smartloc(b / "nlos_labels_rxm_rawx_first60s.csv", navs),
-               config))
+    navs, sp3 = [b / "brdc1580.16n", b / "brdc1580.16g"], [b / "gbm19001.sp3"]
+    smartloc = convert.from_smartloc(b / "nlos_labels_rxm_rawx_first60s.csv", navs)
+    print(real("berlin smartLoc first 60 s", smartloc, config, sp3=sp3))
+    print("  [first evaluation, broadcast satellites] " + real("berlin smartLoc first 60 s", smartloc, config))
+    sigma = replace(config, nlos_sigma_factor=3.0)
+    print(f"  [information only, --nlos-sigma-factor {sigma.nlos_sigma_factor:g}] "
+          + real("berlin smartLoc first 60 s", smartloc, sigma, sp3=sp3))
     print(real("berlin whole drive (libRSF reference)", convert.from_rinex(
         b / "Berlin_Potsdamer_Platz.obs", navs, SideInputs(truth=b / "ground_truth_librsf.txt",
-                                                           truth_time_offset_s=126641.7)), config))
+                                                           truth_time_offset_s=126641.7)), config, sp3=sp3))
     h = data / "hk_tst_static_2020"
     print(real("hk_tst_static_2020 (surveyed point)", convert.from_rinex(
         h / "2020_06_03_TST_03.obs", [h / f"hksc155{hr}.20{k}" for hr in "cd" for k in "nglb"]), config,

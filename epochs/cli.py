@@ -28,6 +28,9 @@ _EXAMPLES = """examples:
   # a static receiver at a surveyed point (fgo-convert --truth-static takes the same LAT,LON,H)
   fgo-label hk.mcap -o hk_labelled.mcap --truth-static 22.299915404,114.177707462,4.89
 
+  # satellite states from precise orbits and clocks for the labels (the output keeps the log's own)
+  fgo-label berlin.mcap -o berlin_labelled.mcap --sp3 gbm19001.sp3
+
 what it does (docs/gates.md, "Labels from a reference trajectory"):
   error = corrected pseudorange - range from the reference antenna - receiver clock and
   inter-system biases (estimated robustly: densest window of the trusted satellites per epoch,
@@ -56,6 +59,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="|error| at or below which it is LOS; between the two: unknown (default %(default)s m)")
     p.add_argument("--elevation-mask-deg", type=float_in(-90.0, 90.0, hi_open=True), default=d.elevation_mask_deg,
                    metavar="DEG", help="no label below this elevation, seen from the reference (default %(default)s)")
+    p.add_argument("--nlos-sigma-factor", type=float_in(0.0, 1e3), default=d.nlos_sigma_factor, metavar="K",
+                   help="where the receiver reports a pseudorange standard deviation (u-blox prStdev), NLOS also "
+                        "needs error >= K times it; 0: off (default %(default)s)")
+    p.add_argument("--sp3", type=Path, nargs="+", action="extend", default=[], metavar="FILE",
+                   help="precise orbit (SP3) file(s): satellite positions and clocks for the labels (broadcast "
+                        "GLONASS clocks are off by metres); the output log keeps its own satellite source")
+    p.add_argument("--clk", type=Path, nargs="+", action="extend", default=[], metavar="FILE",
+                   help="RINEX clock file(s) with --sp3: their clocks where they cover a satellite")
     p.add_argument("--replace-labels", action="store_true",
                    help="the log has labels already (simulator, smartLoc): replace them")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
@@ -72,7 +83,7 @@ def _run(args: argparse.Namespace) -> None:
     from gnss_io.readers.truth import static_truth
 
     config = LabelConfig(nlos_above_m=args.nlos_above_m, los_below_m=args.los_below_m,
-                         elevation_mask_deg=args.elevation_mask_deg)
+                         elevation_mask_deg=args.elevation_mask_deg, nlos_sigma_factor=args.nlos_sigma_factor)
     check_output_path(args.out, force=args.force)  # before the work, nothing created
     t0 = time.perf_counter()
     log = read_log(args.log)
@@ -91,7 +102,14 @@ def _run(args: argparse.Namespace) -> None:
         else:
             logger.warning("%s: labelling against --truth-static, not the log's own reference (which the output "
                            "keeps)", args.log)
-    result, labels = label_log(log, config=config, reference=reference, name=str(args.log))
+    satellites = log
+    if args.sp3 or args.clk:
+        # gnss_io.convert is the one home of "precise products onto a log" (fgo-convert --sp3 uses it)
+        from gnss_io.convert import SideInputs, _attach_precise
+
+        satellites = _attach_precise(log, SideInputs(sp3=tuple(args.sp3), clk=tuple(args.clk)))
+        info = replace(info, extra={**info.extra, "label_sp3": ",".join(p.name for p in [*args.sp3, *args.clk])})
+    result, labels = label_log(satellites, config=config, reference=reference, name=str(args.log))
     info = replace(info, extra={**info.extra, "label_config": json.dumps(asdict(config))})
     write_log(args.out, replace(log, labels=labels, info=info), force=args.force)
     fit, n = result.clock, len(labels)

@@ -18,7 +18,8 @@ a robust (bisquare-weighted) local line within segments between clock jumps (a r
 drifts smoothly; u-blox receivers jump by whole milliseconds). One refinement re-estimates the
 clock from the satellites the first pass calls line of sight.
 
-Label: NLOS (1) where ``error ≥ nlos_above_m``, LOS (0) where ``|error| ≤ los_below_m``, no
+Label: NLOS (1) where ``error ≥ nlos_above_m`` (and ≥ ``nlos_sigma_factor``·σ_rx where that
+option is on), LOS (0) where ``|error| ≤ los_below_m``, no
 information (−1) between, below ``elevation_mask_deg``, without a reference or without a clock.
 
 :func:`label_residuals` is the kernel (plain arrays, vectorised); :func:`label_log` is the one
@@ -68,6 +69,10 @@ class LabelConfig:
     min_support : per-epoch estimates within the half window a fitted clock needs.
     jump_m : a step of the per-epoch clock larger than this (m, beyond the drift) starts a
         new segment (u-blox millisecond jumps: 299.8 km).
+    nlos_sigma_factor : where the receiver reports a pseudorange standard deviation σ (m; u-blox
+        prStdev), NLOS needs error ≥ max(nlos_above_m, nlos_sigma_factor·σ): an error within a
+        few of the receiver's own σ is no evidence of a reflection (0: off, the default; measured
+        in docs/gates.md).
     """
 
     nlos_above_m: float = 5.0
@@ -80,6 +85,7 @@ class LabelConfig:
     smooth_half_window_s: float = 3.0
     min_support: int = 3
     jump_m: float = 150.0
+    nlos_sigma_factor: float = 0.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.nlos_above_m) and np.isfinite(self.los_below_m)):
@@ -87,6 +93,9 @@ class LabelConfig:
         if not 0.0 < self.los_below_m <= self.nlos_above_m:
             raise InputError(f"label thresholds: need 0 < los_below_m ({self.los_below_m:g}) <= nlos_above_m "
                              f"({self.nlos_above_m:g}) (--los-below-m, --nlos-above-m)")
+        if not (np.isfinite(self.nlos_sigma_factor) and self.nlos_sigma_factor >= 0.0):
+            raise InputError(f"nlos_sigma_factor must be a finite number >= 0, not {self.nlos_sigma_factor:g} "
+                             "(--nlos-sigma-factor)")
 
 
 @dataclass(frozen=True)
@@ -127,7 +136,7 @@ class ResidualLabels:
 # --------------------------------------------------------------------------- kernel
 
 def label_residuals(*, epoch_index: NDArray, t_epoch_gps_s: NDArray, raw_residual_m: NDArray,
-                    group: NDArray, el_rad: NDArray, cn0_dbhz: NDArray,
+                    group: NDArray, el_rad: NDArray, cn0_dbhz: NDArray, pr_std_m: NDArray | None = None,
                     config: LabelConfig = LabelConfig()) -> ResidualLabels:
     """Labels and errors from raw residuals (pure; inputs are not modified).
 
@@ -139,6 +148,8 @@ def label_residuals(*, epoch_index: NDArray, t_epoch_gps_s: NDArray, raw_residua
         reference antenna, m; NaN where unknown (no satellite state, no reference).
     group : (N,) clock group of each observation (constellation letter).
     el_rad : (N,) elevation seen from the reference, rad. cn0_dbhz : (N,) C/N0, dB-Hz.
+    pr_std_m : (N,) the receiver's pseudorange standard deviation, m (NaN: not reported); used
+        only with ``config.nlos_sigma_factor`` > 0.
     """
     ep = np.asarray(epoch_index, dtype=np.int64)
     t = np.asarray(t_epoch_gps_s, dtype=np.float64)
@@ -180,7 +191,10 @@ def label_residuals(*, epoch_index: NDArray, t_epoch_gps_s: NDArray, raw_residua
     error = np.where(usable, raw - isb[gi] - clock[ep], np.nan)
     nlos = np.full(raw.shape, -1, dtype=np.int8)
     nlos[np.abs(error) <= config.los_below_m] = 0
-    nlos[error >= config.nlos_above_m] = 1
+    nlos_at = np.full(raw.shape, config.nlos_above_m)
+    if pr_std_m is not None and config.nlos_sigma_factor > 0:
+        nlos_at = np.fmax(nlos_at, config.nlos_sigma_factor * np.asarray(pr_std_m, dtype=np.float64))
+    nlos[error >= nlos_at] = 1
     known = np.isfinite(error)
     negative = float(np.mean(error[known] < -config.los_below_m)) if known.any() else float("nan")
     return ResidualLabels(error, nlos, ClockFit(clock, groups, isb, *fit), negative)
@@ -343,7 +357,8 @@ def label_log(log: GnssLog, *, config: LabelConfig = LabelConfig(), reference: T
     raw[cand] = sol.pr_corrected_m[cand] - geometric_range_m(rx_ecef_m=rx[cand], sat_ecef_m=sol.sat_p_ecef_m[cand])
     el[cand] = elevation_azimuth_rad(rx_ecef_m=rx[cand], sat_ecef_m=sol.sat_p_ecef_m[cand])[0]
     result = label_residuals(epoch_index=ep, t_epoch_gps_s=obs.epoch_t_gps_s, raw_residual_m=raw,
-                             group=clock_system(obs.system), el_rad=el, cn0_dbhz=obs.cn0_dbhz, config=config)
+                             group=clock_system(obs.system), el_rad=el, cn0_dbhz=obs.cn0_dbhz,
+                             pr_std_m=obs.pr_std_m, config=config)
     if result.negative_share > MAX_NEGATIVE_SHARE:
         logger.warning("%s: %.0f %% of the pseudorange errors are below -%g m (NLOS only adds delay): the reference "
                        "is probably off by metres (an RTK base at an approximate position, a wrong height datum, a "

@@ -182,3 +182,43 @@ def test_labels_of_two_sources_in_one_log_are_refused():
         _labels_from_msgs([_label_message(source="simulator-raytrace"), _label_message(source="receiver-tracking")])
     with pytest.raises(InputError, match="unknown label source"):
         _labels_from_msgs([_label_message(source="map")])
+
+
+def test_the_receivers_sigma_only_moves_nlos_labels_to_unknown(sim, sim_labels):
+    from epochs.labelling import LabelConfig
+
+    plain, _ = sim_labels
+    strict, _ = label_log(sim.log, config=LabelConfig(nlos_sigma_factor=3.0))
+    std = sim.log.obs.pr_std_m
+    # the clock and the errors do not depend on the option, only the NLOS test does
+    assert np.allclose(strict.error_m, plain.error_m, equal_nan=True)
+    assert np.all(strict.error_m[strict.nlos == 1] >= 3.0 * std[strict.nlos == 1])
+    assert np.array_equal(strict.nlos == 0, plain.nlos == 0)
+    changed = strict.nlos != plain.nlos
+    assert changed.any() and np.all(plain.nlos[changed] == 1) and np.all(strict.nlos[changed] == -1)
+
+
+def test_precise_satellites_label_berlin_as_its_second_receiver_does(shared_data, tmp_path, capsys):
+    from sklearn.metrics import balanced_accuracy_score
+
+    from gnss_io.convert import from_smartloc
+
+    b = shared_data / "berlin_potsdamer_platz"
+    log = from_smartloc(b / "nlos_labels_rxm_rawx_first60s.csv", [b / "brdc1580.16n", b / "brdc1580.16g"])
+    path, out = tmp_path / "smartloc.mcap", tmp_path / "labelled.mcap"
+    write_log(path, log)
+    assert main([str(path), "-o", str(out), "--replace-labels", "--sp3", str(b / "gbm19001.sp3")]) == 0
+    capsys.readouterr()
+    back = read_log(out)
+    # the precise products serve the labels only: the log keeps its broadcast records
+    assert back.precise_orbits is None and len(back.ephemerides) == len(log.ephemerides)
+    assert back.info.extra["label_sp3"] == "gbm19001.sp3"
+    key = np.char.add(np.round(log.labels.t_gps_s * 1e3).astype(np.int64).astype(str), log.labels.sat_id)
+    lab_key = np.char.add(np.round(back.labels.t_gps_s * 1e3).astype(np.int64).astype(str), back.labels.sat_id)
+    order = np.argsort(key)
+    rows = order[np.searchsorted(key[order], lab_key)]
+    assert np.array_equal(key[rows], lab_key)
+    y, p = log.labels.nlos[rows], back.labels.nlos
+    both = (y >= 0) & (p >= 0)
+    # 0.807 measured (0.786 with the broadcast records); issue 12 asks for 0.80
+    assert balanced_accuracy_score(y[both], p[both]) >= 0.80
