@@ -38,11 +38,28 @@ outputs (in --out):
                   satellites offered/kept, source (fgo, or spp before the smoother started), h_err_m
   excluded.csv    per observation the gate excluded: time, satellite, signal, el, az, C/N0,
                   post-fit residual, p_nlos and predicted sigma when the gate gives them
-  summary.json    gate, epochs, wall_s, epochs_per_s, realtime_factor, n_obs, n_excluded and,
+  summary.json    gate, epochs, wall_s (the run itself), command_s (process start to the summary),
+                  epochs_per_s, realtime_factor, n_obs, n_excluded and,
                   with a reference in the log, h_rmse_m, h_p50_m, h_p95_m, h_max_m, diverged
                   (horizontal error > 30 m for more than 3 s; see docs/fgo.md)
 """
 
+
+def process_age_s() -> float:
+    """Seconds since this process started (Linux: /proc/self/stat; elsewhere since this module
+    was imported): ``summary.json``'s ``command_s`` (start-up and imports included)."""
+    try:
+        import os
+
+        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        start_s = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22: start time after boot
+        uptime_s = float(Path("/proc/uptime").read_text().split()[0])
+        return max(uptime_s - start_s, 0.0)
+    except (OSError, ValueError, IndexError):
+        return time.perf_counter() - _IMPORTED_AT
+
+
+_IMPORTED_AT = time.perf_counter()
 
 #: the Rerun recording's name in the default output folder
 DEFAULT_RECORDING = "recording.rrd"
@@ -158,6 +175,10 @@ def run_pipeline(cfg: RunConfig) -> dict:
         result = run_fgo(log, gate, cfg.fgo, path=str(cfg.log_path),
                          progress=lambda done, total: bar.update(task, completed=done))
     summary = summarize(result, log, log_path=str(cfg.log_path), settings=cfg.settings, read_s=read_s).to_dict()
+    # The whole command so far beside the smoother's own wall_s: process start (interpreter,
+    # imports, options, the gate and its model), reading the log, the run and its scoring;
+    # not writing the files after this summary (docs/fgo.md, "Speed").
+    summary["command_s"] = process_age_s()
     if out is not None or cfg.save_rrd is not None or cfg.mcap_out is not None:
         with outs.writing():
             if out is not None:
@@ -183,7 +204,8 @@ def run_pipeline(cfg: RunConfig) -> dict:
     tab.add_column("value", justify="right")
     hard = [k for k in ("epochs_predicted", "epochs_restart", "epochs_duplicate", "epochs_none", "clock_jumps")
             if summary.get(k)]
-    for k in ("epochs", "epochs_fgo", *hard, "n_obs", "n_excluded", "wall_s", "epochs_per_s", "realtime_factor",
+    for k in ("epochs", "epochs_fgo", *hard, "n_obs", "n_excluded", "wall_s", "command_s", "epochs_per_s",
+              "realtime_factor",
               "h_rmse_m", "h_p50_m", "h_p95_m", "h_max_m", "diverged", "resets"):
         if k in summary:
             v = summary[k]

@@ -89,6 +89,9 @@ class FgoConfig:
     epoch (``static_position_sigma_m`` per √s, rotation likewise in rad), so the estimate
     averages the whole past instead of following each epoch's errors with the
     constant-velocity model's 2 m/s²/√Hz. With an IMU the smoother then starts at the first fix.
+    position_covariance : read each epoch's pose marginal covariance from the smoother as the
+    epoch leaves the fixed-lag window (``RunResult.p_sd_enu_m``; docs/fgo.md, "Position
+    covariance").
     """
 
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
@@ -114,4 +117,5 @@ class FgoConfig:
     static: bool = False
     static_velocity_sigma_mps: float = 0.01
     static_position_sigma_m: float = 0.01
+    position_covariance: bool = True
 

@@ -224,6 +224,16 @@ class FixedLagEngine:
         except (RuntimeError, IndexError, ValueError) as err:
             raise SmootherFailure(f"reading epoch {keys.k} from the smoother failed: {_gtsam_message(err)}") from None
 
+    def pose_covariance(self, keys: EpochKeys) -> NDArray[np.float64] | None:
+        """Marginal covariance (6, 6) of epoch ``keys.k``'s pose in the smoother now, in GTSAM's
+        Pose3 tangent order (rotation rad, then translation m, both in the body frame), or
+        None if GTSAM cannot give it. Cheapest for the oldest epochs of the window (Bayes-tree
+        leaves, what :meth:`leaving` names): ISAM2 reuses its cached separator marginals."""
+        try:
+            return np.asarray(self._estimates.marginalCovariance(keys.pose), dtype=np.float64)
+        except (RuntimeError, IndexError, ValueError):
+            return None
+
     def solve_batch(self, initial: gtsam.Values) -> gtsam.Values:
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.config.batch_max_iterations)

@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from epochs.stream import EpochStream, StreamConfig, epoch_stream
 from fgo.noise import Weighting
-from fgo.config import FgoConfig
+from fgo.config import FgoConfig, SolverKind
 from fgo.engines import EpochState
 from fgo.smoother import EpochObservations, FgoEstimator
 from gate.base import GateEpoch, ObservationGate, PredictedState, PredictionSource, check_decision
@@ -96,8 +96,11 @@ class RunResult:
     (``FgoConfig.divergence_restart_m``); ``clock_jumps``.
 
     ``p_sd_enu_m`` (E, 3): standard deviation of the final antenna position, east/north/up
-    in the local frame of each epoch (m), from the smoother's marginal covariance; NaN where
-    none was computed (single-point rows, no smoother state), None when the run computed none.
+    in the local frame of each epoch (m), from the smoother's marginal covariance: the
+    filtering covariance of the newest epoch of the update that estimated the epoch (data up
+    to it; an upper bound of the smoothed state's, docs/fgo.md "Position covariance"); NaN
+    where none was computed (single-point rows, no smoother update, ``--solver batch``), None
+    when the run computed none (``FgoConfig.position_covariance`` false).
 
     ``wall_s``: processing time (single-point solution + gating + smoothing, not reading or
     writing files); ``timings_s`` splits it (``spp_s``, ``gate_s``) and gives the process CPU
@@ -401,7 +404,9 @@ def _with_status(result: RunResult, est: FgoEstimator, k_of_epoch: NDArray, n_fa
     if dup.size:
         src = copy_of[dup]
         for name in ("p_ecef_m", "p_body_ecef_m", "p_online_ecef_m", "p_online_body_ecef_m", "v_ecef_mps", "clk_m",
-                     "drift_mps", "source"):
+                     "drift_mps", "source", "p_sd_enu_m"):
+            if getattr(result, name) is None:
+                continue
             a = getattr(result, name).copy()
             a[dup] = a[src]
             per_epoch[name] = a
@@ -450,6 +455,10 @@ def _assemble(gate, obs, sol, stream, est, final, k_of_epoch, keep, p_nlos, sigm
     clk = np.full((n_ep, n_sys), np.nan)
     drift = np.full(n_ep, np.nan)
     source = np.full(n_ep, TrajectorySource.NONE.value, dtype="<U4")
+    sd_rows: list[int] = []
+    sd_states: list[EpochState] = []
+    sd_cov: list[NDArray] = []
+    batch = est.config.smoother.solver is SolverKind.BATCH
     for i in np.flatnonzero(k_of_epoch >= 0).tolist():
         k = int(k_of_epoch[i])
         s: EpochState | None = final.get(k)
@@ -463,6 +472,16 @@ def _assemble(gate, obs, sol, stream, est, final, k_of_epoch, keep, p_nlos, sigm
         clk[i] = s.clk_s * C
         drift[i] = s.drift_sps * C
         source[i] = TrajectorySource.FGO.value
+        cov = est.pose_cov.get(k)
+        if cov is not None and not batch:  # the fixed-lag covariance belongs to the fixed-lag state
+            sd_rows.append(i)
+            sd_states.append(s)
+            sd_cov.append(cov)
+    p_sd = None
+    if est.config.position_covariance:
+        p_sd = np.full((n_ep, 3), np.nan)
+        if sd_rows:
+            p_sd[sd_rows] = est.position_sd_enu_m(sd_states, np.array(sd_cov))
     spp_rows = (source == TrajectorySource.NONE.value) & sol.solved
     p[spp_rows] = sol.p_ecef_m[spp_rows]
     p_body[spp_rows] = sol.p_ecef_m[spp_rows]
@@ -487,5 +506,5 @@ def _assemble(gate, obs, sol, stream, est, final, k_of_epoch, keep, p_nlos, sigm
         v_ecef_mps=v, clk_m=clk, drift_mps=drift, systems=sol.systems, n_candidates=n_cand.astype(np.int64),
         n_kept=n_kept.astype(np.int64), obs_row=stream.row, obs_epoch=stream.epoch, keep=keep, p_nlos=p_nlos,
         sigma_pred_m=sigma_pred, el_rad=el, az_rad=az, pr_sigma_m=sigma_used, residual_m=residual, ls_residual_m=stream.ls_residual_m, wall_s=wall_s,
-        resets=est.resets, clock_jumps=est.clock_jumps, origin_ecef_m=origin, timings_s=timings,
+        resets=est.resets, clock_jumps=est.clock_jumps, origin_ecef_m=origin, timings_s=timings, p_sd_enu_m=p_sd,
     )

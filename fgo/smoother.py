@@ -25,6 +25,7 @@ from enum import StrEnum
 
 import gtsam
 import numpy as np
+import pymap3d
 from numpy.typing import NDArray
 
 from epochs.types import PredictedState, PredictionSource
@@ -181,6 +182,11 @@ class FgoEstimator:
         self._last_update_t = -math.inf
         self.online: dict[int, EpochState] = {}
         self.smoothed: dict[int, EpochState] = {}
+        #: smoother epoch k -> marginal covariance (6, 6) of a pose (Pose3 tangent: rotation rad,
+        #: translation m, body axes): the filtering covariance of the newest epoch of the update
+        #: that estimated k (data up to that update; for the update's last epoch its own, the
+        #: batch's other epochs share it), see :meth:`position_sd_enu_m` and docs/fgo.md
+        self.pose_cov: dict[int, NDArray[np.float64]] = {}
         self.epoch_time: dict[int, float] = {}
         self.resets = 0
         self.clock_jumps = 0
@@ -396,6 +402,35 @@ class FgoEstimator:
         p_nav = state.pose.translation() + R @ self.lever_body_m
         return self.frame.to_ecef(p_nav), self.frame.vec_to_ecef(state.v_nav_mps)
 
+    def position_sd_enu_m(self, states: list[EpochState], pose_cov: NDArray) -> NDArray[np.float64]:
+        """Standard deviations (N, 3) of the antenna positions of ``states``, east/north/up of the
+        local ENU frame at each antenna (m), from their pose covariances ``pose_cov`` (N, 6, 6)
+        (Pose3 tangent: δθ, δt in body axes; :attr:`pose_cov`).
+
+        The antenna is p = t + R·l (lever l, body): to first order δp_nav = R·δt − R·[l]×·δθ, so
+        Σ_nav = J Σ Jᵀ with J = [−R[l]×, R]; then rotated from the navigation frame (ENU at the
+        origin) to the ENU axes at the antenna (they differ by ~0.01° per km from the origin)."""
+        n = len(states)
+        if n == 0:
+            return np.zeros((0, 3))
+        R = np.array([s.pose.rotation().matrix() for s in states])           # (N, 3, 3) nav <- body
+        t = np.array([s.pose.translation() for s in states])
+        lx, ly, lz = self.lever_body_m
+        skew = np.array([[0.0, -lz, ly], [lz, 0.0, -lx], [-ly, lx, 0.0]])
+        J = np.concatenate([-R @ skew, R], axis=2)                            # (N, 3, 6)
+        cov_nav = J @ np.asarray(pose_cov) @ np.transpose(J, (0, 2, 1))      # (N, 3, 3)
+        p_ecef = self.frame.to_ecef(t + R @ self.lever_body_m)
+        lat, lon, _h = pymap3d.ecef2geodetic(p_ecef[:, 0], p_ecef[:, 1], p_ecef[:, 2], deg=False)
+        lat, lon = (np.broadcast_to(np.asarray(a, dtype=np.float64), (n,)) for a in (lat, lon))  # scalars for n = 1
+        sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
+        zero = np.zeros(n)
+        R_ecef_enu = np.stack([np.stack([-so, -sl * co, cl * co], axis=1), np.stack([co, -sl * so, cl * so], axis=1),
+                               np.stack([zero, cl, sl], axis=1)], axis=1)     # (N, 3, 3) ENU -> ECEF
+        A = np.transpose(R_ecef_enu, (0, 2, 1)) @ self.frame.R_ecef_nav        # local ENU <- nav
+        cov_enu = A @ cov_nav @ np.transpose(A, (0, 2, 1))
+        var = np.diagonal(cov_enu, axis1=1, axis2=2)
+        return np.sqrt(np.where(var >= 0, var, np.nan))
+
     def predicted_state(self, state: EpochState) -> PredictedState:
         """The gate's view of a predicted state (ECEF, antenna, clocks in metres)."""
         p, v = self.antenna_ecef(state)
@@ -485,8 +520,7 @@ class FgoEstimator:
         eng = seg.engine
         t_last = pend.states[-1][1].t_gps_s
         with_bias = self.imu is not None
-        for k in eng.dropped_by_update(t_last):
-            self.smoothed[k] = eng.state(EpochKeys(k), self.epoch_time[k], with_bias)
+        self._freeze(eng, eng.dropped_by_update(t_last), with_bias)
         eng.update([(k, st.t_gps_s, keys) for k, st, keys in pend.states], pend.graph, pend.values)
         # Online estimate: what the system knows at each epoch's time. Epochs inside an update
         # batch only had their prediction then; the batch's last epoch has the update.
@@ -495,14 +529,26 @@ class FgoEstimator:
         k_last, st_last, _keys = pend.states[-1]
         est = eng.state(EpochKeys(k_last), st_last.t_gps_s, with_bias)
         self.online[k_last] = est
+        if self.config.position_covariance:
+            # The newest epoch sits in the Bayes tree's root clique: its marginal is cheap (~1 ms
+            # per update), while the oldest epoch's, as it leaves the window, costs ~40 ms (ISAM2
+            # rebuilds the separator marginals from the root down after every update).
+            cov = eng.pose_covariance(EpochKeys(k_last))
+            if cov is not None:
+                for k, _st, _keys in pend.states:
+                    self.pose_cov[k] = cov
         leaving = eng.leaving(t_last)
-        for k in leaving:
-            self.smoothed[k] = eng.state(EpochKeys(k), self.epoch_time[k], with_bias)
+        self._freeze(eng, leaving, with_bias)
         eng.marginalize(leaving)
         self._last = est
         self._last_update_t = t_last
         self._pending = _Pending()
         return est
+
+    def _freeze(self, eng: FixedLagEngine, ks: list[int], with_bias: bool) -> None:
+        """The final fixed-lag estimates of epochs ``ks``, read just before they leave the window."""
+        for k in ks:
+            self.smoothed[k] = eng.state(EpochKeys(k), self.epoch_time[k], with_bias)
 
     def _step(self, pred: EpochState, obs: EpochObservations) -> EpochState:
         cfg = self.config
@@ -605,7 +651,7 @@ class FgoEstimator:
         for k in seg.engine.in_window():
             if k not in self.smoothed:
                 try:
-                    self.smoothed[k] = seg.engine.state(EpochKeys(k), self.epoch_time[k], self.imu is not None)
+                    self._freeze(seg.engine, [k], self.imu is not None)
                 except (SmootherFailure, RuntimeError):
                     if k in self.online:
                         self.smoothed[k] = self.online[k]

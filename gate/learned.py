@@ -39,16 +39,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gate.base import GateEpoch, PredictedState, register_gate
-from gate.classical import SvmClassifier, XgbClassifier
-from gate.features import FEATURE_NAMES, FEATURE_VERSION, EpochFeatureBuilder, FeatureConfig, FeatureSet
-from gate.nets import AttnLstmClassifier, LstmClassifier
+from gate.features import FEATURE_NAMES, FEATURE_VERSION, EpochFeatureBuilder, FeatureConfig, FeatureScaler, FeatureSet
 from gnss_io import __version__ as TOOLKIT_VERSION
 from plumbing.errors import FgoError, InputError, OutputExistsError
 from epochs.types import GateDecision
 
 __all__ = [
     "MODEL_KINDS",
-    "ESTIMATORS",
     "SHIPPED_MODEL_DIR",
     "MODEL_FORMAT_VERSION",
     "ModelVersionWarning",
@@ -68,9 +65,26 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-ESTIMATORS = {"attn_lstm": AttnLstmClassifier, "lstm": LstmClassifier, "svm": SvmClassifier,
-              "xgboost": XgbClassifier}
-MODEL_KINDS = tuple(ESTIMATORS)
+#: model kind -> (module, class) of its estimator; imported on first use (torch alone takes 4-5 s of a
+#: cold process on the busy 2-core machine, and a gate running a stored ONNX graph never needs it)
+_ESTIMATOR_HOMES = {"attn_lstm": ("gate.nets", "AttnLstmClassifier"), "lstm": ("gate.nets", "LstmClassifier"),
+                    "svm": ("gate.classical", "SvmClassifier"), "xgboost": ("gate.classical", "XgbClassifier")}
+MODEL_KINDS = tuple(_ESTIMATOR_HOMES)
+
+
+def _estimator_class(kind: str):
+    import importlib
+
+    module, name = _ESTIMATOR_HOMES[kind]
+    return getattr(importlib.import_module(module), name)
+
+
+def __getattr__(name: str):
+    # ESTIMATORS (kind -> estimator class) is built on first access: it imports torch and xgboost
+    if name == "ESTIMATORS":
+        return {kind: _estimator_class(kind) for kind in MODEL_KINDS}
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 SHIPPED_MODEL_DIR = Path(__file__).resolve().parent / "models"
 MODEL_FORMAT = "fgo-nlos-model"
 MODEL_FORMAT_VERSION = 1
@@ -81,22 +95,34 @@ class ModelVersionWarning(UserWarning):
     """A model file was written by another version of the toolkit or of its backend library."""
 
 
+def _installed_version(module: str, *distributions: str) -> str:
+    """A library's version from its installed metadata (no import: torch and scikit-learn take
+    seconds to import), else from the imported module's ``__version__``."""
+    from importlib import metadata
+
+    for dist in distributions:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            continue
+    import importlib
+
+    return str(importlib.import_module(module).__version__)
+
+
 def library_versions() -> dict[str, str]:
     """Versions of the toolkit and the libraries a model depends on."""
-    import sklearn
-    import torch
-    import xgboost
-
     return {"fgo_toolkit": TOOLKIT_VERSION, "feature_version": FEATURE_VERSION, "numpy": np.__version__,
-            "torch": torch.__version__.split("+")[0], "scikit_learn": sklearn.__version__,
-            "xgboost": xgboost.__version__, "python": platform.python_version()}
+            "torch": _installed_version("torch", "torch").split("+")[0],
+            "scikit_learn": _installed_version("sklearn", "scikit-learn"),
+            "xgboost": _installed_version("xgboost", "xgboost", "xgboost-cpu"), "python": platform.python_version()}
 
 
 def make_estimator(kind: str, **params: object):
     """A fresh estimator of ``kind`` (one of :data:`MODEL_KINDS`) with ``params``."""
-    cls = ESTIMATORS.get(kind)
-    if cls is None:
+    if kind not in _ESTIMATOR_HOMES:
         raise InputError(f"unknown model kind {kind!r}; choose one of {', '.join(MODEL_KINDS)}")
+    cls = _estimator_class(kind)
     try:
         return cls(**params)
     except TypeError as err:
@@ -299,8 +325,70 @@ def _check_arrays(path: Path, kind: str, arrays: dict, features: FeatureConfig) 
                              f"{features.n_steps}")
 
 
-def load_model(name_or_path: str | Path) -> NlosModel:
+class OnnxEpochNet:
+    """Inference-only form of a network (``attn_lstm``, ``lstm``) for the gates: the model file's
+    per-epoch ONNX graph on ONNX Runtime, its feature scaler and error scale; no torch.
+
+    Built by :func:`load_model` with ``inference_only=True`` when the file's graph is the
+    project exporter's graph of the file's weights (:func:`gate.onnx_graph.stored_graph_problem`).
+    The numbers are those of :meth:`gate.nets.NetEstimator.predict_epoch` on its ONNX Runtime path
+    (same graph, same session settings, same arithmetic after it), which the full estimator
+    checks against the eager network when it opens the session; this form does not repeat that
+    check (it needs torch). Only :meth:`predict_epoch` (one receiver epoch); whole feature sets
+    (``predict_proba`` over groups) need the full estimator.
+    """
+
+    predicts_error = True
+
+    def __init__(self, kind: str, scaler: FeatureScaler, n_steps: int, error_scale_m: float, blob: bytes):
+        self.kind = kind
+        self.scaler_ = scaler
+        self.n_steps_ = int(n_steps)
+        self.error_scale_m = float(error_scale_m)
+        self.onnx_epoch_ = blob
+        from gate.onnx_graph import onnx_session
+
+        self._ort = onnx_session(blob)
+
+    def predict_epoch(self, Z: NDArray[np.float32]) -> tuple[NDArray, NDArray]:
+        """Normalised ``Z`` (n, T, 5) -> p(NLOS) (n,) and pseudorange error (n,), m."""
+        logit, err = self._ort.run(None, {"x": np.ascontiguousarray(Z, dtype=np.float32)})
+        p = 1.0 / (1.0 + np.exp(-logit.astype(np.float64)))
+        return p, err.astype(np.float64) * self.error_scale_m
+
+    def compile_epoch_path(self) -> str:
+        return "onnxruntime (stored graph, no torch)"
+
+
+def _onnx_only(kind: str, params: dict, arrays: dict) -> OnnxEpochNet | None:
+    """The torch-free :class:`OnnxEpochNet` of a network's arrays, or None when the file has no
+    per-epoch graph, the graph is not the exporter's graph of these weights, or ONNX Runtime
+    cannot open it (the caller then builds the full estimator)."""
+    if kind not in ("attn_lstm", "lstm") or "onnx_epoch" not in arrays:
+        return None
+    from gate.onnx_graph import stored_graph_problem
+
+    blob = np.asarray(arrays["onnx_epoch"], dtype=np.uint8).tobytes()
+    problem = stored_graph_problem(blob, [v for k, v in arrays.items() if k.startswith("net.")])
+    if problem is not None:
+        logger.info("%s: stored ONNX graph not used without torch (%s)", kind, problem)
+        return None
+    if not isinstance(params.get("error_scale_m"), (int, float)):  # saved files record it (get_params)
+        return None
+    try:
+        return OnnxEpochNet(kind, FeatureScaler.from_arrays(arrays), int(arrays["n_steps"]),
+                            float(params["error_scale_m"]), blob)
+    except Exception as err:  # noqa: BLE001 - a graph ORT cannot open leaves the torch path
+        logger.info("%s: ONNX Runtime cannot open the stored graph (%s)", kind, err)
+        return None
+
+
+def load_model(name_or_path: str | Path, *, inference_only: bool = False) -> NlosModel:
     """Read a model file (or a shipped model by name); warns on version mismatches.
+
+    ``inference_only``: a network whose file holds the exporter's per-epoch ONNX graph of its
+    weights comes back as an :class:`OnnxEpochNet` (per-epoch prediction only, torch not
+    imported); what the gates use. Otherwise, and for every other file, the full estimator.
 
     Nothing in the file is trusted: the archive's array headers are bounded before numpy
     allocates (:func:`_check_archive`), ``allow_pickle=False``, hyper-parameters and the
@@ -330,7 +418,7 @@ def load_model(name_or_path: str | Path) -> NlosModel:
         raise InputError(f"{path}: model file format {meta.get('format_version')} is newer than this toolkit reads "
                          f"({MODEL_FORMAT_VERSION})")
     kind = meta.get("kind")
-    if kind not in ESTIMATORS:
+    if kind not in _ESTIMATOR_HOMES:
         raise InputError(f"{path}: unknown model kind {kind!r}")
     versions = meta.get("versions", {})
     _check_versions(path, kind, versions if isinstance(versions, dict) else {})
@@ -341,7 +429,9 @@ def load_model(name_or_path: str | Path) -> NlosModel:
     _check_arrays(path, kind, arrays, features)
     params = _params_from_json(meta.get("params", {}))
     try:
-        est = ESTIMATORS[kind].from_arrays(params, arrays)
+        est = _onnx_only(kind, params, arrays) if inference_only else None
+        if est is None:
+            est = _estimator_class(kind).from_arrays(params, arrays)
         if hasattr(est, "restore_learned_meta"):
             learned = meta.get("learned", {})
             est.restore_learned_meta(learned if isinstance(learned, dict) else {})
@@ -442,7 +532,7 @@ class LearnedGate:
             raise FgoError(f"{self.kind}: threshold must be in [0, 1], got {threshold}")
         if not float(deweight) >= 0.0:
             raise FgoError(f"{self.kind}: deweight must be >= 0, got {deweight}")
-        self.model_ = load_model(self.kind if model is None else model)
+        self.model_ = load_model(self.kind if model is None else model, inference_only=True)
         if self.model_.kind != self.kind:
             raise FgoError(f"{model}: holds a model of kind {self.model_.kind!r}, not {self.kind!r} "
                            f"(use --gate {self.model_.kind})")
@@ -451,7 +541,9 @@ class LearnedGate:
                            f"error (attn_lstm, lstm)")
         self.window_s = self.model_.features.window_s
         self._features = EpochFeatureBuilder(self.model_.features)
-        if self.kind in ("attn_lstm", "lstm"):
+        if isinstance(self.model_.estimator, OnnxEpochNet):
+            logger.info("%s: per-epoch inference on %s", self.kind, self.model_.estimator.compile_epoch_path())
+        elif self.kind in ("attn_lstm", "lstm"):
             import torch
 
             torch.set_num_threads(max(1, int(threads)))

@@ -81,9 +81,11 @@ def test_estimate_positions_equal_the_trajectory_csv(run_out):
     # Both sides are the same float64 positions through WGS-84 conversions (~1e-9 m round trip);
     # 1 mm is the brief's bar and far below any real difference (an epoch off by one moves metres).
     assert np.abs(mcap_ecef - csv_ecef).max() < 1e-3
-    # UNKNOWN covariance unless the run computed standard deviations (trajectory.csv sdn_m)
-    kind = 2 if "sdn_m" in rows[0] and rows[0]["sdn_m"] != "" else 0
-    assert all(m.frame_id == "wgs84" and m.position_covariance_type == kind for _, m in msgs)
+    # UNKNOWN covariance unless the run computed a standard deviation for the row (trajectory.csv
+    # sdn_m; the smoother's rows have one, single-point rows before it started none)
+    kinds = [2 if r.get("sdn_m", "") != "" else 0 for r in rows]
+    assert [m.frame_id for _, m in msgs] == ["wgs84"] * len(rows)
+    assert [m.position_covariance_type for _, m in msgs] == kinds
     # the message timestamp and the MCAP log time are the same GPS-scale instant
     assert all(m.timestamp.ToNanoseconds() == t for t, m in msgs)
 
