@@ -11,10 +11,17 @@ processes on this machine, or this process itself with one worker. Another imple
 (e.g. a Ray cluster, issue 11) only has to provide :class:`Executor`'s three members; the
 callers (``fgo-compare``, ``fgo-report``) take any executor.
 
-Failures. An exception raised by the function propagates to the caller (a bug or bad input
-fails the same way on a second try). A job whose worker is lost (the process died: a crash in
-native code, out of memory) is reported and retried once, alone in a fresh process, while the
-other jobs go on; a job that loses that worker too gets a :class:`JobFailure` as its result.
+Failures. By default an exception raised by the function propagates to the caller (a bug or
+bad input fails the same way on a second try). With ``retry_errors=True`` (the many-log runs of
+``fgo-compare`` and ``fgo-eval``) a job that raises is reported (a warning naming the job and the
+error) and run once more while the other jobs go on; when it raises again its result is a
+:class:`JobFailure` carrying the error's text. A job whose worker is lost (the process died: a
+crash in native code, out of memory) is reported and retried once, alone in a fresh process,
+while the other jobs go on; a job that loses that worker too gets a :class:`JobFailure` as its
+result.
+
+The Ray implementation is :class:`plumbing.ray_pool.RayExecutor` (same protocol, same
+results, same failure rules), for a cluster given by its address.
 """
 
 from __future__ import annotations
@@ -27,12 +34,13 @@ import signal
 import sys
 import threading
 import time
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol, Sequence
 
-__all__ = ["MAX_WORKERS", "JobFailure", "Executor", "LocalExecutor", "local_executor", "n_workers", "parallel_map"]
+__all__ = ["MAX_WORKERS", "JobFailure", "Executor", "LocalExecutor", "local_executor", "n_workers", "parallel_map",
+           "call_catching", "JobProgress"]
 
 logger = logging.getLogger(__name__)
 
@@ -47,10 +55,35 @@ Progress = Callable[[int, int], None]
 
 @dataclass(frozen=True)
 class JobFailure:
-    """Stands in for the result of a job whose worker was lost twice (e.g. a segmentation
-    fault in a native library): once among the other jobs, once alone."""
+    """Stands in for the result of a job that failed twice: its worker was lost twice (e.g. a
+    segmentation fault in a native library: once among the other jobs, once alone), or, with
+    ``retry_errors``, it raised twice (``reason``: ``"ExceptionType: message"`` of the second
+    error)."""
 
     reason: str
+
+
+@dataclass(frozen=True)
+class _Raised:
+    """What :func:`call_catching` returns for a job that raised: the error as text (always
+    picklable, whatever the exception holds)."""
+
+    reason: str
+
+
+def call_catching(fn: Callable, *args: Any) -> Any:
+    """``fn(*args)``, or a :class:`_Raised` with ``"Type: message"`` when it raises an
+    ``Exception`` (not ``Interrupted``/``KeyboardInterrupt``: those stop the run). Module level,
+    so worker processes and Ray tasks can run it."""
+    try:
+        return fn(*args)
+    except Exception as err:  # noqa: BLE001 - the job's failure is its result; the caller retries it once
+        text = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        return _Raised(f"{type(err).__name__}: {text}" if text else type(err).__name__)
+
+
+def _job_name(labels: Sequence[str] | None, fn: Callable, i: int) -> str:
+    return labels[i] if labels is not None else f"job {i} of {getattr(fn, '__name__', '?')}"
 
 
 _LOST = ("worker process died (a crash in native code, e.g. GTSAM, or out of memory); "
@@ -64,8 +97,10 @@ class Executor(Protocol):
     def workers(self) -> int: ...
 
     def map(self, fn: Callable, items: Sequence[tuple], *, on_done: OnDone | None = None,
-            progress: Progress | None = None) -> list:
-        """``[fn(*item) for item in items]`` (a :class:`JobFailure` for a lost job), in input order."""
+            progress: Progress | None = None, retry_errors: bool = False,
+            labels: Sequence[str] | None = None) -> list:
+        """``[fn(*item) for item in items]`` (a :class:`JobFailure` for a job that failed twice,
+        see the module docstring), in input order; ``labels``: the jobs' names in messages."""
         ...
 
     def close(self, *, cancel: bool = False) -> None:
@@ -98,7 +133,8 @@ class LocalExecutor:
         return self._workers
 
     def map(self, fn: Callable, items: Sequence[tuple], *, on_done: OnDone | None = None,
-            progress: Progress | None = None) -> list:
+            progress: Progress | None = None, retry_errors: bool = False,
+            labels: Sequence[str] | None = None) -> list:
         """``[fn(*item) for item in items]``, results in input order (see the module docstring
         for failures). ``fn`` must be a module-level function and the items must pickle."""
         items = list(items)
@@ -113,31 +149,61 @@ class LocalExecutor:
             if progress is not None:
                 progress(done, total)
 
+        call, head = (call_catching, (fn,)) if retry_errors else (fn, ())
         if self._workers <= 1:
             out = []
             for i, it in enumerate(items):
-                out.append(fn(*it))
-                finished(i, out[-1])
+                r = call(*head, *it)
+                if isinstance(r, _Raised):
+                    _warn_retry(_job_name(labels, fn, i), r.reason)
+                    r = call(*head, *it)
+                    if isinstance(r, _Raised):
+                        r = _give_up(_job_name(labels, fn, i), r.reason)
+                out.append(r)
+                finished(i, r)
             return out
         pending = object()
         results: list = [pending] * total
         try:
             pool = self._process_pool()
-            futures = {_submit(pool, fn, *it): i for i, it in enumerate(items)}
-            for fut in as_completed(futures):
-                i = futures[fut]
-                results[i] = fut.result()
-                finished(i, results[i])
+            futures = {_submit(pool, call, *head, *it): i for i, it in enumerate(items)}
+            retried: set[int] = set()
+            while futures:
+                ready, _ = wait(list(futures), return_when=FIRST_COMPLETED)
+                for fut in ready:
+                    i = futures.pop(fut)
+                    r = fut.result()
+                    if isinstance(r, _Raised):
+                        if i not in retried:
+                            retried.add(i)
+                            _warn_retry(_job_name(labels, fn, i), r.reason)
+                            futures[_submit(pool, call, *head, *items[i])] = i
+                            continue
+                        r = _give_up(_job_name(labels, fn, i), r.reason)
+                    results[i] = r
+                    finished(i, r)
         except BrokenProcessPool:
             self._drop_pool()
             missing = [i for i, r in enumerate(results) if r is pending]
             logger.warning("a worker process died; running %d unfinished job(s) again, one process each", len(missing))
             for i in missing:
-                results[i] = _run_alone(fn, items[i])
-                if isinstance(results[i], JobFailure):
-                    logger.error("job %d of %s: %s", i, getattr(fn, "__name__", "?"), results[i].reason)
+                results[i] = _run_alone(call, (*head, *items[i]))
+                if isinstance(results[i], _Raised):
+                    results[i] = _give_up(_job_name(labels, fn, i), results[i].reason)
+                elif isinstance(results[i], JobFailure):
+                    logger.error("%s: %s", _job_name(labels, fn, i), results[i].reason)
                 finished(i, results[i])
         return results
+
+    def prestart(self, modules: Sequence[str] = ()) -> None:
+        """Start the worker processes now and let each import ``modules`` (e.g. GTSAM, the
+        learned gates) while this process still prepares the jobs; returns at once. Nothing
+        with one worker."""
+        if self._workers <= 1:
+            return
+        pool = self._process_pool()
+        for _ in range(self._workers):
+            _submit(pool, _import_modules, tuple(modules))
 
     def close(self, *, cancel: bool = False) -> None:
         if self._pool is None:
@@ -173,14 +239,68 @@ def local_executor(jobs: int = MAX_WORKERS) -> LocalExecutor:
 
 def parallel_map(fn: Callable, items: Sequence[tuple], *, jobs: int = MAX_WORKERS,
                  executor: Executor | None = None, on_done: OnDone | None = None,
-                 progress: Progress | None = None) -> list:
+                 progress: Progress | None = None, retry_errors: bool = False,
+                 labels: Sequence[str] | None = None) -> list:
     """``executor.map(fn, items, ...)``; without an ``executor``, a :class:`LocalExecutor` of up
     to ``jobs`` workers (no more than there are items) for this call only."""
+    opts: dict[str, Any] = dict(on_done=on_done, progress=progress)
+    if retry_errors or labels is not None:  # executors written before these options need not know them
+        opts.update(retry_errors=retry_errors, labels=labels)
     if executor is not None:
-        return executor.map(fn, items, on_done=on_done, progress=progress)
+        return executor.map(fn, items, **opts)
     items = list(items)
     with LocalExecutor(n_workers(jobs, len(items))) as own:
-        return own.map(fn, items, on_done=on_done, progress=progress)
+        return own.map(fn, items, **opts)
+
+
+class JobProgress:
+    """Jobs done / total on stderr while a pool runs: a bar (tqdm) on a terminal, else one
+    plain line per finished job (``PROG: [done/total] TEXT``); nothing at all when disabled
+    (``--no-progress``). Call :meth:`done` once per finished job; :meth:`close` at the end."""
+
+    def __init__(self, prog: str, total: int, *, enabled: bool = True, desc: str = "jobs", stream: Any = None):
+        self.prog, self.total, self.enabled = prog, int(total), bool(enabled)
+        self.stream = stream if stream is not None else sys.stderr
+        self.n = 0
+        self._bar = None
+        isatty = getattr(self.stream, "isatty", None)
+        if self.enabled and callable(isatty) and isatty():
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=self.total, desc=f"{prog}: {desc}", unit="job", file=self.stream, leave=False,
+                             dynamic_ncols=True)
+
+    def done(self, text: str = "") -> None:
+        """One more job finished; ``text`` says how (printed as a line, above the bar on a terminal)."""
+        self.n += 1
+        if not self.enabled:
+            return
+        line = f"{self.prog}: [{self.n}/{self.total}] {text}".rstrip()
+        if self._bar is not None:
+            self._bar.write(line, file=self.stream)
+            self._bar.update(1)
+        else:
+            print(line, file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+    def __enter__(self) -> "JobProgress":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _warn_retry(name: str, reason: str) -> None:
+    logger.warning("%s failed (%s); running it once more", name, reason)
+
+
+def _give_up(name: str, reason: str) -> JobFailure:
+    logger.error("%s failed again (%s); the other jobs go on", name, reason)
+    return JobFailure(reason)
 
 
 # --------------------------------------------------------------------------- worker processes
@@ -232,6 +352,13 @@ def _worker_init(n_threads: int, parent_pid: int | None = None) -> None:
     except ImportError:  # jobs without a learned model do not need torch
         pass
     logging.basicConfig(level=logging.WARNING, format="%(processName)s: %(levelname)s: %(message)s")
+
+
+def _import_modules(modules: tuple[str, ...]) -> None:
+    import importlib
+
+    for m in modules:
+        importlib.import_module(m)
 
 
 def _spawn_pool(n: int) -> ProcessPoolExecutor:

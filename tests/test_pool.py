@@ -39,3 +39,34 @@ def test_progress_counts_every_job_once():
     assert [r for r, _pid in res] == [0, 1, 4, 9, 16]  # input order, whichever worker finished first
     assert os.getpid() not in {pid for _r, pid in res}
     assert seen == [(n, 5) for n in range(1, 6)] and sorted(done) == list(range(5))
+
+
+def _fail_first_time(marker_dir: str, x: int) -> int:
+    """Raises the first time it runs for ``x`` (leaves a marker file), returns x*x the second."""
+    from pathlib import Path
+
+    m = Path(marker_dir) / f"{x}.ran"
+    if x == 2 and not m.exists():
+        m.write_text("1")
+        raise RuntimeError("transient")
+    if x == 3:
+        raise ValueError("always")
+    return x * x
+
+
+def test_a_raising_job_is_retried_once_on_the_workers(tmp_path, caplog):
+    with LocalExecutor(2) as ex, caplog.at_level("WARNING"):
+        res = ex.map(_fail_first_time, [(str(tmp_path), i) for i in range(5)], retry_errors=True,
+                     labels=[f"square {i}" for i in range(5)])
+    assert res[:3] == [0, 1, 4] and res[4] == 16  # the transient failure succeeded on its second run
+    assert isinstance(res[3], JobFailure) and res[3].reason == "ValueError: always"
+    msgs = [r.getMessage() for r in caplog.records]
+    assert sum("running it once more" in m for m in msgs) == 2  # square 2 and square 3, once each
+    assert any(m.startswith("square 3 failed again (ValueError: always)") for m in msgs)
+
+
+def test_without_retry_errors_an_exception_reaches_the_caller():
+    import pytest
+
+    with LocalExecutor(1) as ex, pytest.raises(ValueError, match="always"):
+        ex.map(_fail_first_time, [("/nonexistent", 3)])
