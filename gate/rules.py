@@ -9,7 +9,6 @@ from typing import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import chdtri
 
 from gate.base import GateEpoch, PredictedState, PredictionSource, register_gate
 from gnss_io.corrections import geometric_range_m
@@ -165,6 +164,8 @@ def raim_exclusion(sat_p_ecef_m: NDArray, pr_corrected_m: NDArray, sigma_m: NDAr
                             prior_p_ecef_m, prior_sigma_m, iterations)
         stat = float(np.sum((r / sigma_m[idx]) ** 2))
         if dof not in threshold_cache:
+            from scipy.special import chdtri  # here: scipy.special costs ~0.7 s of every gate's start-up
+
             threshold_cache[dof] = float(chdtri(dof, p_false_alarm))  # P(chi2_dof > x) = p_fa
         if stat <= threshold_cache[dof] or idx.size - 1 < min_satellites:
             break

@@ -12,7 +12,6 @@ from __future__ import annotations
 import numpy as np
 import pymap3d
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from gnss_io.interpolation import bracket, lerp_rows
 from gnss_io.types import GnssLog, TruthSamples
@@ -59,6 +58,8 @@ def reference_antenna_ecef_m(truth: TruthSamples, t_gps_s: NDArray, *, lever_bod
     known = np.all(np.isfinite(q), axis=1) & np.all(np.isfinite(p), axis=1)
     out = np.full_like(p, np.nan)
     if known.any():
+        from scipy.spatial.transform import Rotation  # here: scipy.spatial costs ~1 s of fgo-run's start-up
+
         lever_enu = Rotation.from_quat(q[known][:, [1, 2, 3, 0]]).apply(np.asarray(lever_body_m, dtype=np.float64))
         lat, lon, _h = pymap3d.ecef2geodetic(p[known, 0], p[known, 1], p[known, 2])
         dx, dy, dz = pymap3d.enu2uvw(lever_enu[:, 0], lever_enu[:, 1], lever_enu[:, 2], lat, lon)
