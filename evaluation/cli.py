@@ -45,8 +45,10 @@ outputs (in --out):
 """
 
 _REPORT_EXAMPLES = """examples:
-  fgo-report --out report_full              # the paper's experiments (≈ 20–30 min on 2 cores)
-  fgo-report --out /tmp/report_quick --quick   # small variant for CI (about half a minute)
+  fgo-report --out report_full              # the paper's experiments: 4.6 min on an idle 2-core
+                                            # machine (docs/report.md), 35 min at a load average of 7-17
+  fgo-report --out /tmp/report_quick --quick   # small variant for CI: 1.7 min at a load average of 7
+  # (report.md states its own wall time, per step, and the load average)
   fgo-report --out docs --force --work /tmp/fgo_report_work --keep-work
 
 outputs (in --out): report.md (tables next to the paper's numbers), report.json (every number),
