@@ -362,6 +362,8 @@ def _spp(args: argparse.Namespace) -> None:
             "residual_m": sol.residual_m, "used": sol.used})
         write_json(outs.path(out / "summary.json"), summary)
     tab = Table(title=f"fgo-spp {args.log.name}")
+    tab.add_column("metric")
+    tab.add_column("value", justify="right")  # as fgo-run's table
     for k in ("epochs", "epochs_solved", "epochs_per_s", "h_rmse_m", "h_p50_m", "h_p95_m", "h_max_m"):
         if k in summary:
             v = summary[k]
