@@ -30,6 +30,10 @@ _COMPARE_EXAMPLES = """examples:
   fgo-compare berlin_labels.mcap --gates passthrough,raim,oracle --gate-arg raim:p_false_alarm=1e-4 --out cmp_b
   fgo-compare deep.mcap --gates passthrough,examples.custom_gate:MyGate --out cmp_plugin   # from the repo root
 
+  # many logs at once (paths, quoted globs, or --manifest FILE: one path or pattern per line, # comments)
+  fgo-compare 'drives/*.mcap' --gates passthrough,raim,xgboost,attn_lstm --out cmp_fleet
+  fgo-compare --manifest drives.txt --gates passthrough,raim --out cmp_fleet --ray auto   # on a Ray cluster
+
 gates: without --gates the default list (passthrough,raim,svm,xgboost,lstm,attn_lstm) runs, and
 default gates that cannot run here (a learned gate without its model file) are skipped with a
 warning; gates named with --gates must all run, otherwise nothing runs and the error names them.
@@ -42,6 +46,14 @@ outputs (in --out):
   <gate>/           the fgo-run outputs of each gate (trajectory.csv, excluded.csv, summary.json)
   --save FILE.rrd   one Rerun recording: map and ENU views with every trajectory and the reference,
                     the errors of all gates in one plot, a sky plot per gate (excluded satellites red)
+
+many logs (more than one log, a glob pattern or --manifest; docs/fleets.md): every log x gate run is
+one job on the local worker processes (--jobs) or on a Ray cluster (--ray ADDRESS|auto|local); the
+results are the same whichever ran them. In --out: <log>/ per log with the outputs above and
+<log>/comparison.rrd, plus fleet.md and fleet.json (a row per log, a column per gate). A run that
+fails is reported and run once more while the others go on; one that fails twice is listed and the
+command exits with 1 after writing the rest. Progress: jobs done / total (a bar on a terminal,
+one line per job otherwise; --no-progress for neither).
 """
 
 _REPORT_EXAMPLES = """examples:
@@ -70,7 +82,12 @@ def build_compare_parser() -> argparse.ArgumentParser:
         description="Run several observation gates on the same log and compare the trajectories: accuracy, "
                     "divergence, exclusions (and their precision/recall against labels), side by side in "
                     "tables, plots and one Rerun recording.", epilog=_COMPARE_EXAMPLES)
-    p.add_argument("log", type=Path, help="fgo MCAP log (fgo-convert / fgo-sim output)")
+    p.add_argument("log", nargs="*", metavar="LOG", help="fgo MCAP log(s) (fgo-convert / fgo-sim output): paths or quoted "
+                   "glob patterns ('drives/*.mcap'); several logs (or a pattern, or --manifest) give the many-log "
+                   "outputs described below")
+    p.add_argument("--manifest", type=Path, action="append", default=[], metavar="FILE",
+                   help="text file listing logs, one path or glob pattern per line (# comments; relative to the "
+                        "file's folder); repeatable")
     p.add_argument("--gates", metavar="A,B,...", help="comma-separated gate names or plugins "
                    "(package.module:Class, importable from the current directory or PYTHONPATH; "
                    "default: passthrough,raim,svm,xgboost,lstm,attn_lstm)")
@@ -86,7 +103,13 @@ def build_compare_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int_in(1, 64), default=2, metavar="N",
                    help="worker processes (at most 2; 1 runs in this process, and so do comparisons of fewer "
                         "than 2000 epochs x gates, where starting workers costs more than it saves; "
-                        "default %(default)s)")
+                        "default %(default)s; not used with --ray)")
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="run the jobs on a Ray cluster instead: auto (the cluster this machine joined, e.g. by "
+                        "'ray start --head'), HOST:PORT or ray://HOST:PORT of its head node, or local (a "
+                        "2-CPU cluster started for this command); needs the ray package")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress output (default: a bar of jobs done / total on a terminal, else one line per job)")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     _add_smoother_options(p)
     p.add_argument("-v", "--verbose", action="store_true", help="log progress details (INFO) to stderr")
@@ -126,7 +149,8 @@ def compare_config(args: Namespace):
     """
     from evaluation.run_cli import RunConfig, build_parser
 
-    ns = build_parser().parse_args([str(args.log), "--gate", "passthrough", "--no-viewer", "--no-progress"])
+    first = args.log[0] if isinstance(args.log, list) and args.log else (args.log or "log.mcap")
+    ns = build_parser().parse_args([str(first), "--gate", "passthrough", "--no-viewer", "--no-progress"])
     for dest in _SMOOTHER_DESTS:
         if hasattr(args, dest) and hasattr(ns, dest):
             setattr(ns, dest, getattr(args, dest))
@@ -135,23 +159,60 @@ def compare_config(args: Namespace):
     return rc.fgo, settings
 
 
+def _is_fleet(args: Namespace) -> bool:
+    from plumbing.log_sets import is_pattern
+
+    return len(args.log) > 1 or bool(args.manifest) or any(is_pattern(x) for x in args.log)
+
+
+def _executor(args: Namespace, n_jobs: int, work_epochs: int):
+    """The executor of this command: a Ray cluster (--ray), else local worker processes
+    (one, in this process, for small work: :data:`evaluation.compare.MIN_PARALLEL_EPOCHS`)."""
+    from evaluation.compare import MIN_PARALLEL_EPOCHS
+    from plumbing.pool import LocalExecutor, n_workers
+
+    if args.ray is not None:
+        from plumbing.ray_pool import RayExecutor
+
+        return RayExecutor(args.ray), f"ray {args.ray}"
+    jobs = 1 if work_epochs < MIN_PARALLEL_EPOCHS else n_workers(args.jobs, n_jobs)
+    return LocalExecutor(jobs), "local"
+
+
 def _compare(args: Namespace) -> None:
+    if args.jobs < 1:
+        raise InputError(f"--jobs must be >= 1, got {args.jobs}")
+    if not args.log and not args.manifest:
+        raise InputError("no log given (LOG.mcap, a quoted glob pattern, or --manifest FILE)")
+    if _is_fleet(args):
+        _compare_fleet(args)
+    else:
+        _compare_one(args)
+
+
+def _run_line(run) -> str:
+    h_rmse = run.summary.h_rmse_m
+    err = f"h_rmse {h_rmse:.2f} m" if h_rmse is not None else "no reference"
+    return f"{run.key}: {err}, {100 * run.scores.excluded_fraction:.1f} % excluded ({run.summary.wall_s:.1f} s)"
+
+
+def _compare_one(args: Namespace) -> None:
     from evaluation.compare import (DEFAULT_GATES, compare_gates, comparison_products, comparison_table_md,
                                     parse_gate_list, resolve_gates, write_comparison)
     from gnss_io.log import read_log
+    from plumbing.pool import JobProgress
     from plumbing.products import OutputSet
 
-    if args.jobs < 1:
-        raise InputError(f"--jobs must be >= 1, got {args.jobs}")
-    if not args.log.is_file():
-        raise InputError(f"{args.log}: no such log file")
+    log_path = Path(args.log[0])
+    if not log_path.is_file():
+        raise InputError(f"{log_path}: no such log file")
     explicit = args.gates is not None
     names = parse_gate_list(args.gates) if explicit else DEFAULT_GATES
     params = _gate_params(args)
     config, settings = compare_config(args)
     outs = OutputSet(force=args.force)  # checked before the work, nothing created; one set at the end
     outs.folder(args.out, [])
-    log = read_log(args.log)
+    log = read_log(log_path)
     specs, skipped = resolve_gates(names, explicit=explicit, params=params, log=log)
     out = outs.folder(args.out, comparison_products(s.key for s in specs))
     if args.save is not None:
@@ -159,15 +220,27 @@ def _compare(args: Namespace) -> None:
     if args.mcap_out is not None:
         outs.file(args.mcap_out, what="MCAP log with estimates (--mcap-out)")
     t0 = time.perf_counter()
+    executor = None
+    if args.ray is not None:
+        from plumbing.ray_pool import RayExecutor
+
+        executor = RayExecutor(args.ray)
+    # a bar only on a terminal; in a pipe the lines fgo-compare always printed, one per gate
+    bar = JobProgress("fgo-compare", len(specs), enabled=not args.no_progress and sys.stderr.isatty())
 
     def done(run) -> None:
-        h_rmse = run.summary.h_rmse_m
-        err = f"h_rmse {h_rmse:.2f} m" if h_rmse is not None else "no reference"
-        print(f"fgo-compare: {run.key}: {err}, {100 * run.scores.excluded_fraction:.1f} % excluded "
-              f"({run.summary.wall_s:.1f} s)", file=sys.stderr)
+        if bar.enabled:
+            bar.done(_run_line(run))
+        elif not args.no_progress:
+            print(f"fgo-compare: {_run_line(run)}", file=sys.stderr)
 
-    comp = compare_gates(log, specs, config, jobs=args.jobs, log_path=str(args.log), settings=settings,
-                         skipped=skipped, on_done=done)
+    try:
+        comp = compare_gates(log, specs, config, jobs=args.jobs, log_path=str(log_path), settings=settings,
+                             skipped=skipped, on_done=done, executor=executor)
+    finally:
+        bar.close()
+        if executor is not None:
+            executor.close()
     with outs.writing():
         write_comparison(outs.staging(out), comp, log)
         if args.save is not None:
@@ -178,8 +251,7 @@ def _compare(args: Namespace) -> None:
             from gnss_io.log import write_log_with_estimates
 
             write_log_with_estimates(outs.path(args.mcap_out), log,
-                                     {r.key: (r.result.t_gps_s, r.result.p_ecef_m, r.result.p_sd_enu_m)
-                                      for r in comp.runs})
+                                     {r.key: (r.result.t_gps_s, r.result.p_ecef_m) for r in comp.runs})
     print(comparison_table_md(comp), end="")
     for n, why in skipped:
         print(f"skipped {n}: {why}")
@@ -187,6 +259,88 @@ def _compare(args: Namespace) -> None:
           + (f" and {args.save}" if args.save is not None else "")
           + (f" and {args.mcap_out}" if args.mcap_out is not None else "") + f" ({time.perf_counter() - t0:.1f} s)",
           file=sys.stderr)
+
+
+def _compare_fleet(args: Namespace) -> None:
+    from evaluation.compare import DEFAULT_GATES, parse_gate_list, resolve_gates
+    from evaluation.fleet import FleetLog, fleet_json, fleet_md, fleet_products, fleet_table_md, run_fleet, write_log_outputs
+    from gnss_io.log import read_log
+    from plumbing.errors import FgoError
+    from plumbing.log_sets import expand_logs, log_names
+    from plumbing.pool import JobProgress, LocalExecutor
+    from plumbing.products import OutputSet, write_json
+
+    for opt, v in (("--save", args.save), ("--mcap-out", args.mcap_out)):
+        if v is not None:
+            raise InputError(f"{opt} names one file, but several logs are compared: each log's recording is "
+                             f"OUT/<log>/comparison.rrd (run one log at a time for {opt})")
+    paths = expand_logs(args.log, args.manifest)
+    names = log_names(paths)
+    explicit = args.gates is not None
+    gates = parse_gate_list(args.gates) if explicit else DEFAULT_GATES
+    params = _gate_params(args)
+    args.log = [str(paths[0])]
+    config, settings = compare_config(args)
+    outs = OutputSet(force=args.force)
+    outs.folder(args.out, [])  # checked before the work, nothing created
+    t0 = time.perf_counter()
+    # the gates are checked (built) once, not once per log: building loads the learned models
+    specs, skipped = resolve_gates(gates, explicit=explicit, params=params)
+    needs_labels = {s.key: bool(getattr(s.build(), "needs_labels", False)) for s in specs}
+    from evaluation.compare import MIN_PARALLEL_EPOCHS
+
+    executor, where = _executor(args, len(paths) * len(specs), MIN_PARALLEL_EPOCHS)
+    if isinstance(executor, LocalExecutor):  # the workers start (import GTSAM, the gates) while the logs are read
+        executor.prestart(("evaluation.compare", "gate.learned", "evaluation.fleet", "evaluation.compare_view",
+                           "evaluation.plots", "matplotlib", "rerun"))
+    try:
+        logs, fleet = {}, []
+        for name, path in zip(names, paths):
+            logs[name] = read_log(path)
+            has_labels = logs[name].labels is not None and len(logs[name].labels) > 0
+            cannot = [s.key for s in specs if needs_labels[s.key] and not has_labels]
+            if cannot and explicit:
+                raise InputError(f"{path}: gate{'s' if len(cannot) > 1 else ''} {', '.join(cannot)} cannot run: "
+                                 "needs NLOS labels (/labels/nlos) and the log has none")
+            mine = tuple(s for s in specs if s.key not in cannot)
+            if not mine:
+                raise InputError(f"{path}: none of the gates can run on this log")
+            fleet.append(FleetLog(name, path, mine, tuple(skipped) + tuple(
+                (k, "needs NLOS labels (/labels/nlos) and the log has none") for k in cannot)))
+        out = outs.folder(args.out, fleet_products(fleet))
+    except BaseException:
+        executor.close(cancel=True)
+        raise
+    n_jobs = sum(len(f.specs) for f in fleet)
+    work = sum(logs[f.name].obs.n_epochs * len(f.specs) for f in fleet)
+    if isinstance(executor, LocalExecutor) and executor.workers > 1 and work < MIN_PARALLEL_EPOCHS:
+        executor.close(cancel=True)  # small work: in this process (the rule of single-log fgo-compare)
+        executor = LocalExecutor(1)
+    print(f"fgo-compare: {len(fleet)} logs x {len(gates)} gates = {n_jobs} runs on {executor.workers} "
+          f"worker{'s' if executor.workers > 1 else ''} ({where})", file=sys.stderr)
+    with executor, JobProgress("fgo-compare", n_jobs, enabled=not args.no_progress) as bar:
+        res = run_fleet(fleet, logs, config, executor=executor, settings=settings, executor_name=where,
+                        on_done=lambda name, run: bar.done(f"{name}: {_run_line(run)}"),
+                        on_failed=lambda name, g, why: bar.done(f"{name}: {g}: FAILED twice ({why})"))
+        bar.close()
+        with outs.writing():
+            stage = outs.staging(out)
+            items = [(stage / f.name, res.comparisons[f.name], logs[f.name]) for f in fleet
+                     if res.comparisons[f.name].runs]
+            # the local workers write the per-log folders (plots, recordings) too; a Ray cluster's
+            # nodes may not see this file system, so then this process writes them
+            writer = executor if isinstance(executor, LocalExecutor) else LocalExecutor(1)
+            with JobProgress("fgo-compare", len(items), enabled=not args.no_progress, desc="writing") as wbar:
+                writer.map(write_log_outputs, items, on_done=lambda i, _r: wbar.done(f"{items[i][0].name}: outputs written"))
+            write_json(stage / "fleet.json", fleet_json(res))
+            (stage / "fleet.md").write_text(fleet_md(res))
+    print(fleet_table_md(res), end="")
+    print(f"fgo-compare: wrote {out}/fleet.md, fleet.json and per log <log>/comparison.* ({len(fleet)} logs, "
+          f"{n_jobs} runs, {time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    if res.failed:
+        first = res.failed[0]
+        raise FgoError(f"{len(res.failed)} of {n_jobs} runs failed twice (first: {first[0]}: {first[1]}: {first[2]}); "
+                       f"the other results are written in {out}")
 
 
 def build_report_parser() -> argparse.ArgumentParser:

@@ -153,6 +153,8 @@ class Comparison:
     wall_s: float = 0.0
     jobs: int = 1
     settings: dict = field(default_factory=dict)
+    #: (gate label, reason) of runs that failed twice (``compare_many(..., retry_errors=True)``)
+    failed: tuple[tuple[str, str], ...] = ()
 
     @property
     def keys(self) -> tuple[str, ...]:
@@ -319,12 +321,18 @@ def compare_gates(log: GnssLog, specs: Sequence[GateSpec], config: FgoConfig = F
 def compare_many(plan: dict[str, tuple[GnssLog, Sequence[GateSpec], str]], config: FgoConfig = FgoConfig(), *,
                  jobs: int = MAX_WORKERS, settings: dict | None = None, executor: Executor | None = None,
                  min_parallel_epochs: int = MIN_PARALLEL_EPOCHS,
-                 on_done: Callable[[str, GateRun], None] | None = None) -> dict[str, Comparison]:
+                 on_done: Callable[[str, GateRun], None] | None = None, retry_errors: bool = False,
+                 on_failed: Callable[[str, str, str], None] | None = None) -> dict[str, Comparison]:
     """Several comparisons at once: ``plan`` maps a name to (log, specs, log path).
 
     All (log, gate) runs share the workers, so a short log does not leave one idle. Without
     an ``executor``, fewer than ``min_parallel_epochs`` epochs × gates run in this process.
     Returns name -> :class:`Comparison` (``wall_s``: elapsed time of the whole call).
+
+    ``retry_errors`` (many-log ``fgo-compare``): a run that raises is retried once
+    (:mod:`plumbing.pool`); one that fails twice is listed in its comparison's ``failed``,
+    ``on_failed(name, gate label, reason)`` is called, and a log whose every run failed gets
+    a comparison without runs instead of an error. Without it a raising run stops the call.
     """
     for _log, specs, _p in plan.values():
         _check_specs(list(specs))
@@ -337,18 +345,27 @@ def compare_many(plan: dict[str, tuple[GnssLog, Sequence[GateSpec], str]], confi
         for s in specs:
             items.append((log, s, config, path, settings))
             where.append(name)
+    def finished(i: int, r: Any) -> None:
+        if isinstance(r, GateRun):
+            if on_done is not None:
+                on_done(where[i], r)
+        elif on_failed is not None:
+            on_failed(where[i], items[i][1].key, r.reason)
+
+    labels = [f"{items[i][3] or where[i]}: {items[i][1].key}" for i in range(len(items))] if retry_errors else None
     runs = parallel_map(_run_gate_item, items, jobs=jobs, executor=executor,
-                        on_done=None if on_done is None else
-                    (lambda i, r: on_done(where[i], r) if isinstance(r, GateRun) else None))
+                        on_done=None if on_done is None and on_failed is None else finished,
+                        retry_errors=retry_errors, labels=labels)
     wall = time.perf_counter() - t0
     n_jobs = executor.workers if executor is not None else n_workers(jobs, len(items))
     out = {}
     for name, (_log, _specs, path) in plan.items():
         mine = [(it[1], r) for it, r, w in zip(items, runs, where) if w == name]
+        lost = tuple((s.key, r.reason) for s, r in mine if isinstance(r, JobFailure))
         out[name] = Comparison(path, tuple(r for _s, r in mine if isinstance(r, GateRun)),
-                               tuple((s.key, r.reason) for s, r in mine if isinstance(r, JobFailure)), wall, n_jobs,
-                               dict(settings or {}))
-        if not out[name].runs:
+                               () if retry_errors else lost, wall, n_jobs, dict(settings or {}),
+                               failed=lost if retry_errors else ())
+        if not out[name].runs and not retry_errors:
             raise FgoError(f"{path or name}: every gate run failed ({out[name].skipped[0][1]})")
     return out
 
@@ -421,6 +438,8 @@ def _comparison_md(comp: Comparison, log: GnssLog) -> str:
                      f"({first.scores.n_labelled} labelled candidate observations).")
     if comp.skipped:
         notes.append("Skipped (not available here): " + "; ".join(f"{n}: {why}" for n, why in comp.skipped) + ".")
+    if comp.failed:
+        notes.append("Failed (twice, so not in the table): " + "; ".join(f"{n}: {why}" for n, why in comp.failed) + ".")
     lines += [f"- {n}" for n in notes]
     return "\n".join(lines) + "\n"
 

@@ -5,6 +5,12 @@ the networks)::
 
     python examples/train_models.py --data ../gate_data              # simulate, train, evaluate
     python examples/train_models.py --data ../gate_data --eval-only  # tables from the shipped models
+    python examples/train_models.py --data ../gate_data --ray auto   # the 30 simulations on a Ray cluster
+
+The simulated drives are independent jobs: they run on 2 local worker processes (``--jobs``)
+or on a Ray cluster (``--ray ADDRESS``), each drive exactly the ``fgo-sim`` command printed
+(seeded: the same file whichever worker made it); a simulation that fails is reported and run
+once more, and one that fails twice stops the script before training.
 
 Every step is one of the toolkit's commands (``fgo-sim``, ``fgo-convert``, ``fgo-train``,
 ``fgo-eval``), called through its entry function and printed as the shell line it equals,
@@ -84,14 +90,47 @@ def drive(data: Path, preset: str, seed: int) -> Path:
     return data / f"{preset}_s{seed}.mcap"
 
 
-def simulate_all(data: Path) -> None:
+def simulate_one(argv: list[str]) -> float:
+    """One ``fgo-sim`` (a pool job: module level); returns its wall time, s."""
+    logging.root.handlers.clear()
+    t0 = time.perf_counter()
+    rc = sim_main(argv)
+    if rc != 0:
+        raise RuntimeError(f"fgo-sim {' '.join(argv)} failed with exit code {rc}")
+    return time.perf_counter() - t0
+
+
+def simulate_all(data: Path, *, jobs: int = 2, ray: str | None = None) -> None:
+    from plumbing.pool import JobFailure, JobProgress, LocalExecutor, n_workers
+
     data.mkdir(parents=True, exist_ok=True)
+    todo = []
     for preset, seeds in (("deep_urban", TRAIN_SEEDS + VAL_SEEDS + TEST_SEEDS), ("urban", URBAN_SEEDS)):
         for s in seeds:
             out = drive(data, preset, s)
             if not out.exists():
-                run("fgo-sim", sim_main, ["--preset", preset, "--duration", str(DURATION_S), "--rate", str(RATE_HZ),
-                                          "--seed", str(s), "--no-progress", "-o", str(out)])
+                todo.append(["--preset", preset, "--duration", str(DURATION_S), "--rate", str(RATE_HZ),
+                             "--seed", str(s), "--no-progress", "-o", str(out)])
+    if todo:
+        for argv in todo:
+            print(f"$ fgo-sim {' '.join(shlex.quote(a) for a in argv)}", flush=True)
+        if ray is not None:
+            from plumbing.ray_pool import RayExecutor
+
+            executor = RayExecutor(ray)
+        else:
+            executor = LocalExecutor(n_workers(jobs, len(todo)))
+        t0 = time.perf_counter()
+        with executor, JobProgress("train_models", len(todo), desc="simulations") as bar:
+            res = executor.map(simulate_one, [(a,) for a in todo], retry_errors=True,
+                               labels=[f"fgo-sim {Path(a[-1]).name}" for a in todo],
+                               on_done=lambda i, r: bar.done(f"{Path(todo[i][-1]).name}: " + (
+                                   f"failed twice ({r.reason})" if isinstance(r, JobFailure) else f"{r:.1f} s")))
+        failed = [Path(a[-1]).name for a, r in zip(todo, res) if isinstance(r, JobFailure)]
+        if failed:
+            raise SystemExit(f"{len(failed)} simulation(s) failed twice: {', '.join(failed)}")
+        print(f"  ({len(todo)} simulations in {time.perf_counter() - t0:.1f} s on {executor.workers} workers)",
+              flush=True)
     berlin = data / "berlin_smartloc_labels.mcap"
     shared = Path(os.environ.get("FGO_SHARED_DATA", REPO.parent / "shared" / "data")) / "berlin_potsdamer_platz"
     if not berlin.exists() and shared.is_dir():
@@ -174,9 +213,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models-out", type=Path, default=REPO / "gate" / "models", help="where the shipped models go")
     ap.add_argument("--eval-only", action="store_true", help="evaluate existing models only")
     ap.add_argument("--only", nargs="*", default=[], help="train only these model names")
+    ap.add_argument("--jobs", type=int, default=2, help="local worker processes for the simulations (default 2)")
+    ap.add_argument("--ray", metavar="ADDRESS", help="simulate on a Ray cluster (auto, HOST:PORT, local) instead")
     args = ap.parse_args(argv)
     extra = args.data / "extra_models"
-    simulate_all(args.data)
+    simulate_all(args.data, jobs=args.jobs, ray=args.ray)
     if not args.eval_only:
         train_all(args.data, args.models_out, extra, args.only)
     write_tables(args.data, evaluate_all(args.data, args.models_out, extra))

@@ -61,6 +61,14 @@ examples:
   D=../shared/data/berlin_potsdamer_platz
   fgo-convert smartloc $D/nlos_labels_rxm_rawx_first60s.csv --nav $D/brdc1580.16n --nav $D/brdc1580.16g -o berlin_labels.mcap
   fgo-eval --model xgboost berlin_labels.mcap --out eval_berlin_xgb
+
+  # many logs: quoted glob patterns or a manifest (one path or pattern per line, # comments); the
+  # logs' features are extracted in parallel (2 local workers, or a Ray cluster with --ray auto)
+  fgo-eval --model attn_lstm 'sims/du_2*.mcap' --out eval_fleet
+  fgo-eval --model attn_lstm --manifest test_drives.txt --out eval_fleet --ray auto
+
+With several logs the metrics are those of all their observations together (as one log), and
+metrics.md / metrics.json add one row per log ("per_log").
 """
 
 
@@ -131,7 +139,17 @@ def build_eval_parser() -> argparse.ArgumentParser:
         epilog=_EVAL_EXAMPLES)
     p.add_argument("--model", required=True, metavar="NAME|PATH",
                    help=f"shipped model ({', '.join(_KINDS)}) or a model file")
-    p.add_argument("test", type=Path, nargs="+", metavar="TEST.mcap", help="labelled log(s)")
+    p.add_argument("test", nargs="*", metavar="TEST.mcap",
+                   help="labelled log(s): paths or quoted glob patterns ('sims/du_2*.mcap')")
+    p.add_argument("--manifest", type=Path, action="append", default=[], metavar="FILE",
+                   help="text file listing logs, one path or glob pattern per line (# comments; relative to the "
+                        "file's folder); repeatable")
+    p.add_argument("--jobs", type=int_in(1, 64), default=2, metavar="N",
+                   help="worker processes extracting the logs' features (at most 2; 1: in this process; "
+                        "default %(default)s)")
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="extract the features on a Ray cluster instead: auto, HOST:PORT, ray://HOST:PORT or local "
+                        "(needs the ray package)")
     p.add_argument("--out", type=Path, metavar="DIR", help="write metrics.json, metrics.md (and importance.png) here")
     p.add_argument("--threshold", type=float_in(0.0, 1.0), default=0.5, help="NLOS when p(NLOS) > this (default %(default)s)")
     p.add_argument("--name", help="model name in the table (default: the --model argument)")
@@ -266,14 +284,18 @@ def _eval(args: argparse.Namespace) -> None:
     import torch
 
     from gate.evaluate import evaluate_model, metrics_table, permutation_importance, plot_importance
-    from gate.features import load_feature_sets
+    from gate.features import FeatureSet
     from gate.learned import load_model
 
     torch.set_num_threads(max(1, args.threads))
     if not 0.0 <= args.threshold <= 1.0:
         raise InputError(f"--threshold must be in [0, 1], got {args.threshold}")
+    from plumbing.log_sets import expand_logs, log_names
+
+    if not args.test and not args.manifest:
+        raise InputError("no log given (TEST.mcap, a quoted glob pattern, or --manifest FILE)")
     model = load_model(args.model)
-    _check_inputs(args.test)
+    args.test = expand_logs(args.test, args.manifest)
     # importance.png always belongs to the set: a run without --importance removes an older one
     # (with --force) rather than leave it beside metrics it does not describe
     products = ["metrics.json", "metrics.md", "importance.png"]
@@ -281,17 +303,25 @@ def _eval(args: argparse.Namespace) -> None:
 
     outs = OutputSet(force=args.force)  # checked now, nothing created; written as one set at the end
     out_dir = outs.folder(args.out, products) if args.out else None
-    fs = load_feature_sets(args.test, model.features, cache_dir=args.cache_dir, use_cache=not args.no_cache,
-                           require_labels=True)
+    per_log_sets = _features_of_logs(args, model.features)
+    fs = FeatureSet.concat(per_log_sets)  # as gate.features.load_feature_sets, one log included
     if not np.any(fs.labelled):
         raise InputError(f"{', '.join(map(str, args.test))}: no observation with a 0/1 NLOS label")
     res = evaluate_model(model, fs, threshold=args.threshold)
     name = args.name or str(args.model)
     metrics = {**res.metrics, "model": name, "model_kind": model.kind, "test_logs": [str(p) for p in args.test]}
+    per_log = {}
+    if len(per_log_sets) > 1:
+        for log_name, sub in zip(log_names(args.test), per_log_sets):
+            if np.any(sub.labelled):
+                per_log[log_name] = evaluate_model(model, sub, threshold=args.threshold).metrics
+        metrics["per_log"] = per_log
     if args.importance:
         imp = permutation_importance(model, fs, n_repeats=args.importance_repeats, threshold=args.threshold)
         metrics["permutation_importance"] = imp
     table = metrics_table([(name, res.metrics)])
+    if per_log:
+        table += "\n" + metrics_table(list(per_log.items()), title=f"{name}, per log")
     print(table, end="")
     if res.metrics["error_mae_m"] is not None:
         print(f"pseudorange error MAE {res.metrics['error_mae_m']:.2f} m")
@@ -306,6 +336,34 @@ def _eval(args: argparse.Namespace) -> None:
             outs.path(out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
             outs.path(out_dir / "metrics.md").write_text(table)
         print(f"fgo-eval: wrote {out_dir / 'metrics.json'}")
+
+
+def _features_of_logs(args: argparse.Namespace, config) -> list:
+    """Every test log's :class:`~gate.features.FeatureSet`, in the order of the logs, extracted
+    by the local worker processes (``--jobs``) or a Ray cluster (``--ray``); one log, or
+    ``--jobs 1``: in this process. A log that cannot be read is an error of the command (the
+    metrics need every log); a job whose worker dies is retried once (:mod:`plumbing.pool`)."""
+    from gate.evaluate import log_features_job
+    from plumbing.errors import FgoError
+    from plumbing.pool import JobFailure, JobProgress, LocalExecutor, n_workers
+
+    paths = list(args.test)
+    items = [(p, config, args.cache_dir, not args.no_cache, True) for p in paths]
+    if args.ray is not None:
+        from plumbing.ray_pool import RayExecutor
+
+        executor = RayExecutor(args.ray)
+    else:
+        executor = LocalExecutor(1 if len(paths) == 1 else n_workers(args.jobs, len(paths)))
+    show = not args.no_progress and len(paths) > 1
+    with executor, JobProgress("fgo-eval", len(paths), enabled=show, desc="logs") as bar:
+        sets = executor.map(log_features_job, items,
+                            on_done=lambda i, r: bar.done(f"{paths[i]}: " + (
+                                f"{len(r)} observations" if not isinstance(r, JobFailure) else "failed")))
+    for p, r in zip(paths, sets):
+        if isinstance(r, JobFailure):
+            raise FgoError(f"{p}: features could not be extracted ({r.reason})")
+    return sets
 
 
 def train_main(argv: list[str] | None = None) -> int:

@@ -27,7 +27,7 @@ from gnss_io.metrics import classification_metrics
 from plumbing.errors import InputError
 
 __all__ = ["evaluate_model", "metrics_table", "permutation_importance",
-           "plot_importance", "EvalResult"]
+           "plot_importance", "EvalResult", "log_features_job"]
 
 logger = logging.getLogger(__name__)
 
@@ -39,6 +39,14 @@ class EvalResult:
     metrics: dict
     p_nlos: NDArray[np.float64]
     error_m: NDArray[np.float64] | None
+
+
+def log_features_job(path: Path, config, cache_dir: Path | None, use_cache: bool, require_labels: bool) -> FeatureSet:
+    """:func:`gate.features.log_features` with positional arguments: one job of ``fgo-eval``'s
+    worker pool (module level, so worker processes and Ray tasks can run it)."""
+    from gate.features import log_features
+
+    return log_features(Path(path), config, cache_dir=cache_dir, use_cache=use_cache, require_labels=require_labels)
 
 
 def evaluate_model(model, fs: FeatureSet, *, threshold: float = 0.5) -> EvalResult:
