@@ -158,15 +158,16 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((f"fgo-run --gate {gate}", proc, s["wall_s"], s["timings_s"]["cpu_s"], s))
     print(f"\n600 s urban, 10 Hz, GECR, 100 Hz IMU ({log.name}): realtime factor = duration / time")
     print("| command | obs/epoch | own wall s | own CPU s | RTF wall | RTF CPU | command wall s | command CPU s "
-          "| command / own (wall) | (CPU) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| command / own (wall) | (CPU) | peak RSS MB | summary command_s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, proc, own_wall, own_cpu, s in rows:
         obs_ep = s["n_obs"] / s["epochs"]
         rtf_w = SPEED_DURATION_S / own_wall
         rtf_c = SPEED_DURATION_S / own_cpu if own_cpu else float("nan")
         ratio_c = proc.cpu_s / own_cpu if own_cpu else float("nan")
         print(f"| {name} | {obs_ep:.1f} | {own_wall:.1f} | {own_cpu or float('nan'):.1f} | {rtf_w:.0f} | {rtf_c:.0f} "
-              f"| {proc.wall_s:.1f} | {proc.cpu_s:.1f} | {proc.wall_s / own_wall:.2f} | {ratio_c:.2f} |")
+              f"| {proc.wall_s:.1f} | {proc.cpu_s:.1f} | {proc.wall_s / own_wall:.2f} | {ratio_c:.2f} "
+              f"| {proc.max_rss_mb:.0f} | {s.get('command_s', float('nan')):.1f} |")
         out["speed"].append({"command": name, "own_wall_s": own_wall, "own_cpu_s": own_cpu, **asdict(proc)})
 
     print("\nfgo-run --gate passthrough per drive length (time per epoch: the smoother's own; peak RSS of the command)")
@@ -189,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
             out["profile"][gate] = shares
         if out["profile"]:
             gates = list(out["profile"])
-            print(f"\nwhere the time goes (py-spy samples of the whole 600 s command, % of its samples)")
+            print("\nwhere the time goes (py-spy samples of the whole 600 s command, % of its samples)")
             print("| part | " + " | ".join(gates) + " |")
             print("|---|" + "---|" * len(gates))
             for name in out["profile"][gates[0]]:
