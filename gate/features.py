@@ -405,6 +405,21 @@ class EpochFeatureBuilder:
         self.max_cached = max_cached
         self._codes: dict[str, int] = {}
         self._stacks: dict[int, tuple[object, NDArray[np.float64]]] = {}
+        self._usable: dict[int, tuple[object, bool]] = {}
+
+    def _in_windows(self, e) -> bool:
+        """Whether epoch ``e`` can be a window step: it has observations and its fix solved
+        (cached per epoch object: the check is a numpy reduction, and each epoch is asked once
+        per epoch of the ~45 whose window it sits in; half the builder's time at 10 Hz)."""
+        hit = self._usable.get(id(e))
+        if hit is not None and hit[0] is e:
+            return hit[1]
+        ok = bool(len(e)) and e.spp_solved
+        if len(self._usable) >= self.max_cached:  # dicts keep insertion order: drop the oldest half
+            for k in list(self._usable)[: self.max_cached // 2]:
+                del self._usable[k]
+        self._usable[id(e)] = (e, ok)
+        return ok
 
     def _stack(self, e) -> NDArray[np.float64]:
         hit = self._stacks.get(id(e))
@@ -437,7 +452,7 @@ class EpochFeatureBuilder:
         t_now = epoch.t_gps_s
         t_old = t_now - cfg.window_s - 1e-6
         # Only epochs whose fix solved: their geometry is what training saw (module docstring).
-        parts = [self._stack(w) for w in window if t_old <= w.t_gps_s < t_now - 1e-6 and len(w) and w.spp_solved]
+        parts = [self._stack(w) for w in window if t_old <= w.t_gps_s < t_now - 1e-6 and self._in_windows(w)]
         parts.append(self._stack(epoch))
         a = parts[0] if len(parts) == 1 else np.concatenate(parts)
         m = a.shape[0]
