@@ -96,7 +96,8 @@ def test_eval_refuses_a_missing_model_file(logs, tmp_path, capsys):
 def test_eval_refuses_an_unknown_model_name(logs, capsys):
     rc = eval_main(["--model", "transformer9000", str(logs / "test.mcap")])
     assert rc == 1
-    _one_error_line(capsys, "transformer9000", "shipped models: attn_lstm, lstm, svm, xgboost")
+    # the names of the shipped models (the four defaults among them) are listed
+    _one_error_line(capsys, "transformer9000", "shipped models: attn_lstm, ", " lstm, ", " svm, ", " xgboost")
 
 
 def test_train_refuses_a_missing_log(tmp_path, capsys):
