@@ -18,8 +18,12 @@ The settings (weights, epochs, learning rate, the gate options above) were fixed
 held-out drive was evaluated. The configuration reported for Berlin as "chosen" is the one
 with the lowest h_rmse on Hong Kong (``--choose-on``), never chosen on Berlin.
 
-    FGO_SHARED_DATA=../shared/data python benchmarks/bench_real_training.py --data ../gate_data \\
-        --work out/bench_real_training
+    FGO_SHARED_DATA=../shared/data nice -n 5 python benchmarks/bench_real_training.py --data /tmp/gate_data \\
+        --work /tmp/gate_data/bench_real_training
+
+Models, metrics and runs already in ``--work`` are reused; ``--collect`` only reports them,
+``--modes`` restricts the positioning modes. Measured 2026-12-22 (all cells, docs/gates.md,
+"Training on real drives"): chosen on Hong Kong lstm|bias+cauchy|sim, 6.84 m on Berlin.
 """
 
 from __future__ import annotations
@@ -45,21 +49,30 @@ NET_MODES = (("deweight+cauchy", ["--gate-arg", "threshold=1", "--gate-arg", "de
              ("bias+cauchy", ["--gate-arg", "threshold=1", "--gate-arg", "correct_bias=true", "--robust", "cauchy"]))
 
 
+#: --collect: report what --work holds, train and run nothing (cells not there: "not run")
+COLLECT = False
+
+
 def fold_models(data: Path, work: Path, held_out: str) -> dict[str, dict[str, str]]:
     """regime -> kind -> model (shipped name or trained file) for the fold that holds ``held_out`` out."""
     real = [labelled_drive(data, d) for d in REAL_DRIVES if d != held_out]
-    trained = {k: str(train_mixed(k, data, real, work / "models" / f"without_{held_out}" / f"{k}.npz")) for k in KINDS}
+    path = {k: work / "models" / f"without_{held_out}" / f"{k}.npz" for k in KINDS}
+    trained = {k: str(p if COLLECT else train_mixed(k, data, real, p)) for k, p in path.items()}
     return {"sim": {k: k for k in KINDS}, "sim+real": trained}
 
 
-def detection(model: str, log: Path, out: Path) -> dict:
+def detection(model: str, log: Path, out: Path) -> dict | None:
     if not (out / "metrics.json").exists():
+        if COLLECT:
+            return None
         run("fgo-eval", eval_main, ["--model", model, str(log), "--out", str(out), "--force", "--no-progress"])
     return json.loads((out / "metrics.json").read_text())
 
 
 def positioning(gate: str, model: str | None, options: list[str], log: Path, out: Path, timeout_s: float) -> dict:
     if not (out / "summary.json").exists():
+        if COLLECT:
+            return {"status": "not run"}
         cmd = [_bin("fgo-run"), "--gate", gate, *(["--gate-arg", f"model={model}"] if model else []), *options,
                str(log), "--out", str(out), "--no-viewer", "--no-progress", "--force"]
         print("$ " + " ".join(cmd), flush=True)
@@ -78,6 +91,9 @@ def table(results: dict) -> str:
         for kind in KINDS:
             for regime in ("sim", "sim+real"):
                 m = r["detection"][regime][kind]
+                if m is None:
+                    lines.append(f"| {drive} | | {kind} | {regime} | not run | | |")
+                    continue
                 mae = f"{m['error_mae_m']:.2f}" if m.get("error_mae_m") is not None else "–"
                 lines.append(f"| {drive} | {m['nlos_fraction']:.3f} ({m['n_obs']}) | {kind} | {regime} | "
                              f"{m['balanced_accuracy']:.3f} | {m['nlos_f1']:.3f} | {mae} |")
@@ -104,7 +120,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--choose-on", default="hk_tst_static", help="drive whose h_rmse picks the configuration "
                                                                  "reported for the others")
     ap.add_argument("--timeout", type=float, default=900.0, help="per fgo-run, s")
+    ap.add_argument("--collect", action="store_true",
+                    help="only report the models, metrics and runs --work holds (train and run nothing)")
+    ap.add_argument("--modes", default=",".join(m for m, _ in MODES + NET_MODES),
+                    help="comma-separated positioning modes to run (default: all)")
     args = ap.parse_args(argv)
+    global COLLECT
+    COLLECT = args.collect
     args.data.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     results: dict = {}
@@ -119,18 +141,23 @@ def main(argv: list[str] | None = None) -> int:
         if args.no_positioning:
             continue
         runs = args.work / "runs" / drive
-        for mode, opts in MODES:
+        wanted = set(args.modes.split(","))
+        modes = tuple(m for m in MODES if m[0] in wanted)
+        net_modes = tuple(m for m in NET_MODES if m[0] in wanted)
+        for mode, opts in modes:
             r["positioning"][f"passthrough|{mode}|–"] = positioning("passthrough", None, opts, log,
                                                                     runs / f"passthrough_{mode}", args.timeout)
         for regime, by_kind in models.items():
             for kind, model in by_kind.items():
-                for mode, opts in MODES + (NET_MODES if kind in NETS else ()):
+                for mode, opts in modes + (net_modes if kind in NETS else ()):
                     r["positioning"][f"{kind}|{mode}|{regime}"] = positioning(
                         kind, model, opts, log, runs / f"{kind}_{mode}_{regime.replace('+', '_')}", args.timeout)
     text = table(results)
     if args.choose_on in results and results[args.choose_on]["positioning"]:
+        # only configurations run on every held-out drive compete
         ok = {k: v for k, v in results[args.choose_on]["positioning"].items()
-              if v.get("status") == "ok" and not k.startswith("passthrough")}
+              if v.get("status") == "ok" and not k.startswith("passthrough")
+              and all(r["positioning"].get(k, {}).get("status") == "ok" for r in results.values())}
         best = min(ok, key=lambda k: ok[k]["h_rmse_m"])
         text += f"\nchosen on {args.choose_on} (lowest h_rmse among the learned gates): {best}\n"
         for drive, r in results.items():

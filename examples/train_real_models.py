@@ -1,17 +1,19 @@
 """Rebuild the shipped real-trained NLOS models (gate/models/*_sim_hk*.npz) and the recipe the
 leave-one-drive-out benchmark (benchmarks/bench_real_training.py) trains every fold with.
 
-Run from the repository root (about 15 min on 2 cores)::
+Run from the repository root (measured 2026-12-22 on 2 cores shared with other jobs: 18 min for
+one network fine-tune, 5 min for the SVM; idle machine: a fraction of that)::
 
-    FGO_SHARED_DATA=../shared/data python examples/train_real_models.py --data ../gate_data
+    FGO_SHARED_DATA=../shared/data nice -n 5 python examples/train_real_models.py --data /tmp/gate_data
 
 Every step is one of the toolkit's commands, called through its entry function and printed as
 the shell line it equals:
 
 * the real drives: ``fgo-convert`` (exactly as ``benchmarks/bench_real.py``) and ``fgo-label``
   (labels from the reference trajectory, source ``reference-residual``): ``berlin`` (smartLoc
-  Potsdamer Platz, the whole drive, libRSF's reference) and ``hk_tst_static`` (static receiver
-  at a surveyed point, ``--truth-static``). The walk is left out: its RTK reference is ~12 m
+  Potsdamer Platz, the whole drive, libRSF's reference; satellites for the labels from the
+  day's precise orbits and clocks, ``--sp3 gbm19001.sp3``) and ``hk_tst_static`` (static
+  receiver at a surveyed point, ``--truth-static``). The walk is left out: its RTK reference is ~12 m
   off (an imprecise base), and a constant offset removed by fitting it to the drive's own
   pseudoranges would be a label made from the data it labels;
 * the simulated drives of the shipped recipe (``examples/train_models.py``: ``deep_urban``
@@ -51,9 +53,14 @@ from gnss_io.cli import convert_main  # noqa: E402
 from gnss_io.sim.cli import main as sim_main  # noqa: E402
 
 KINDS = ("attn_lstm", "lstm", "svm", "xgboost")
-#: the real drives: name -> (how bench_real converts it, fgo-label options)
+#: the real drives: name -> fgo-label options (from the shared data folder); bench_real converts them
 HK_POINT = "22.299915404,114.177707462,4.89"  # surveyed antenna (hk_tst_static_2020/README.md)
-REAL_DRIVES = {"berlin": [], "hk_tst_static": ["--truth-static", HK_POINT]}
+REAL_DRIVES = {
+    # the precise orbits and clocks of the day for the labels (GLONASS broadcast clocks are off by metres;
+    # docs/gates.md, "Labels from a reference trajectory"); the log itself keeps the broadcast records
+    "berlin": lambda data: ["--sp3", str(data / "berlin_potsdamer_platz" / "gbm19001.sp3")],
+    "hk_tst_static": lambda data: ["--truth-static", HK_POINT],
+}
 #: weight of an observation labelled from a reference trajectory against a simulated one
 REAL_WEIGHT = 2.0
 #: simulated drives the fine-tuned networks keep seeing (replay of the simulator's labels)
@@ -75,7 +82,7 @@ def labelled_drive(data: Path, name: str) -> Path:
     if not raw.exists():
         run("fgo-convert", convert_main, rec.convert_args(shared_data_dir(), raw))
     if not out.exists():
-        run("fgo-label", label_main, [str(raw), "-o", str(out), *REAL_DRIVES[name]])
+        run("fgo-label", label_main, [str(raw), "-o", str(out), *REAL_DRIVES[name](shared_data_dir())])
     return out
 
 

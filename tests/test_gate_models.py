@@ -295,7 +295,8 @@ def test_shipped_models_are_small_and_load():
     for f in files:
         m = load_model(f)
         assert m.meta["training"]["sources"], f
-        assert all(s.startswith("deep_urban") for s in m.meta["training"]["sources"])
+        if f.stem in MODEL_KINDS:  # the defaults are sim-only; *_sim_hk* (tests/test_train_real.py) saw real drives
+            assert all(s.startswith("deep_urban") for s in m.meta["training"]["sources"])
 
 
 @pytest.mark.parametrize("kind", ["attn_lstm", "lstm"])
