@@ -39,7 +39,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol, Sequence
 
-__all__ = ["MAX_WORKERS", "JobFailure", "Executor", "LocalExecutor", "local_executor", "n_workers", "parallel_map",
+__all__ = ["limit_torch_threads", "MAX_WORKERS", "JobFailure", "Executor", "LocalExecutor", "local_executor", "n_workers", "parallel_map",
            "call_catching", "JobProgress"]
 
 logger = logging.getLogger(__name__)
@@ -343,15 +343,29 @@ def _die_with_parent(parent_pid: int) -> None:
 def _worker_init(n_threads: int, parent_pid: int | None = None) -> None:
     if parent_pid is not None:
         _die_with_parent(parent_pid)
-    # Each worker runs one single-threaded job at a time: torch's own pool would only
-    # contend with the other worker for the same two cores.
-    try:
-        import torch
-
-        torch.set_num_threads(n_threads)
-    except ImportError:  # jobs without a learned model do not need torch
-        pass
+    limit_torch_threads(n_threads)
     logging.basicConfig(level=logging.WARNING, format="%(processName)s: %(levelname)s: %(message)s")
+
+
+def limit_torch_threads(n: int) -> None:
+    """Limit torch's intra-op thread pool to ``n`` in this worker process without importing
+    torch (2.3 s of every worker's start; most jobs never use it).
+
+    Each worker runs one single-threaded job at a time: torch's own pool would only contend
+    with the other worker for the same two cores. When torch is loaded already, its pool is
+    set now; otherwise through ``OMP_NUM_THREADS``/``MKL_NUM_THREADS``, which torch reads
+    when it loads (the same limit ``torch.set_num_threads`` sets). OpenBLAS (numpy, scipy)
+    reads ``OPENBLAS_NUM_THREADS`` before ``OMP_NUM_THREADS``: it is pinned to what OpenBLAS
+    would have used without this, so numpy's threads, and its results, do not change.
+    """
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(n)
+        return
+    env = os.environ
+    if "OPENBLAS_NUM_THREADS" not in env:
+        env["OPENBLAS_NUM_THREADS"] = env.get("GOTO_NUM_THREADS") or env.get("OMP_NUM_THREADS") or str(os.cpu_count() or 1)
+    env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(int(n))
 
 
 def _import_modules(modules: tuple[str, ...]) -> None:

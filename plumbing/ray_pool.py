@@ -34,7 +34,7 @@ from pathlib import Path, PurePath
 from typing import Any, Callable, Sequence
 
 from plumbing.errors import InputError
-from plumbing.pool import JobFailure, OnDone, Progress, _give_up, _job_name, _Raised, _warn_retry, call_catching
+from plumbing.pool import JobFailure, OnDone, Progress, _give_up, _job_name, _Raised, _warn_retry, call_catching, limit_torch_threads
 
 __all__ = ["RayExecutor", "ray_executor"]
 
@@ -60,12 +60,7 @@ def _limit_threads() -> None:
     if _THREADS_LIMITED:
         return
     _THREADS_LIMITED = True
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:
-        pass
+    limit_torch_threads(1)
 
 
 #: Seconds to wait for a head node's port to accept a connection (ray.init itself would keep

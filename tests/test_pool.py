@@ -70,3 +70,19 @@ def test_without_retry_errors_an_exception_reaches_the_caller():
 
     with LocalExecutor(1) as ex, pytest.raises(ValueError, match="always"):
         ex.map(_fail_first_time, [("/nonexistent", 3)])
+
+
+def _torch_threads_after_import() -> tuple[bool, int]:
+    import sys
+
+    loaded_before = "torch" in sys.modules
+    import torch
+
+    return loaded_before, torch.get_num_threads()
+
+
+def test_workers_limit_torch_to_one_thread_without_importing_it():
+    # the pool must not pay torch's import in every worker, yet a job that uses torch gets one thread
+    with LocalExecutor(2) as ex:
+        res = ex.map(_torch_threads_after_import, [(), ()])
+    assert res == [(False, 1), (False, 1)]
