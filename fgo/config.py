@@ -89,9 +89,9 @@ class FgoConfig:
     epoch (``static_position_sigma_m`` per √s, rotation likewise in rad), so the estimate
     averages the whole past instead of following each epoch's errors with the
     constant-velocity model's 2 m/s²/√Hz. With an IMU the smoother then starts at the first fix.
-    position_covariance : read each epoch's pose marginal covariance from the smoother as the
-    epoch leaves the fixed-lag window (``RunResult.p_sd_enu_m``; docs/fgo.md, "Position
-    covariance").
+    position_covariance : read the newest epoch's pose marginal covariance from the smoother
+    after each fixed-lag update, the filtering covariance the update's epochs share
+    (``RunResult.p_sd_enu_m``; docs/fgo.md, "Position covariance").
     """
 
     smoother: SmootherConfig = field(default_factory=SmootherConfig)

@@ -50,7 +50,7 @@ from fgo.factors import (
 )
 from fgo.keys import ZERO_BIAS_KEY, ZERO_CLOCK_KEY, EpochKeys
 from gnss_io.corrections import geometric_range_m
-from gnss_io.frames import EnuFrame
+from gnss_io.frames import EnuFrame, r_ecef_enu
 from gnss_io.types import SPEED_OF_LIGHT_MPS, ImuSamples, OdometrySamples
 from plumbing.errors import FgoError
 
@@ -422,10 +422,7 @@ class FgoEstimator:
         p_ecef = self.frame.to_ecef(t + R @ self.lever_body_m)
         lat, lon, _h = pymap3d.ecef2geodetic(p_ecef[:, 0], p_ecef[:, 1], p_ecef[:, 2], deg=False)
         lat, lon = (np.broadcast_to(np.asarray(a, dtype=np.float64), (n,)) for a in (lat, lon))  # scalars for n = 1
-        sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
-        zero = np.zeros(n)
-        R_ecef_enu = np.stack([np.stack([-so, -sl * co, cl * co], axis=1), np.stack([co, -sl * so, cl * so], axis=1),
-                               np.stack([zero, cl, sl], axis=1)], axis=1)     # (N, 3, 3) ENU -> ECEF
+        R_ecef_enu = r_ecef_enu(np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon))  # (N, 3, 3) ENU -> ECEF
         A = np.transpose(R_ecef_enu, (0, 2, 1)) @ self.frame.R_ecef_nav        # local ENU <- nav
         cov_enu = A @ cov_nav @ np.transpose(A, (0, 2, 1))
         var = np.diagonal(cov_enu, axis1=1, axis2=2)

@@ -39,6 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gate.base import GateEpoch, PredictedState, register_gate
+from gate.onnx_graph import onnx_session, run_epoch_graph, stored_graph_problem
 from gate.features import FEATURE_NAMES, FEATURE_VERSION, EpochFeatureBuilder, FeatureConfig, FeatureScaler, FeatureSet
 from gnss_io import __version__ as TOOLKIT_VERSION
 from plumbing.errors import FgoError, InputError, OutputExistsError
@@ -346,15 +347,11 @@ class OnnxEpochNet:
         self.n_steps_ = int(n_steps)
         self.error_scale_m = float(error_scale_m)
         self.onnx_epoch_ = blob
-        from gate.onnx_graph import onnx_session
-
         self._ort = onnx_session(blob)
 
     def predict_epoch(self, Z: NDArray[np.float32]) -> tuple[NDArray, NDArray]:
         """Normalised ``Z`` (n, T, 5) -> p(NLOS) (n,) and pseudorange error (n,), m."""
-        logit, err = self._ort.run(None, {"x": np.ascontiguousarray(Z, dtype=np.float32)})
-        p = 1.0 / (1.0 + np.exp(-logit.astype(np.float64)))
-        return p, err.astype(np.float64) * self.error_scale_m
+        return run_epoch_graph(self._ort, Z, self.error_scale_m)
 
     def compile_epoch_path(self) -> str:
         return "onnxruntime (stored graph, no torch)"
@@ -366,8 +363,6 @@ def _onnx_only(kind: str, params: dict, arrays: dict) -> OnnxEpochNet | None:
     cannot open it (the caller then builds the full estimator)."""
     if kind not in ("attn_lstm", "lstm") or "onnx_epoch" not in arrays:
         return None
-    from gate.onnx_graph import stored_graph_problem
-
     blob = np.asarray(arrays["onnx_epoch"], dtype=np.uint8).tobytes()
     problem = stored_graph_problem(blob, [v for k, v in arrays.items() if k.startswith("net.")])
     if problem is not None:

@@ -50,7 +50,7 @@ from numpy.typing import NDArray
 from torch import nn
 
 from gate.features import N_FEATURES, FeatureScaler, pack_groups
-from gate.onnx_graph import ONNX_EXPORTER_OPS, onnx_session, stored_graph_problem  # noqa: F401 (re-exported)
+from gate.onnx_graph import ONNX_EXPORTER_OPS, onnx_session, run_epoch_graph, stored_graph_problem  # noqa: F401 (re-exported)
 from plumbing.errors import FgoError, InputError
 
 __all__ = ["AttnLstmNet", "LstmNet", "AttnLstmClassifier", "LstmClassifier", "NetEstimator", "mlp"]
@@ -455,11 +455,9 @@ class NetEstimator:
         Runs on the path :meth:`compile_epoch_path` chose (ONNX Runtime, TorchScript or the
         eager network; the same numbers to 1e-5).
         """
-        Z = np.ascontiguousarray(Z, dtype=np.float32)
         if self._ort is not None:
-            logit, err = self._ort.run(None, {"x": Z})
-            p = 1.0 / (1.0 + np.exp(-logit.astype(np.float64)))
-            return p, err.astype(np.float64) * float(self.error_scale_m)
+            return run_epoch_graph(self._ort, Z, self.error_scale_m)
+        Z = np.ascontiguousarray(Z, dtype=np.float32)
         fn = self._epoch_fn if self._epoch_fn is not None else self.net_.forward_epoch
         with torch.inference_mode(), _native_rnn():
             logit, err = fn(torch.from_numpy(Z))

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["ONNX_EXPORTER_OPS", "onnx_session", "stored_graph_problem"]
+__all__ = ["ONNX_EXPORTER_OPS", "onnx_session", "run_epoch_graph", "stored_graph_problem"]
 
 #: ONNX operators the project's exporter (torch.onnx, opset 17, :meth:`NetEstimator.export_epoch_onnx`)
 #: emits for the per-epoch networks (attn_lstm with/without attention and BiLSTM, lstm). A graph
@@ -115,3 +115,12 @@ def onnx_session(blob: bytes):
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
     return ort.InferenceSession(blob, opts, providers=["CPUExecutionProvider"])
+
+
+def run_epoch_graph(session, Z: NDArray, error_scale_m: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One receiver epoch through a network's per-epoch graph on ONNX Runtime (``session`` from
+    :func:`onnx_session`): normalised ``Z`` (n, T, 5) -> p(NLOS) (n,) and the pseudorange error
+    (n,), m (the graph's logit through the sigmoid, its error times ``error_scale_m``)."""
+    logit, err = session.run(None, {"x": np.ascontiguousarray(Z, dtype=np.float32)})
+    p = 1.0 / (1.0 + np.exp(-logit.astype(np.float64)))
+    return p, err.astype(np.float64) * float(error_scale_m)

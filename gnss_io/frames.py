@@ -16,14 +16,17 @@ import numpy as np
 import pymap3d
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["EnuFrame"]
+__all__ = ["EnuFrame", "r_ecef_enu"]
 
 
-def _r_ecef_enu(sin_lat: float, cos_lat: float, sin_lon: float, cos_lon: float) -> NDArray[np.float64]:
-    """(3, 3) rotation ENU -> ECEF: columns east, north, up."""
-    return np.array([[-sin_lon, -sin_lat * cos_lon, cos_lat * cos_lon],
-                     [cos_lon, -sin_lat * sin_lon, cos_lat * sin_lon],
-                     [0.0, cos_lat, sin_lat]])
+def r_ecef_enu(sin_lat: ArrayLike, cos_lat: ArrayLike, sin_lon: ArrayLike, cos_lon: ArrayLike) -> NDArray[np.float64]:
+    """Rotation ENU -> ECEF at a geodetic latitude/longitude given by their sines and cosines:
+    columns east, north, up. Scalars give (3, 3); arrays of shape (N,) give (N, 3, 3)."""
+    sin_lat, cos_lat, sin_lon, cos_lon = (np.asarray(a, dtype=np.float64) for a in (sin_lat, cos_lat, sin_lon, cos_lon))
+    zero = np.zeros_like(sin_lat)
+    return np.stack([np.stack([-sin_lon, -sin_lat * cos_lon, cos_lat * cos_lon], axis=-1),
+                     np.stack([cos_lon, -sin_lat * sin_lon, cos_lat * sin_lon], axis=-1),
+                     np.stack([zero, cos_lat, sin_lat], axis=-1)], axis=-2)
 
 
 @dataclass(frozen=True)
@@ -49,7 +52,7 @@ class EnuFrame:
         """The frame at an ECEF point (m), e.g. a single-point fix."""
         o = np.asarray(origin_ecef_m, dtype=np.float64).reshape(3)
         lat, lon, h = pymap3d.ecef2geodetic(o[0], o[1], o[2], deg=False)
-        R = _r_ecef_enu(np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon))
+        R = r_ecef_enu(np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon))
         return EnuFrame(o, float(lat), float(lon), float(h), R)
 
     @staticmethod
@@ -57,7 +60,7 @@ class EnuFrame:
         """The frame at a geodetic point ``(lat_deg, lon_deg, h_m)`` (WGS-84, h ellipsoidal)."""
         lat, lon, h = math.radians(origin_lla[0]), math.radians(origin_lla[1]), float(origin_lla[2])
         o = np.array(pymap3d.geodetic2ecef(origin_lla[0], origin_lla[1], h), dtype=np.float64)
-        R = _r_ecef_enu(math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon))
+        R = r_ecef_enu(math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon))
         return EnuFrame(o, lat, lon, h, R)
 
     def to_ecef(self, p_nav_m: ArrayLike) -> NDArray[np.float64]:
