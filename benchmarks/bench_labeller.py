@@ -131,12 +131,12 @@ def _reference_check(log: GnssLog, reference) -> str:
 def real(name: str, log: GnssLog, config: LabelConfig, *, static_llh=None, sp3=()) -> str:
     """One real log: labels (with precise orbits and clocks ``sp3`` for the satellites, as
     ``fgo-label --sp3``), the reference check, agreement with the log's own labels."""
-    from gnss_io.convert import SideInputs, _attach_precise
+    from gnss_io.convert import SideInputs, attach_precise
     from gnss_io.readers.truth import static_truth
 
     ref = static_truth(*static_llh, log.obs.epoch_t_gps_s) if static_llh is not None else None
     if sp3:
-        log = _attach_precise(log, SideInputs(sp3=tuple(sp3)))
+        log = attach_precise(log, SideInputs(sp3=tuple(sp3)))
         name += f" [satellites: {', '.join(p.name for p in sp3)}]"
     t0 = time.perf_counter()
     result, labels = label_log(log, config=config, reference=ref, name=name)

@@ -105,9 +105,9 @@ def _run(args: argparse.Namespace) -> None:
     satellites = log
     if args.sp3 or args.clk:
         # gnss_io.convert is the one home of "precise products onto a log" (fgo-convert --sp3 uses it)
-        from gnss_io.convert import SideInputs, _attach_precise
+        from gnss_io.convert import SideInputs, attach_precise
 
-        satellites = _attach_precise(log, SideInputs(sp3=tuple(args.sp3), clk=tuple(args.clk)))
+        satellites = attach_precise(log, SideInputs(sp3=tuple(args.sp3), clk=tuple(args.clk)))
         info = replace(info, extra={**info.extra, "label_sp3": ",".join(p.name for p in [*args.sp3, *args.clk])})
     result, labels = label_log(satellites, config=config, reference=reference, name=str(args.log))
     info = replace(info, extra={**info.extra, "label_config": json.dumps(asdict(config))})

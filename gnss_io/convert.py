@@ -23,7 +23,7 @@ from gnss_io.readers.smartloc import read_smartloc
 from gnss_io.readers.truth import TruthColumns, TruthFormat, read_truth, static_truth
 from gnss_io.types import GlonassEphemeris, GnssLog, ImuMounting, KlobucharParams, LogInfo, gps_week_tow
 
-__all__ = ["SideInputs", "from_rinex", "from_ubx", "from_smartloc", "from_android", "from_rosbag", "glonass_slots"]
+__all__ = ["SideInputs", "attach_precise", "from_rinex", "from_ubx", "from_smartloc", "from_android", "from_rosbag", "glonass_slots"]
 
 logger = logging.getLogger(__name__)
 
@@ -216,7 +216,7 @@ def from_rosbag(bag_path: Path, nav_paths: Sequence[Path] = (), side: SideInputs
     return _attach_side(log, side)
 
 
-def _attach_precise(log: GnssLog, side: SideInputs) -> GnssLog:
+def attach_precise(log: GnssLog, side: SideInputs) -> GnssLog:
     """Precise orbits/clocks of ``side`` cropped to the observations (what interpolation needs)."""
     if not side.sp3:
         if side.clk:
@@ -296,7 +296,7 @@ def _check_broadcast_coverage(log: GnssLog, names: str) -> None:
 
 
 def _attach_side(log: GnssLog, side: SideInputs) -> GnssLog:
-    log = _attach_precise(log, side)
+    log = attach_precise(log, side)
     if log.precise_orbits is None and log.ephemerides:
         _check_broadcast_coverage(log, ", ".join(log.info.source_files[1:]) or "navigation records")
     week = int(gps_week_tow(float(log.obs.epoch_t_gps_s[0]))[0])
