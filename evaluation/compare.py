@@ -382,7 +382,9 @@ def entity_name(label: str) -> str:
     return s or "gate"
 
 
-def _fmt(v: Any, digits: int = 2, *, pct: bool = False) -> str:
+def format_cell(v: Any, digits: int = 2, *, pct: bool = False) -> str:
+    """A table cell: "—" for None or a non-finite number, yes/no for a bool, else ``digits``
+    decimals (``pct``: a share in per cent)."""
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "—"
     if isinstance(v, bool):
@@ -409,12 +411,12 @@ def comparison_table_md(comp: Comparison) -> str:
         a, sc = r.summary.accuracy, r.scores
         row = [r.key]
         if has_truth:
-            row += ([_fmt(a.final.h_rmse_m), _fmt(a.final.h_p95_m), _fmt(a.final.h_max_m),
-                     _fmt(a.divergence.diverged), _fmt(sc.t_first_divergence_s, 1)] if a is not None else ["—"] * 5)
-        row += [_fmt(sc.excluded_fraction, pct=True)]
+            row += ([format_cell(a.final.h_rmse_m), format_cell(a.final.h_p95_m), format_cell(a.final.h_max_m),
+                     format_cell(a.divergence.diverged), format_cell(sc.t_first_divergence_s, 1)] if a is not None else ["—"] * 5)
+        row += [format_cell(sc.excluded_fraction, pct=True)]
         if has_labels:
-            row += [_fmt(sc.exclusion_precision), _fmt(sc.exclusion_recall)]
-        row += [_fmt(r.summary.wall_s, 1)]
+            row += [format_cell(sc.exclusion_precision), format_cell(sc.exclusion_recall)]
+        row += [format_cell(r.summary.wall_s, 1)]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 

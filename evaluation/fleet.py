@@ -23,13 +23,13 @@ the executor). The per-log outputs are written by the local worker processes too
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from evaluation.compare import Comparison, GateRun, GateSpec, comparison_products, compare_many, write_comparison
+from evaluation.compare import (Comparison, GateRun, GateSpec, comparison_products, compare_many, format_cell,
+                                write_comparison)
 from fgo.config import FgoConfig
 from gnss_io.types import GnssLog
 from plumbing.pool import Executor
@@ -139,10 +139,6 @@ def write_log_outputs(out_dir: Path, comp: Comparison, log: GnssLog) -> str:
     return str(out_dir)
 
 
-def _fmt(v: float | None) -> str:
-    return "—" if v is None or not math.isfinite(float(v)) else f"{float(v):.2f}"
-
-
 def fleet_table_md(res: FleetResult) -> str:
     """One Markdown table: a row per log, a column per gate; each cell the run's horizontal
     RMSE (m; "div." when it diverged), or its excluded share on a log without reference,
@@ -173,9 +169,9 @@ def fleet_table_md(res: FleetResult) -> str:
                 continue
             rmse[k].append(float(a.final.h_rmse_m))
             div[k].append(bool(a.divergence.diverged))
-            cells.append(_fmt(a.final.h_rmse_m) + (" div." if a.divergence.diverged else ""))
+            cells.append(format_cell(a.final.h_rmse_m) + (" div." if a.divergence.diverged else ""))
         lines.append(f"| {f.name} | {n_ep if n_ep is not None else '—'} | " + " | ".join(cells) + " |")
-    lines.append("| **mean** | | " + " | ".join(_fmt(sum(v) / len(v)) if v else "—" for v in rmse.values()) + " |")
+    lines.append("| **mean** | | " + " | ".join(format_cell(sum(v) / len(v)) if v else "—" for v in rmse.values()) + " |")
     lines.append("| diverged | | " + " | ".join(f"{sum(v)}/{len(v)}" if v else "—" for v in div.values()) + " |")
     return "\n".join(lines) + "\n"
 
