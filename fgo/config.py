@@ -46,6 +46,10 @@ class SmootherConfig:
     update_every_s : collect epochs and update the smoother once per this interval (0: every
     epoch). Epochs in between are predicted by the motion model (what the gate sees) and get
     their estimates at the next update; trades output latency for speed.
+    key_interval_s : new states at most this often (0: at every epoch). An epoch less than
+    this after the last key state is carried onto it by the motion model's prediction and its
+    observations merged per signal (:mod:`fgo.carry`); epochs at 1 Hz or slower are all key
+    states for any value below 1 s.
     batch_max_iterations : Levenberg-Marquardt iterations for ``SolverKind.BATCH``.
     """
 
@@ -61,6 +65,7 @@ class SmootherConfig:
     wildfire_threshold: float = 0.001
     factorization: Factorization = Factorization.QR
     update_every_s: float = 1.0
+    key_interval_s: float = 0.0
     batch_max_iterations: int = 100
 
 

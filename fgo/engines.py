@@ -141,17 +141,18 @@ class FixedLagEngine:
         return sorted(k for k, (t, _) in self._window.items() if self._chunk(t) < limit)
 
     def update(self, epochs: list[tuple[int, float, list[int]]], graph: gtsam.NonlinearFactorGraph,
-               values: gtsam.Values) -> None:
+               values: gtsam.Values, *, touched: int | None = None) -> None:
         """Add the factors and new states of ``epochs`` ((k, t, new keys), time order) in one update.
 
-        Constraint groups keep the oldest chunks at the leaves of the Bayes tree (see
-        :meth:`_groups`).
+        ``epochs`` may be empty when the factors only involve states already in the window
+        (``touched``: the newest epoch they involve). Constraint groups keep the oldest chunks
+        at the leaves of the Bayes tree (see :meth:`_groups`).
         """
-        t_gps_s = epochs[-1][1]
+        t_gps_s = epochs[-1][1] if epochs else self._latest_t
         for k, t, keys in epochs:
             self._window[k] = (t, keys)
         self._latest_t = max(self._latest_t, t_gps_s)
-        groups = self._groups(newest=[k for k, _t, _keys in epochs])
+        groups = self._groups(newest=[k for k, _t, _keys in epochs] or [touched])
         try:
             self._isam.update(graph, values, [], groups)
         except (RuntimeError, ValueError, IndexError) as err:
@@ -175,14 +176,16 @@ class FixedLagEngine:
         highest; an update batch may span two chunks), the persistent keys come last. Within a
         chunk CCOLAMD is free. CCOLAMD needs every group id below the number of variables it
         orders (else it fails, or worse), so the ids are capped by the number of keys this
-        update surely re-eliminates (the newest epochs and the one before).
+        update surely re-eliminates (the newest epochs and the window's epoch before them: with
+        key states (``key_interval_s``) epoch numbers skip the carried epochs).
         """
         first_new = min(newest)
         c0 = min(self._chunk(t) for t, _ in self._window.values())
         top = self._chunk(self._latest_t) - c0 + 1
         sure = sum(len(self._window[k][1]) for k in newest)
-        if first_new - 1 in self._window:
-            sure += len(self._window[first_new - 1][1])
+        before = [k for k in self._window if k < first_new]  # the window's epoch before the new ones
+        if before:
+            sure += len(self._window[max(before)][1])
         shift = max(top - (sure - 1), 0)
         groups = gtsam.KeyGroupMap()
         for _k, (t, keys) in self._window.items():
@@ -262,8 +265,8 @@ class IflEngine(FixedLagEngine):
     def leaving(self, t_gps_s: float) -> list[int]:
         return []
 
-    def update(self, epochs, graph, values) -> None:
-        t_gps_s = epochs[-1][1]
+    def update(self, epochs, graph, values, *, touched: int | None = None) -> None:
+        t_gps_s = epochs[-1][1] if epochs else self._latest_t
         stamps = {key: t for _k, t, keys in epochs for key in keys}
         for key in self.persistent_keys:
             stamps[key] = t_gps_s

@@ -64,11 +64,16 @@ def add_pseudorange_factors(graph: gtsam.NonlinearFactorGraph, pose_key: int, cl
 
     ``pr_corrected_m`` (n,) already holds + c·dt_sat − iono − tropo, so the factors get a
     satellite clock of 0; ``clock_keys`` (n,) names each row's receiver clock (seconds).
+    ``lever_body_m``: (3,), or (n, 3) for a lever per row.
     ``ecef_T_nav``: the navigation frame (:func:`ecef_T_nav_pose`).
     """
     T = ecef_T_nav
     lever = np.asarray(lever_body_m, dtype=np.float64)
     models = observation_models(sigma_m, noise)
+    if lever.ndim == 2:  # a lever per row (rows carried onto a key state, fgo.carry)
+        for key, rho, sat, lv, model in zip(clock_keys, pr_corrected_m.tolist(), sat_p_ecef_m, lever, models):
+            graph.add(gtsam.PseudorangeFactorArm(pose_key, key, rho, sat, lv, T, 0.0, model))
+        return
     for key, rho, sat, model in zip(clock_keys, pr_corrected_m.tolist(), sat_p_ecef_m, models):
         graph.add(gtsam.PseudorangeFactorArm(pose_key, key, rho, sat, lever, T, 0.0, model))
 
@@ -87,7 +92,8 @@ def add_doppler_factors(graph: gtsam.NonlinearFactorGraph, keys: EpochKeys, dopp
     bias states instead would be tied with weights (c/(Δt·σ))² ≈ 4e21 s⁻² at 10 Hz; chains of
     such differences lose the absolute clock to rounding, and GTSAM reported indeterminate
     systems.) The line of sight is taken from ``rx_nominal_ecef_m`` (the predicted antenna
-    position). ``ecef_T_nav``: the navigation frame (:func:`ecef_T_nav_pose`).
+    position; (3,), or (n, 3) with ``omega_body_radps`` (n, 3) for rows of several epochs).
+    ``ecef_T_nav``: the navigation frame (:func:`ecef_T_nav_pose`).
     """
     T = ecef_T_nav
     lever = np.asarray(lever_body_m, dtype=np.float64)
@@ -95,6 +101,13 @@ def add_doppler_factors(graph: gtsam.NonlinearFactorGraph, keys: EpochKeys, dopp
     omega = np.asarray(omega_body_radps, dtype=np.float64)
     pose, vel, drift, zero = keys.pose, keys.velocity, keys.drift, ZERO_CLOCK_KEY
     models = observation_models(sigma_mps, noise)
+    if rx.ndim == 2:  # a nominal antenna and body rate per row (rows carried onto a key state, fgo.carry)
+        for d, lam, sp, sv, sd, rxi, om, model in zip(doppler_hz.tolist(), wavelength_m.tolist(), sat_p_ecef_m,
+                                                      sat_v_ecef_mps, sat_clk_drift_sps.tolist(), rx,
+                                                      np.broadcast_to(omega, rx.shape), models):
+            graph.add(gtsam.DopplerFactorArm(pose, vel, zero, drift, d, lam, sp, sv, rxi, lever, T, om,
+                                             1.0, sd, model))
+        return
     for d, lam, sp, sv, sd, model in zip(doppler_hz.tolist(), wavelength_m.tolist(), sat_p_ecef_m, sat_v_ecef_mps,
                                          sat_clk_drift_sps.tolist(), models):
         graph.add(gtsam.DopplerFactorArm(pose, vel, zero, drift, d, lam, sp, sv, rx, lever, T, omega,

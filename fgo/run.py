@@ -429,7 +429,7 @@ def _epoch_observations(ge: GateEpoch, keep: NDArray, usable: NDArray, sigma: ND
             sat_p_ecef_m=ge.sat_p_ecef_m, doppler_clock_system=ge.clock_system, doppler_hz=dop_all,
             wavelength_m=lam_all, doppler_sat_p_ecef_m=ge.sat_p_ecef_m, sat_v_ecef_mps=ge.sat_v_ecef_mps,
             sat_clk_drift_sps=ge.sat_clk_drift_sps, doppler_sigma_mps=stream.doppler_sigma_mps[sl],
-            spp_clk_m=_spp_clock_m(sol, i),
+            spp_clk_m=_spp_clock_m(sol, i), sat_id=ge.sat_id, doppler_sat_id=ge.sat_id,
         )
     k = np.flatnonzero(keep)
     d = np.flatnonzero(d_sel)
@@ -440,7 +440,7 @@ def _epoch_observations(ge: GateEpoch, keep: NDArray, usable: NDArray, sigma: ND
         doppler_clock_system=ge.clock_system[d], doppler_hz=dop_all[d], wavelength_m=lam_all[d],
         doppler_sat_p_ecef_m=ge.sat_p_ecef_m[d], sat_v_ecef_mps=ge.sat_v_ecef_mps[d],
         sat_clk_drift_sps=ge.sat_clk_drift_sps[d], doppler_sigma_mps=stream.doppler_sigma_mps[sl][d],
-        spp_clk_m=_spp_clock_m(sol, i),
+        spp_clk_m=_spp_clock_m(sol, i), sat_id=ge.sat_id[k], doppler_sat_id=ge.sat_id[d],
     )
 
 

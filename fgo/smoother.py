@@ -29,6 +29,7 @@ import pymap3d
 from numpy.typing import NDArray
 
 from epochs.types import PredictedState, PredictionSource
+from fgo.carry import CarryBucket, KeyAnchor, carried_rows, carry_state
 from fgo.config import FgoConfig, SolverKind
 from fgo.engines import EpochState, FixedLagEngine, IflEngine, SmootherFailure
 from fgo.factors import (
@@ -73,9 +74,11 @@ class SegmentStart(StrEnum):
 class EpochObservations:
     """The observations an epoch adds to the graph (already gated).
 
-    Pseudorange rows ``(m,)``: clock_system, pr_corrected_m, pr_sigma_m, sat_p_ecef_m.
+    Pseudorange rows ``(m,)``: clock_system, pr_corrected_m, pr_sigma_m, sat_p_ecef_m, sat_id.
     Doppler rows ``(q,)``: doppler_clock_system, doppler_hz, wavelength_m, doppler_sat_p_ecef_m,
-    sat_v_ecef_mps, sat_clk_drift_sps, doppler_sigma_mps (m/s).
+    sat_v_ecef_mps, sat_clk_drift_sps, doppler_sigma_mps (m/s), doppler_sat_id. ``sat_id``
+    names the row's signal (one per satellite: the epoch stream's candidates), so that rows of
+    epochs carried onto one key state merge per signal (:mod:`fgo.carry`).
     spp_clk_m : (S,) the epoch's single-point clock per constellation (NaN unknown), used to
     detect receiver clock jumps.
     """
@@ -92,6 +95,8 @@ class EpochObservations:
     sat_clk_drift_sps: NDArray[np.float64]
     doppler_sigma_mps: NDArray[np.float64]
     spp_clk_m: NDArray[np.float64]
+    sat_id: NDArray[np.str_]
+    doppler_sat_id: NDArray[np.str_]
 
     def without_gnss(self) -> "EpochObservations":
         """The same epoch with no pseudorange or Doppler row (a restart on priors alone)."""
@@ -115,7 +120,7 @@ class EpochObservations:
         if pr_ok.all() and d_ok.all():
             object.__setattr__(self, "_checked_finite", True)  # a cache, not state: frozen otherwise
             return self
-        pr_names = ("clock_system", "pr_corrected_m", "pr_sigma_m", "sat_p_ecef_m")
+        pr_names = ("clock_system", "pr_corrected_m", "pr_sigma_m", "sat_p_ecef_m", "sat_id")
         return EpochObservations(**{
             f.name: getattr(self, f.name) if f.name == "spp_clk_m"
             else getattr(self, f.name)[pr_ok if f.name in pr_names else d_ok] for f in fields(self)})
@@ -124,12 +129,16 @@ class EpochObservations:
 # --------------------------------------------------------------------------- estimator
 
 class _Pending:
-    """Factors, values and epochs collected for the next smoother update."""
+    """Factors, values and epochs collected for the next smoother update, and the GNSS rows
+    carried onto the current key state (``bucket``, turned into factors by
+    :meth:`FgoEstimator._emit_bucket`). ``carried``: the carried epochs since the last update."""
 
-    def __init__(self) -> None:
+    def __init__(self, anchor: KeyAnchor | None = None) -> None:
         self.graph = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
         self.states: list[tuple[int, EpochState, list[int]]] = []
+        self.bucket: CarryBucket | None = CarryBucket(anchor) if anchor is not None else None
+        self.carried: list[int] = []
 
     def add(self, k: int, state: EpochState, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
             new_keys: list[int]) -> None:
@@ -174,10 +183,14 @@ class FgoEstimator:
         self._segment: _Segment | None = None
         self._k = -1
         self._last: EpochState | None = None
-        self._pending_pim = None
+        #: (state A, preintegration from A, its end time): see predict()
+        self._run: tuple[EpochState, gtsam.PreintegratedCombinedMeasurements, float] | None = None
         self._pending_odo = None
         self._pending_odo_t = None
         self._pending = _Pending()
+        self._key_k = -1  # the newest key state (fgo.carry)
+        self._system_order = np.array(systems)
+        self._system_sorter = np.argsort(self._system_order)
         self._antenna_cache: tuple[EpochState | None, NDArray | None] = (None, None)
         self._last_update_t = -math.inf
         self.online: dict[int, EpochState] = {}
@@ -193,6 +206,8 @@ class FgoEstimator:
         #: smoother epoch k -> why a segment began there (a str enum: compares equal to
         #: "start", "reset", "restart").
         self.segment_starts: dict[int, SegmentStart] = {}
+        #: key epoch K -> the epochs carried onto it: (k, A, prediction), see fgo.carry
+        self._carried_of: dict[int, list[tuple[int, EpochState, EpochState]]] = {}
         self._jump_t: float | None = None   # epoch time of the detected clock jump
         self._checked_t: float | None = None  # epoch time whose clock was checked for a jump
         self._all_segments: list[_Segment] = []
@@ -204,9 +219,18 @@ class FgoEstimator:
 
     def _preintegrate(self, bias: gtsam.imuBias.ConstantBias, t0: float, t1: float):
         pim = gtsam.PreintegratedCombinedMeasurements(self._imu_params, bias)
+        self._integrate(pim, t0, t1)
+        return pim
+
+    def _integrate(self, pim: gtsam.PreintegratedCombinedMeasurements, t0: float, t1: float) -> None:
+        """The IMU over [t0, t1] into ``pim`` (added to what it holds)."""
         if self._imu_grid is None or not self._imu_grid.integrate(pim, t0, t1):
             preintegrate_imu(pim, self.imu.t_gps_s, self._imu_fw, t0, t1)
-        return pim
+
+    def _start_run(self, base: EpochState) -> None:
+        """Predictions (and the next IMU factor) integrate from ``base`` on (see :meth:`predict`)."""
+        self._run = (base, gtsam.PreintegratedCombinedMeasurements(self._imu_params, base.bias), base.t_gps_s) \
+            if self.imu is not None else None
 
     @property
     def started(self) -> bool:
@@ -361,10 +385,11 @@ class FgoEstimator:
             values.insert(ZERO_BIAS_KEY, gtsam.imuBias.ConstantBias())
             engine.persistent_keys.append(ZERO_BIAS_KEY)
             graph.add(level_factor(keys, cfg.level_sigma_rad))
-        self._add_gnss(graph, values, new_keys, keys, state, obs)
         self.epoch_time[k] = state.t_gps_s
-        self._pending = _Pending()
+        self._key_k = k
+        self._pending = _Pending(KeyAnchor(k, state))
         self._pending.add(k, state, graph, values, new_keys)
+        self._carry(state, obs)
         self._prev_values = values
         return self._flush()
 
@@ -376,9 +401,17 @@ class FgoEstimator:
         last = self._last
         dt = t_gps_s - last.t_gps_s
         if self.imu is not None:
-            pim = self._preintegrate(last.bias, last.t_gps_s, t_gps_s)
-            self._pending_pim = (t_gps_s, pim)
-            nav = pim.predict(gtsam.NavState(last.pose, last.v_nav_mps), last.bias)
+            # From the state the current chain of carried epochs started from (the last key
+            # state, or its update): one preintegration from there, extended epoch by epoch,
+            # which is also the IMU factor of the next key state.
+            base, pim, t_end = self._run if self._run is not None else (None, None, None)
+            if base is None or t_gps_s < t_end:
+                base = last
+                pim = self._preintegrate(last.bias, last.t_gps_s, t_gps_s)
+            elif t_gps_s > t_end:
+                self._integrate(pim, t_end, t_gps_s)
+            self._run = (base, pim, t_gps_s)
+            nav = pim.predict(gtsam.NavState(base.pose, base.v_nav_mps), base.bias)
             pose, vel = nav.pose(), np.asarray(nav.velocity())
         elif self.odometry is not None and self._odometry_covers(last.t_gps_s, t_gps_s):
             dyaw, dp, speed = odometry_increment(self.odometry, last.t_gps_s, t_gps_s)
@@ -509,23 +542,29 @@ class FgoEstimator:
 
     def flush(self) -> None:
         """Run the smoother on epochs collected since the last update (if any)."""
-        if self._segment is not None and self._pending.states:
+        if self._segment is not None and (self._pending.states or self._pending.bucket or self._pending.carried):
             self._flush()
 
     def _flush(self) -> EpochState:
         seg, pend = self._segment, self._pending
         eng = seg.engine
-        t_last = pend.states[-1][1].t_gps_s
+        self._emit_bucket()
         with_bias = self.imu is not None
+        if pend.states:
+            k_last, st_last, _keys = pend.states[-1]
+        else:  # only factors carried onto the key state (at a stop or the end)
+            k_last, st_last = pend.bucket.anchor.k, pend.bucket.anchor.state
+        t_last = max(st_last.t_gps_s, self.epoch_time[pend.carried[-1]]) if pend.carried else st_last.t_gps_s
         self._freeze(eng, eng.dropped_by_update(t_last), with_bias)
-        eng.update([(k, st.t_gps_s, keys) for k, st, keys in pend.states], pend.graph, pend.values)
+        eng.update([(k, st.t_gps_s, keys) for k, st, keys in pend.states], pend.graph, pend.values, touched=k_last)
         # Online estimate: what the system knows at each epoch's time. Epochs inside an update
-        # batch only had their prediction then; the batch's last epoch has the update.
+        # batch (and carried epochs) only had their prediction then; the batch's last epoch has
+        # the update.
         for k, st, _keys in pend.states[:-1]:
             self.online[k] = st
-        k_last, st_last, _keys = pend.states[-1]
         est = eng.state(EpochKeys(k_last), st_last.t_gps_s, with_bias)
-        self.online[k_last] = est
+        if pend.states:
+            self.online[k_last] = est
         if self.config.position_covariance:
             # The newest epoch sits in the Bayes tree's root clique: its marginal is cheap (~1 ms
             # per update), while the oldest epoch's, as it leaves the window, costs ~40 ms (ISAM2
@@ -534,35 +573,77 @@ class FgoEstimator:
             if cov is not None:
                 for k, _st, _keys in pend.states:
                     self.pose_cov[k] = cov
+                for k in pend.carried:
+                    self.pose_cov[k] = cov
         leaving = eng.leaving(t_last)
         self._freeze(eng, leaving, with_bias)
         eng.marginalize(leaving)
         self._last = est
+        self._start_run(est)
         self._last_update_t = t_last
-        self._pending = _Pending()
+        # Later epochs are predicted from the update's estimate: carried onto it from there.
+        self._pending = _Pending(KeyAnchor(k_last, est))
         return est
 
     def _freeze(self, eng: FixedLagEngine, ks: list[int], with_bias: bool) -> None:
-        """The final fixed-lag estimates of epochs ``ks``, read just before they leave the window."""
+        """The final fixed-lag estimates of epochs ``ks``, read just before they leave the window
+        (and of the epochs carried onto them)."""
+        keep = self.config.smoother.solver is SolverKind.BATCH  # finish() carries them again
         for k in ks:
-            self.smoothed[k] = eng.state(EpochKeys(k), self.epoch_time[k], with_bias)
+            est = self.smoothed[k] = eng.state(EpochKeys(k), self.epoch_time[k], with_bias)
+            carried = self._carried_of.get(k, ()) if keep else self._carried_of.pop(k, ())
+            self.smoothed.update(self._carried_estimates(est, carried))
+
+    def _carried_estimates(self, est: EpochState, carried) -> list[tuple[int, EpochState]]:
+        """The estimates of epochs carried onto a key state with estimate ``est``: the IMU
+        integrated from it (one preintegration through the carried epochs, in time order)."""
+        if not carried:
+            return []
+        pim = gtsam.PreintegratedCombinedMeasurements(self._imu_params, est.bias)
+        nav0 = gtsam.NavState(est.pose, est.v_nav_mps)
+        out, t_prev = [], est.t_gps_s
+        for kc, anchor, pred in carried:
+            t = pred.t_gps_s
+            if self._imu_grid is None or not self._imu_grid.integrate(pim, t_prev, t):
+                preintegrate_imu(pim, self.imu.t_gps_s, self._imu_fw, t_prev, t)
+            t_prev = t
+            nav = pim.predict(nav0, est.bias)
+            out.append((kc, carry_state(est, anchor, pred, (nav.pose(), nav.velocity()))))
+        return out
 
     def _step(self, pred: EpochState, obs: EpochObservations) -> EpochState:
         cfg = self.config
         last = self._last
-        prev = EpochKeys(self._k)
-        self._k += 1
-        k = self._k
-        keys = EpochKeys(k)
         t = pred.t_gps_s
-        dt = t - last.t_gps_s
-        if dt <= 0:
+        if t - last.t_gps_s <= 0:
             raise FgoError(f"epoch times must increase (t = {t:.3f} after {last.t_gps_s:.3f})")
-
         # Receiver clock jump (see check_clock_jump): clocks re-initialised, continuity dropped.
         if self._checked_t != t:
             pred = self.check_clock_jump(pred, obs.clock_system, obs.pr_corrected_m, obs.sat_p_ecef_m, obs.spp_clk_m)
         jump = self._jump_t == t
+        anchor = self._pending.bucket.anchor
+        key_k = self._key_k  # the last key state (its time: self.epoch_time)
+        t_key = self.epoch_time[key_k]
+        self._k += 1
+        k = self._k
+        self.epoch_time[k] = t
+        if self.imu is not None and not jump and t - t_key < cfg.smoother.key_interval_s - 1e-6:
+            # Between key states: the epoch is carried onto the last one (fgo.carry).
+            self._carry(pred, obs)
+            self._pending.carried.append(k)
+            self._carried_of.setdefault(key_k, []).append((k, anchor.state, pred))
+            self.online[k] = pred
+            self._last = pred
+            return pred
+        # The motion since the key state: from its time, reusing the prediction's
+        # preintegration when the previous epoch was the key state itself.
+        from_key = last.t_gps_s == t_key
+        last = anchor.state if not from_key else last
+        prev = EpochKeys(key_k)
+        keys = EpochKeys(k)
+        dt = t - t_key
+        self._emit_bucket()
+        self._key_k = k
 
         # Doubles go in by keyword: pybind then rejects the ~45 other overloads of insert
         # by name, 3x faster than by trying to convert the value to each type.
@@ -574,9 +655,9 @@ class FgoEstimator:
             values.insert(j=keys.clock(s), c=float(pred.clk_s[j]))
         new_keys = [keys.pose, keys.velocity, keys.drift, *keys.clocks(self.systems)]
         if self.imu is not None:
-            t_pim, pim = self._pending_pim if self._pending_pim is not None else (None, None)
-            if t_pim != t:
-                pim = self._preintegrate(last.bias, last.t_gps_s, t)
+            base, pim, t_pim = self._run if self._run is not None else (None, None, None)
+            if base is not last or t_pim != t:
+                pim = self._preintegrate(last.bias, t_key, t)
             graph.add(gtsam.CombinedImuFactor(prev.pose, prev.velocity, keys.pose, keys.velocity, prev.bias, keys.bias, pim))
             values.insert(j=keys.bias, constant_bias=pred.bias)  # by keyword, as the doubles: 32 -> 12 us
             new_keys.append(keys.bias)
@@ -588,9 +669,9 @@ class FgoEstimator:
                                               gtsam.noiseModel.Isotropic.Sigma(3, cfg.static_velocity_sigma_mps)))
             tie = gtsam.noiseModel.Isotropic.Sigma(6, cfg.static_position_sigma_m * math.sqrt(dt))
             graph.add(gtsam.BetweenFactorPose3(prev.pose, keys.pose, gtsam.Pose3(), tie))
-        if self.odometry is not None and self._odometry_covers(last.t_gps_s, t):
-            graph.add(odometry_factor(prev, keys, self.odometry, last.t_gps_s, t, cfg.motion,
-                                      increment=self._pending_odo if self._pending_odo_t == t else None))
+        if self.odometry is not None and self._odometry_covers(t_key, t):
+            graph.add(odometry_factor(prev, keys, self.odometry, t_key, t, cfg.motion,
+                                      increment=self._pending_odo if (self._pending_odo_t == t and from_key) else None))
         lin = gtsam.Values(self._prev_values)
         lin.insert(values)
         for f in clock_dynamics_factors(prev, keys, self.systems, dt, cfg.clock, lin, bias_continuity=not jump):
@@ -603,30 +684,49 @@ class FgoEstimator:
                 graph.add(gtsam.PriorFactorDouble(keys.clock(s), float(pred.clk_s[j]),
                                                   gtsam.noiseModel.Isotropic.Sigma(1, cfg.clock.bias_prior_s)))
         self._prev_values = values
-        self._add_gnss(graph, values, new_keys, keys, pred, obs)
-        self._pending_pim = None
-        self.epoch_time[k] = t
+        self._start_run(pred)
         self._pending.add(k, pred, graph, values, new_keys)
+        self._pending.bucket = CarryBucket(KeyAnchor(k, pred))
+        self._carry(pred, obs)
         if t - self._last_update_t >= cfg.smoother.update_every_s - 1e-9:
             return self._flush()
         self._last = pred
         return pred
 
-    def _add_gnss(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, new_keys: list[int],
-                  keys: EpochKeys, pred: EpochState, obs: EpochObservations) -> None:
-        cfg = self.config
-        if obs.pr_corrected_m.shape[0]:
-            cur = {s: keys.clock(s) for s in self.systems}
-            clock_keys = [cur[s] for s in obs.clock_system.tolist()]
-            add_pseudorange_factors(graph, keys.pose, clock_keys, obs.pr_corrected_m, obs.sat_p_ecef_m,
-                                    obs.pr_sigma_m, self.lever_body_m, self._ecef_T_nav, cfg.obs)
-        if not cfg.use_doppler or obs.doppler_hz.shape[0] == 0:
-            return
+    def _carry(self, pred: EpochState, obs: EpochObservations) -> None:
+        """The epoch's GNSS rows into the current key state's bucket (fgo.carry): as they are
+        for the key state's own epoch, else moved onto it by the prediction ``pred``."""
         cached_state, cached_p = self._antenna_cache
-        rx_ecef = cached_p if cached_state is pred else self.antenna_ecef(pred)[0]
-        add_doppler_factors(graph, keys, obs.doppler_hz, obs.wavelength_m, obs.doppler_sat_p_ecef_m,
-                            obs.sat_v_ecef_mps, obs.sat_clk_drift_sps, rx_ecef, self.lever_body_m,
-                            self._omega_body(pred), obs.doppler_sigma_mps, self._ecef_T_nav, cfg.obs)
+        p_ant = cached_p if cached_state is pred else self.antenna_ecef(pred)[0]
+        use_d = self.config.use_doppler and obs.doppler_hz.shape[0] > 0
+        omega = self._omega_body(pred) if use_d else np.zeros(3)
+        clock_index = None
+        if obs.clock_system.shape[0]:
+            clock_index = self._system_sorter[np.searchsorted(self._system_order, obs.clock_system,
+                                                              sorter=self._system_sorter)]
+        self._pending.bucket.add(carried_rows(
+            self._pending.bucket.anchor.state, pred, obs, clock_index=clock_index, antenna_ecef_m=p_ant,
+            omega_body_radps=omega, lever_body_m=self.lever_body_m, R_ecef_nav=self.frame.R_ecef_nav,
+            use_doppler=use_d))
+
+    def _emit_bucket(self) -> None:
+        """The factors of the rows carried onto the current key state (merged per signal)."""
+        bucket = self._pending.bucket
+        if not bucket:
+            return
+        self._pending.bucket = CarryBucket(bucket.anchor)
+        cfg = self.config
+        keys = EpochKeys(bucket.anchor.k)
+        pr, dop = bucket.merged(self.frame.R_ecef_nav, self.lever_body_m)
+        graph = self._pending.graph
+        if pr.pr_m.shape[0]:
+            cur = {s: keys.clock(s) for s in self.systems}
+            add_pseudorange_factors(graph, keys.pose, [cur[s] for s in pr.clock_system.tolist()], pr.pr_m,
+                                    pr.sat_p_ecef_m, pr.sigma_m, pr.lever_body_m, self._ecef_T_nav, cfg.obs)
+        if dop.doppler_hz.shape[0]:
+            add_doppler_factors(graph, keys, dop.doppler_hz, dop.wavelength_m, dop.sat_p_ecef_m, dop.sat_v_ecef_mps,
+                                dop.sat_clk_drift_sps, dop.rx_nominal_ecef_m, self.lever_body_m, dop.omega_body_radps,
+                                dop.sigma_mps, self._ecef_T_nav, cfg.obs)
 
     def _omega_body(self, state: EpochState) -> NDArray:
         """Body angular rate at the epoch (rad/s): gyro minus bias, else odometry yaw rate."""
@@ -680,6 +780,7 @@ class FgoEstimator:
                 continue
             for k in ks:
                 out[k] = self._read_state(result, EpochKeys(k), out[k].t_gps_s)
+                out.update(self._carried_estimates(out[k], self._carried_of.get(k, ())))
         return out
 
     def _next_first(self, seg: _Segment) -> int:

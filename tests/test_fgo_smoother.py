@@ -45,6 +45,7 @@ class Scenario:
         self.sat0_nav = dirs * 2.0e7
         self.sat_v_nav = np.cross(dirs, [0, 0, 1.0]) * 3.9e3 / np.maximum(np.linalg.norm(np.cross(dirs, [0, 0, 1.0]), axis=1), 1e-3)[:, None]
         self.rng = rng
+        self.sat_ids = np.array([f"G{j + 1:02d}" for j in range(10)])
         t_imu = 1.2e9 + np.arange(-1.0, duration_s + 1.0, 0.01)
         self.imu = self._imu(t_imu)
         self.odometry = OdometrySamples(t_imu.copy(), np.full(t_imu.size, SPEED_MPS), np.full(t_imu.size, OMEGA))
@@ -95,7 +96,7 @@ class Scenario:
             clock_system=sys_, pr_corrected_m=pr, pr_sigma_m=np.full(n, SIGMA_PR_M), sat_p_ecef_m=sat,
             doppler_clock_system=sys_, doppler_hz=-rr / LAM, wavelength_m=np.full(n, LAM), doppler_sat_p_ecef_m=sat,
             sat_v_ecef_mps=sat_v, sat_clk_drift_sps=np.zeros(n), doppler_sigma_mps=np.full(n, SIGMA_RR_MPS),
-            spp_clk_m=np.array([C * clk]))
+            spp_clk_m=np.array([C * clk]), sat_id=self.sat_ids[:n], doppler_sat_id=self.sat_ids[:n])
 
 
 def run(sc: Scenario, config: FgoConfig, *, imu: bool = True, odometry: bool = False) -> tuple[np.ndarray, FgoEstimator]:

@@ -265,11 +265,11 @@ def test_gtsam_failure_is_recovered_locally(drive, reference, monkeypatch):
     real_update = FixedLagEngine.update
     calls = {"n": 0}
 
-    def failing_update(self, epochs, graph, values):
+    def failing_update(self, epochs, graph, values, **kw):
         calls["n"] += 1
         if calls["n"] == 30:
             raise SmootherFailure("GTSAM update failed: Indeterminant linear system detected (injected)")
-        return real_update(self, epochs, graph, values)
+        return real_update(self, epochs, graph, values, **kw)
 
     monkeypatch.setattr(FixedLagEngine, "update", failing_update)
     result, s, err = run(drive)

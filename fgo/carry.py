@@ -1,0 +1,299 @@
+"""GNSS epochs between key states: carried onto the last key state and merged per signal.
+
+At a high receiver rate (10 Hz) most of a fixed-lag smoother's time goes into states and
+factors that add little: the IMU already ties 0.1 s apart to centimetres. With
+``SmootherConfig.key_interval_s`` the estimator (:class:`fgo.smoother.FgoEstimator`) makes new
+states only every ``key_interval_s``; an epoch in between is *carried* onto the last key state
+K: its motion relative to K is the motion model's prediction (IMU preintegration, odometry or
+constant velocity), so each of its observations becomes a measurement of K's states:
+
+- pseudorange: the antenna at the epoch is ``t_K + R_K·l'`` with the lever
+  ``l' = R_Aᵀ(p_ant − t_A)`` (A: K's state the prediction started from, p_ant the predicted
+  antenna, navigation frame), and the receiver clock ``clk_K + (clk_pred − clk_A)``;
+- Doppler: the velocity is ``v_K + (v_pred − v_A)`` (navigation frame), the drift K's.
+
+Rows of the same signal (satellite + RINEX code) carried onto K in one batch are then merged
+into one factor by their weighted mean (weights 1/σ², σ of the mean = (Σ 1/σ²)^-½): for
+measurements whose model is linear over the batch this is the same least-squares information.
+The mean is formed at the rows' common linearisation point: each row's predicted value (range,
+or range rate) is removed at its own geometry and the merged row's is added back at the mean
+geometry (mean satellite position and velocity, mean antenna position), so at the prediction
+the merged factor's residual is exactly the weighted mean of the rows' residuals, and its
+Jacobians are the weighted means of theirs (the line of sight turns by ~1e-4 rad in 0.5 s).
+A robust kernel then acts on the merged residual of each signal, not on each row.
+
+:func:`carry_state` gives a carried epoch its estimate from K's (the same relation the factors
+used), so every epoch keeps a trajectory row. Frames: navigation frame (ENU at the first fix)
+for poses and the lever, ECEF for satellites and antennas; metres, seconds, hertz.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from fgo.engines import EpochState
+from gnss_io.corrections import geometric_range_m
+from gnss_io.types import SPEED_OF_LIGHT_MPS
+
+__all__ = ["KeyAnchor", "CarriedRows", "CarryBucket", "MergedPseudoranges", "MergedDopplers", "carry_state",
+           "carried_lever_m", "carried_rows"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class KeyAnchor:
+    """The key state epochs are carried onto: smoother epoch ``k`` and the state ``A`` at its
+    time that the following predictions started from (its linearisation value or its estimate)."""
+
+    k: int
+    state: EpochState
+
+
+@dataclass(frozen=True)
+class CarriedRows:
+    """One epoch's GNSS rows, moved to its key state (see the module docstring).
+
+    Pseudorange rows (m,): ``pr_key`` (signal names), ``pr_clock_system``, ``pr_m`` (with the
+    clock increment since A removed), ``pr_sigma_m``, ``pr_sat_p_ecef_m`` (m, 3).
+    Doppler rows (q,): ``d_key``, ``doppler_hz``, ``wavelength_m``, ``d_sat_p_ecef_m``,
+    ``d_sat_v_ecef_mps``, ``d_sat_clk_drift_sps``, ``d_sigma_mps``.
+    The epoch: ``lever_body_m`` (3,) the antenna seen from K's body (l'), ``antenna_ecef_m``
+    (3,) predicted antenna, ``antenna_v_ecef_mps`` (3,) its predicted velocity including the
+    lever's rotation, ``omega_body_radps`` (3,). ``is_anchor``: the epoch is A itself (its rows
+    go in unchanged).
+    """
+
+    pr_key: NDArray[np.str_]
+    pr_clock_system: NDArray[np.str_]
+    pr_m: FloatArray
+    pr_sigma_m: FloatArray
+    pr_sat_p_ecef_m: FloatArray
+    d_key: NDArray[np.str_]
+    doppler_hz: FloatArray
+    wavelength_m: FloatArray
+    d_sat_p_ecef_m: FloatArray
+    d_sat_v_ecef_mps: FloatArray
+    d_sat_clk_drift_sps: FloatArray
+    d_sigma_mps: FloatArray
+    lever_body_m: FloatArray
+    antenna_ecef_m: FloatArray
+    antenna_v_ecef_mps: FloatArray
+    omega_body_radps: FloatArray
+    is_anchor: bool
+
+
+@dataclass(frozen=True)
+class MergedPseudoranges:
+    """Factor rows (n,) on the key state: ``lever_body_m`` (n, 3) per row, or (3,) for all."""
+
+    clock_system: NDArray[np.str_]
+    pr_m: FloatArray
+    sigma_m: FloatArray
+    sat_p_ecef_m: FloatArray
+    lever_body_m: FloatArray
+
+
+@dataclass(frozen=True)
+class MergedDopplers:
+    """Factor rows (n,) on the key state: nominal antenna and body rate (n, 3) per row, or (3,) for all."""
+
+    doppler_hz: FloatArray
+    wavelength_m: FloatArray
+    sat_p_ecef_m: FloatArray
+    sat_v_ecef_mps: FloatArray
+    sat_clk_drift_sps: FloatArray
+    sigma_mps: FloatArray
+    rx_nominal_ecef_m: FloatArray
+    omega_body_radps: FloatArray
+
+
+@dataclass
+class CarryBucket:
+    """The rows carried onto one key state since the last emit, merged by :meth:`merged`."""
+
+    anchor: KeyAnchor
+    epochs: list[CarriedRows] = field(default_factory=list)
+
+    def __bool__(self) -> bool:
+        return bool(self.epochs)
+
+    def add(self, rows: CarriedRows) -> None:
+        self.epochs.append(rows)
+
+    def merged(self, R_ecef_nav: FloatArray, lever_body_m: FloatArray
+               ) -> tuple[MergedPseudoranges, MergedDopplers]:
+        """The bucket's factor rows: each signal's rows merged (module docstring), in the order
+        of the signals' first rows. The key state's own epoch alone gives its rows as they are."""
+        if len(self.epochs) == 1 and self.epochs[0].is_anchor:
+            return _single(self.epochs[0])
+        return (_merge_pseudoranges(self.epochs),
+                _merge_dopplers(self.epochs, self.anchor.state, np.asarray(R_ecef_nav), np.asarray(lever_body_m)))
+
+
+def _single(e: CarriedRows) -> tuple[MergedPseudoranges, MergedDopplers]:
+    return (MergedPseudoranges(e.pr_clock_system, e.pr_m, e.pr_sigma_m, e.pr_sat_p_ecef_m, e.lever_body_m),
+            MergedDopplers(e.doppler_hz, e.wavelength_m, e.d_sat_p_ecef_m, e.d_sat_v_ecef_mps, e.d_sat_clk_drift_sps,
+                           e.d_sigma_mps, e.antenna_ecef_m, e.omega_body_radps))
+
+
+def _groups(keys: NDArray[np.str_]) -> tuple[NDArray[np.int64], NDArray[np.int64], int]:
+    """(group of each row, first row of each group, number of groups), groups in order of first row."""
+    if keys.dtype.kind == "U" and keys.dtype.itemsize <= 12:
+        # Up to three characters (RINEX satellite names): one integer per name, much faster to
+        # group than the strings.
+        codes = np.zeros((keys.shape[0], 3), dtype=np.int64)
+        width = keys.dtype.itemsize // 4
+        codes[:, :width] = np.ascontiguousarray(keys).view(np.int32).reshape(-1, width)
+        keys = (codes[:, 0] << 42) | (codes[:, 1] << 21) | codes[:, 2]
+    _u, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return rank[inv], first[order], order.size
+
+
+@dataclass(frozen=True)
+class _Means:
+    """Weighted means per group: ``M`` (groups, rows) with Σ_rows M = 1, ``W`` (groups,) Σ 1/σ²."""
+
+    M: FloatArray
+    W: FloatArray
+    first: NDArray[np.int64]
+
+    @classmethod
+    def of(cls, keys: NDArray[np.str_], sigma: FloatArray) -> "_Means":
+        g, first, n = _groups(keys)
+        w = 1.0 / sigma**2
+        W = np.bincount(g, weights=w, minlength=n)
+        M = np.zeros((n, g.shape[0]))
+        M[g, np.arange(g.shape[0])] = w / W[g]
+        return cls(M, W, first)
+
+
+def _merge_pseudoranges(epochs: list[CarriedRows]) -> MergedPseudoranges:
+    counts = [e.pr_m.shape[0] for e in epochs]
+    keys = np.concatenate([e.pr_key for e in epochs])
+    if keys.size == 0:
+        e = epochs[0]
+        return MergedPseudoranges(e.pr_clock_system[:0], np.zeros(0), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
+    mean = _Means.of(keys, np.concatenate([e.pr_sigma_m for e in epochs]))
+    sat = np.concatenate([e.pr_sat_p_ecef_m for e in epochs])
+    ant = np.repeat(np.array([e.antenna_ecef_m for e in epochs]), counts, axis=0)
+    lever = np.repeat(np.array([e.lever_body_m for e in epochs]), counts, axis=0)
+    pr = np.concatenate([e.pr_m for e in epochs])
+    # Each row's range removed at its own geometry, the mean geometry's added back: at the
+    # prediction the merged residual is the weighted mean of the rows' residuals.
+    cols = mean.M @ np.column_stack([sat, ant, lever, pr - geometric_range_m(rx_ecef_m=ant, sat_ecef_m=sat)])
+    sat_bar, ant_bar, lever_bar, shift = cols[:, 0:3], cols[:, 3:6], cols[:, 6:9], cols[:, 9]
+    pr_bar = shift + geometric_range_m(rx_ecef_m=ant_bar, sat_ecef_m=sat_bar)
+    clock_system = np.concatenate([e.pr_clock_system for e in epochs])[mean.first]
+    return MergedPseudoranges(clock_system, pr_bar, 1.0 / np.sqrt(mean.W), sat_bar, lever_bar)
+
+
+def _range_rate_mps(ant: FloatArray, ant_v: FloatArray, sat: FloatArray, sat_v: FloatArray) -> FloatArray:
+    """Geometric range rate e·(v_sat − v_ant), e the unit line of sight antenna → satellite (m/s)."""
+    los = sat - ant
+    return np.sum(los * (sat_v - ant_v), axis=1) / np.sqrt(np.sum(los * los, axis=1))
+
+
+def _merge_dopplers(epochs: list[CarriedRows], anchor: EpochState, R_ecef_nav: FloatArray,
+                    lever_body_m: FloatArray) -> MergedDopplers:
+    counts = [e.doppler_hz.shape[0] for e in epochs]
+    keys = np.concatenate([e.d_key for e in epochs])
+    if keys.size == 0:
+        z = np.zeros(0)
+        return MergedDopplers(z, z, np.zeros((0, 3)), np.zeros((0, 3)), z, z, np.zeros((0, 3)), np.zeros((0, 3)))
+    mean = _Means.of(keys, np.concatenate([e.d_sigma_mps for e in epochs]))
+    lam = np.concatenate([e.wavelength_m for e in epochs])
+    dop = np.concatenate([e.doppler_hz for e in epochs])
+    sat = np.concatenate([e.d_sat_p_ecef_m for e in epochs])
+    sat_v = np.concatenate([e.d_sat_v_ecef_mps for e in epochs])
+    drift = np.concatenate([e.d_sat_clk_drift_sps for e in epochs])
+    ant = np.repeat(np.array([e.antenna_ecef_m for e in epochs]), counts, axis=0)
+    ant_v = np.repeat(np.array([e.antenna_v_ecef_mps for e in epochs]), counts, axis=0)
+    omega = np.repeat(np.array([e.omega_body_radps for e in epochs]), counts, axis=0)
+    # D = (e·(v_ant − v_sat) − c·(d_rx − d_sat)) / λ (FACTS.md: range rate = −λ·D). The
+    # receiver drift is the key state's for every row, the satellite drift goes in as its mean.
+    rr_rows = _range_rate_mps(ant, ant_v, sat, sat_v)
+    cols = mean.M @ np.column_stack([sat, sat_v, ant, omega, drift, dop + rr_rows / lam])
+    sat_bar, sat_v_bar, ant_bar, omega_bar = cols[:, 0:3], cols[:, 3:6], cols[:, 6:9], cols[:, 9:12]
+    drift_bar, dop_rr = cols[:, 12], cols[:, 13]
+    # The merged factor's antenna velocity at the key state's linearisation value A: its
+    # velocity plus the lever's rotation at the mean body rate (navigation frame -> ECEF).
+    R_a = anchor.pose.rotation().matrix()
+    ant_v_bar = (np.asarray(anchor.v_nav_mps)[None, :] + np.cross(omega_bar, lever_body_m) @ R_a.T) @ R_ecef_nav.T
+    lam_g = lam[mean.first]
+    dop_bar = dop_rr - _range_rate_mps(ant_bar, ant_v_bar, sat_bar, sat_v_bar) / lam_g
+    return MergedDopplers(dop_bar, lam_g, sat_bar, sat_v_bar, drift_bar, 1.0 / np.sqrt(mean.W), ant_bar, omega_bar)
+
+
+def carry_state(key_estimate: EpochState, anchor: EpochState, pred: EpochState,
+                motion: tuple[gtsam.Pose3, FloatArray] | None = None) -> EpochState:
+    """A carried epoch's estimate from its key state's (``key_estimate`` = K's estimate, ``anchor``
+    = A, ``pred`` = the epoch's prediction from A).
+
+    ``motion``: the pose and velocity the motion model predicts from K's estimate (the
+    estimator re-integrates its IMU from K, :meth:`fgo.smoother.FgoEstimator._freeze`). Without
+    it, the relation the factors assumed: pose = T_K · (T_A⁻¹ · T_pred) with its position moved
+    by (v_K − v_A)·(t − t_A), velocity = v_pred + (v_K − v_A). Clocks = clk_K + (clk_pred −
+    clk_A), the key state's drift and IMU bias."""
+    dv = np.asarray(key_estimate.v_nav_mps) - np.asarray(anchor.v_nav_mps)
+    if motion is None:
+        pose = key_estimate.pose.compose(anchor.pose.between(pred.pose))
+        # The displacement the prediction made with A's velocity, made with K's.
+        pose = gtsam.Pose3(pose.rotation(), pose.translation() + dv * (pred.t_gps_s - anchor.t_gps_s))
+        v = np.asarray(pred.v_nav_mps) + dv
+    else:
+        pose, v = motion[0], np.asarray(motion[1], dtype=np.float64)
+    return EpochState(t_gps_s=pred.t_gps_s, pose=pose, v_nav_mps=v, bias=key_estimate.bias,
+                      clk_s=key_estimate.clk_s + (pred.clk_s - anchor.clk_s), drift_sps=key_estimate.drift_sps)
+
+
+def carried_rows(anchor: EpochState, pred: EpochState, obs, *, clock_index: NDArray[np.int64] | None,
+                 antenna_ecef_m: FloatArray, omega_body_radps: FloatArray, lever_body_m: FloatArray,
+                 R_ecef_nav: FloatArray, use_doppler: bool) -> CarriedRows:
+    """One epoch's rows (``obs``: a :class:`fgo.smoother.EpochObservations`) moved onto the key
+    state whose state A is ``anchor``, given the epoch's prediction ``pred`` from A.
+
+    ``clock_index`` (m,): each pseudorange row's column of the clock arrays. ``antenna_ecef_m``:
+    the predicted antenna (ECEF, m); ``omega_body_radps``: the body rate at the epoch. With
+    ``pred is anchor`` (the key state's own epoch) the rows go in unchanged."""
+    own = pred is anchor
+    pr = obs.pr_corrected_m
+    if own:
+        lever = np.asarray(lever_body_m, dtype=np.float64)
+    else:
+        lever = carried_lever_m(anchor, pred, lever_body_m)
+        if pr.shape[0]:  # the clock increment since A, per row's constellation, out of the pseudoranges
+            pr = pr - SPEED_OF_LIGHT_MPS * (pred.clk_s - anchor.clk_s)[clock_index]
+    q = obs.doppler_hz.shape[0] if use_doppler else 0
+    v_ant = np.zeros(3)
+    if q:
+        R = pred.pose.rotation().matrix()
+        v_ant = R_ecef_nav @ (np.asarray(pred.v_nav_mps) + R @ _cross3(omega_body_radps, lever_body_m))
+    return CarriedRows(
+        pr_key=obs.sat_id, pr_clock_system=obs.clock_system, pr_m=pr, pr_sigma_m=obs.pr_sigma_m,
+        pr_sat_p_ecef_m=obs.sat_p_ecef_m, d_key=obs.doppler_sat_id[:q], doppler_hz=obs.doppler_hz[:q],
+        wavelength_m=obs.wavelength_m[:q], d_sat_p_ecef_m=obs.doppler_sat_p_ecef_m[:q],
+        d_sat_v_ecef_mps=obs.sat_v_ecef_mps[:q], d_sat_clk_drift_sps=obs.sat_clk_drift_sps[:q],
+        d_sigma_mps=obs.doppler_sigma_mps[:q], lever_body_m=lever, antenna_ecef_m=np.asarray(antenna_ecef_m),
+        antenna_v_ecef_mps=v_ant, omega_body_radps=np.asarray(omega_body_radps), is_anchor=own)
+
+
+def carried_lever_m(anchor: EpochState, pred: EpochState, lever_body_m: FloatArray) -> FloatArray:
+    """l' = R_Aᵀ(p_ant − t_A): the predicted antenna seen from the key state's body (m)."""
+    R_a = anchor.pose.rotation().matrix()
+    p_ant = np.asarray(pred.pose.translation()) + pred.pose.rotation().matrix() @ lever_body_m
+    return R_a.T @ (p_ant - np.asarray(anchor.pose.translation()))
+
+
+def _cross3(a: FloatArray, b: FloatArray) -> FloatArray:
+    """a × b for two 3-vectors (np.cross costs ~20 µs of argument handling per call)."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
