@@ -136,7 +136,7 @@ def _gate_params(args: Namespace) -> dict[str, dict[str, object]]:
     return {g: check_gate_params(g, kv) for g, kv in params.items()}
 
 
-_SMOOTHER_DESTS = ("lag", "solver", "update_every", "robust", "robust_k", "weighting", "pr_sigma",
+_SMOOTHER_DESTS = ("lag", "solver", "update_every", "key_interval", "robust", "robust_k", "weighting", "pr_sigma",
                    "elevation_mask_deg", "no_imu", "no_odometry", "no_doppler", "static")
 
 

@@ -59,7 +59,9 @@ class CarriedRows:
     """One epoch's GNSS rows, moved to its key state (see the module docstring).
 
     Pseudorange rows (m,): ``pr_key`` (signal names), ``pr_clock_system``, ``pr_m`` (with the
-    clock increment since A removed), ``pr_sigma_m``, ``pr_sat_p_ecef_m`` (m, 3).
+    clock increment since A removed), ``pr_sigma_m``, ``pr_sat_p_ecef_m`` (m, 3), and
+    ``pr_antenna_ecef_m`` (3,), the antenna of their geometry (both moved by −u, see
+    :func:`carried_rows`).
     Doppler rows (q,): ``d_key``, ``doppler_hz``, ``wavelength_m``, ``d_sat_p_ecef_m``,
     ``d_sat_v_ecef_mps``, ``d_sat_clk_drift_sps``, ``d_sigma_mps``.
     The epoch: ``lever_body_m`` (3,) the antenna seen from K's body (l'), ``antenna_ecef_m``
@@ -73,6 +75,7 @@ class CarriedRows:
     pr_m: FloatArray
     pr_sigma_m: FloatArray
     pr_sat_p_ecef_m: FloatArray
+    pr_antenna_ecef_m: FloatArray
     d_key: NDArray[np.str_]
     doppler_hz: FloatArray
     wavelength_m: FloatArray
@@ -183,7 +186,7 @@ def _merge_pseudoranges(epochs: list[CarriedRows]) -> MergedPseudoranges:
         return MergedPseudoranges(e.pr_clock_system[:0], np.zeros(0), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
     mean = _Means.of(keys, np.concatenate([e.pr_sigma_m for e in epochs]))
     sat = np.concatenate([e.pr_sat_p_ecef_m for e in epochs])
-    ant = np.repeat(np.array([e.antenna_ecef_m for e in epochs]), counts, axis=0)
+    ant = np.repeat(np.array([e.pr_antenna_ecef_m for e in epochs]), counts, axis=0)
     lever = np.repeat(np.array([e.lever_body_m for e in epochs]), counts, axis=0)
     pr = np.concatenate([e.pr_m for e in epochs])
     # Each row's range removed at its own geometry, the mean geometry's added back: at the
@@ -233,42 +236,68 @@ def _merge_dopplers(epochs: list[CarriedRows], anchor: EpochState, R_ecef_nav: F
 
 
 def carry_state(key_estimate: EpochState, anchor: EpochState, pred: EpochState,
-                motion: tuple[gtsam.Pose3, FloatArray] | None = None) -> EpochState:
+                gravity_nav_mps2: FloatArray | None = None) -> EpochState:
     """A carried epoch's estimate from its key state's (``key_estimate`` = K's estimate, ``anchor``
     = A, ``pred`` = the epoch's prediction from A).
 
-    ``motion``: the pose and velocity the motion model predicts from K's estimate (the
-    estimator re-integrates its IMU from K, :meth:`fgo.smoother.FgoEstimator._freeze`). Without
-    it, the relation the factors assumed: pose = T_K · (T_A⁻¹ · T_pred) with its position moved
-    by (v_K − v_A)·(t − t_A), velocity = v_pred + (v_K − v_A). Clocks = clk_K + (clk_pred −
-    clk_A), the key state's drift and IMU bias."""
-    dv = np.asarray(key_estimate.v_nav_mps) - np.asarray(anchor.v_nav_mps)
-    if motion is None:
+    With ``gravity_nav_mps2`` (the IMU model's gravity, navigation frame) the motion is the IMU
+    integration from K's estimate instead of A: the preintegrated increments in A's body frame,
+    Δp = R_Aᵀ(p − p_A − v_A·Δt − ½g·Δt²), Δv = R_Aᵀ(v − v_A − g·Δt), ΔR = R_Aᵀ·R, applied to
+    K (exact for GTSAM's preintegration up to the bias change between A and K's estimate, whose
+    effect over a carried interval of ≤ 0.5 s is below a millimetre). Without it (a motion model
+    that is not an IMU), the relation the factors assumed: pose = T_K · (T_A⁻¹ · T_pred) with its
+    position moved by (v_K − v_A)·Δt, velocity = v_pred + (v_K − v_A). Clocks = clk_K + (clk_pred
+    − clk_A), the key state's drift and IMU bias."""
+    dt = pred.t_gps_s - anchor.t_gps_s
+    v_a, v_k, v = (np.asarray(x.v_nav_mps, dtype=np.float64) for x in (anchor, key_estimate, pred))
+    if gravity_nav_mps2 is None:
         pose = key_estimate.pose.compose(anchor.pose.between(pred.pose))
-        # The displacement the prediction made with A's velocity, made with K's.
-        pose = gtsam.Pose3(pose.rotation(), pose.translation() + dv * (pred.t_gps_s - anchor.t_gps_s))
-        v = np.asarray(pred.v_nav_mps) + dv
+        pose = gtsam.Pose3(pose.rotation(), pose.translation() + (v_k - v_a) * dt)
+        v_out = v + (v_k - v_a)
     else:
-        pose, v = motion[0], np.asarray(motion[1], dtype=np.float64)
-    return EpochState(t_gps_s=pred.t_gps_s, pose=pose, v_nav_mps=v, bias=key_estimate.bias,
+        g = np.asarray(gravity_nav_mps2, dtype=np.float64)
+        R_a, R_k = anchor.pose.rotation(), key_estimate.pose.rotation()
+        Ra_T = R_a.matrix().T
+        dp = Ra_T @ (pred.pose.translation() - anchor.pose.translation() - v_a * dt - 0.5 * g * dt * dt)
+        dvel = Ra_T @ (v - v_a - g * dt)
+        Rk = R_k.matrix()
+        p = key_estimate.pose.translation() + v_k * dt + 0.5 * g * dt * dt + Rk @ dp
+        pose = gtsam.Pose3(R_k.compose(R_a.between(pred.pose.rotation())), p)
+        v_out = v_k + g * dt + Rk @ dvel
+    return EpochState(t_gps_s=pred.t_gps_s, pose=pose, v_nav_mps=v_out, bias=key_estimate.bias,
                       clk_s=key_estimate.clk_s + (pred.clk_s - anchor.clk_s), drift_sps=key_estimate.drift_sps)
 
 
 def carried_rows(anchor: EpochState, pred: EpochState, obs, *, clock_index: NDArray[np.int64] | None,
                  antenna_ecef_m: FloatArray, omega_body_radps: FloatArray, lever_body_m: FloatArray,
-                 R_ecef_nav: FloatArray, use_doppler: bool) -> CarriedRows:
+                 R_ecef_nav: FloatArray, use_doppler: bool, gravity_nav_mps2: FloatArray | None = None
+                 ) -> CarriedRows:
     """One epoch's rows (``obs``: a :class:`fgo.smoother.EpochObservations`) moved onto the key
     state whose state A is ``anchor``, given the epoch's prediction ``pred`` from A.
 
     ``clock_index`` (m,): each pseudorange row's column of the clock arrays. ``antenna_ecef_m``:
     the predicted antenna (ECEF, m); ``omega_body_radps``: the body rate at the epoch. With
-    ``pred is anchor`` (the key state's own epoch) the rows go in unchanged."""
+    ``pred is anchor`` (the key state's own epoch) the rows go in unchanged.
+
+    ``gravity_nav_mps2`` (an IMU's motion model): of the displacement since A, the part that
+    does not turn with the body, u = v_A·Δt + ½g·Δt², moves the satellites (by −u) instead of
+    entering the lever, so that a correction of the key state's attitude turns only the
+    IMU-measured part R_A·Δp (a 0.1 rad yaw correction at 10 m/s over 0.4 s would otherwise
+    move the carried antenna by 0.4 m)."""
     own = pred is anchor
     pr = obs.pr_corrected_m
+    sat_pr = obs.sat_p_ecef_m
+    ant_pr = np.asarray(antenna_ecef_m)
     if own:
         lever = np.asarray(lever_body_m, dtype=np.float64)
     else:
-        lever = carried_lever_m(anchor, pred, lever_body_m)
+        u_nav = np.zeros(3)
+        if gravity_nav_mps2 is not None:
+            dt = pred.t_gps_s - anchor.t_gps_s
+            u_nav = np.asarray(anchor.v_nav_mps) * dt + 0.5 * np.asarray(gravity_nav_mps2) * dt * dt
+            u_ecef = R_ecef_nav @ u_nav
+            sat_pr, ant_pr = sat_pr - u_ecef, ant_pr - u_ecef
+        lever = carried_lever_m(anchor, pred, lever_body_m, u_nav)
         if pr.shape[0]:  # the clock increment since A, per row's constellation, out of the pseudoranges
             pr = pr - SPEED_OF_LIGHT_MPS * (pred.clk_s - anchor.clk_s)[clock_index]
     q = obs.doppler_hz.shape[0] if use_doppler else 0
@@ -278,18 +307,21 @@ def carried_rows(anchor: EpochState, pred: EpochState, obs, *, clock_index: NDAr
         v_ant = R_ecef_nav @ (np.asarray(pred.v_nav_mps) + R @ _cross3(omega_body_radps, lever_body_m))
     return CarriedRows(
         pr_key=obs.sat_id, pr_clock_system=obs.clock_system, pr_m=pr, pr_sigma_m=obs.pr_sigma_m,
-        pr_sat_p_ecef_m=obs.sat_p_ecef_m, d_key=obs.doppler_sat_id[:q], doppler_hz=obs.doppler_hz[:q],
+        pr_sat_p_ecef_m=sat_pr, pr_antenna_ecef_m=ant_pr, d_key=obs.doppler_sat_id[:q], doppler_hz=obs.doppler_hz[:q],
         wavelength_m=obs.wavelength_m[:q], d_sat_p_ecef_m=obs.doppler_sat_p_ecef_m[:q],
         d_sat_v_ecef_mps=obs.sat_v_ecef_mps[:q], d_sat_clk_drift_sps=obs.sat_clk_drift_sps[:q],
         d_sigma_mps=obs.doppler_sigma_mps[:q], lever_body_m=lever, antenna_ecef_m=np.asarray(antenna_ecef_m),
         antenna_v_ecef_mps=v_ant, omega_body_radps=np.asarray(omega_body_radps), is_anchor=own)
 
 
-def carried_lever_m(anchor: EpochState, pred: EpochState, lever_body_m: FloatArray) -> FloatArray:
-    """l' = R_Aᵀ(p_ant − t_A): the predicted antenna seen from the key state's body (m)."""
+def carried_lever_m(anchor: EpochState, pred: EpochState, lever_body_m: FloatArray,
+                    u_nav_m: FloatArray | None = None) -> FloatArray:
+    """l' = R_Aᵀ(p_ant − t_A − u): the predicted antenna seen from the key state's body (m),
+    less a displacement ``u_nav_m`` (navigation frame) carried by the satellites instead."""
     R_a = anchor.pose.rotation().matrix()
     p_ant = np.asarray(pred.pose.translation()) + pred.pose.rotation().matrix() @ lever_body_m
-    return R_a.T @ (p_ant - np.asarray(anchor.pose.translation()))
+    d = p_ant - np.asarray(anchor.pose.translation())
+    return R_a.T @ (d if u_nav_m is None else d - u_nav_m)
 
 
 def _cross3(a: FloatArray, b: FloatArray) -> FloatArray:

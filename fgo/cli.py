@@ -24,6 +24,9 @@ def add_smoother_options(p) -> None:
                         "batch: the same pass, then Levenberg-Marquardt over the whole graph")
     p.add_argument("--update-every", type=nonneg_float, default=1.0, metavar="S",
                    help="smoother update interval, s (0: every epoch; default %(default)s)")
+    p.add_argument("--key-interval", type=nonneg_float, default=0.5, metavar="S",
+                   help="with an IMU, new states at most every S seconds; epochs in between are carried onto "
+                        "the last key state by the IMU (docs/fgo.md; 0: states at every epoch; default %(default)s)")
     p.add_argument("--robust", choices=("none", "huber", "cauchy"), default="none",
                    help="M-estimator on the GNSS factors (default %(default)s)")
     p.add_argument("--robust-k", type=positive_float, default=None, metavar="K",
@@ -60,10 +63,14 @@ def smoother_config(args: argparse.Namespace):
     robust = RobustKernel(args.robust)
     noise = ObservationNoise(robust=robust, robust_k=args.robust_k, weighting=Weighting(args.weighting),
                              elevation_mask_deg=args.elevation_mask_deg, pr_sigma_zenith_m=args.pr_sigma)
-    smoother = SmootherConfig(lag_s=args.lag, solver=SolverKind(args.solver), update_every_s=args.update_every)
+    if args.key_interval < 0:
+        raise InputError(f"--key-interval: must be >= 0, got {args.key_interval}")
+    smoother = SmootherConfig(lag_s=args.lag, solver=SolverKind(args.solver), update_every_s=args.update_every,
+                              key_interval_s=args.key_interval)
     fgo = FgoConfig(smoother=smoother, obs=noise, use_imu=not args.no_imu, use_odometry=not args.no_odometry,
                     use_doppler=not args.no_doppler, static=args.static)
     settings = {"solver": args.solver, "lag_s": args.lag, "update_every_s": args.update_every,
+                "key_interval_s": args.key_interval,
                 "robust": args.robust, "robust_k": noise.kernel_width if robust is not RobustKernel.NONE else None,
                 "weighting": args.weighting, "elevation_mask_deg": args.elevation_mask_deg,
                 "pr_sigma_zenith_m": args.pr_sigma,

@@ -203,6 +203,8 @@ class FgoEstimator:
         self.epoch_time: dict[int, float] = {}
         self.resets = 0
         self.clock_jumps = 0
+        #: epochs that got states of their own (the others were carried onto them, fgo.carry)
+        self.key_states = 0
         #: smoother epoch k -> why a segment began there (a str enum: compares equal to
         #: "start", "reset", "restart").
         self.segment_starts: dict[int, SegmentStart] = {}
@@ -387,6 +389,7 @@ class FgoEstimator:
             graph.add(level_factor(keys, cfg.level_sigma_rad))
         self.epoch_time[k] = state.t_gps_s
         self._key_k = k
+        self.key_states += 1
         self._pending = _Pending(KeyAnchor(k, state))
         self._pending.add(k, state, graph, values, new_keys)
         self._carry(state, obs)
@@ -595,21 +598,10 @@ class FgoEstimator:
             self.smoothed.update(self._carried_estimates(est, carried))
 
     def _carried_estimates(self, est: EpochState, carried) -> list[tuple[int, EpochState]]:
-        """The estimates of epochs carried onto a key state with estimate ``est``: the IMU
-        integrated from it (one preintegration through the carried epochs, in time order)."""
-        if not carried:
-            return []
-        pim = gtsam.PreintegratedCombinedMeasurements(self._imu_params, est.bias)
-        nav0 = gtsam.NavState(est.pose, est.v_nav_mps)
-        out, t_prev = [], est.t_gps_s
-        for kc, anchor, pred in carried:
-            t = pred.t_gps_s
-            if self._imu_grid is None or not self._imu_grid.integrate(pim, t_prev, t):
-                preintegrate_imu(pim, self.imu.t_gps_s, self._imu_fw, t_prev, t)
-            t_prev = t
-            nav = pim.predict(nav0, est.bias)
-            out.append((kc, carry_state(est, anchor, pred, (nav.pose(), nav.velocity()))))
-        return out
+        """The estimates of epochs carried onto a key state with estimate ``est``: the IMU's
+        motion from it (:func:`fgo.carry.carry_state`)."""
+        g = self._imu_params.n_gravity if carried else None
+        return [(kc, carry_state(est, anchor, pred, g)) for kc, anchor, pred in carried]
 
     def _step(self, pred: EpochState, obs: EpochObservations) -> EpochState:
         cfg = self.config
@@ -644,6 +636,7 @@ class FgoEstimator:
         dt = t - t_key
         self._emit_bucket()
         self._key_k = k
+        self.key_states += 1
 
         # Doubles go in by keyword: pybind then rejects the ~45 other overloads of insert
         # by name, 3x faster than by trying to convert the value to each type.
@@ -707,7 +700,7 @@ class FgoEstimator:
         self._pending.bucket.add(carried_rows(
             self._pending.bucket.anchor.state, pred, obs, clock_index=clock_index, antenna_ecef_m=p_ant,
             omega_body_radps=omega, lever_body_m=self.lever_body_m, R_ecef_nav=self.frame.R_ecef_nav,
-            use_doppler=use_d))
+            use_doppler=use_d, gravity_nav_mps2=self._imu_params.n_gravity if self.imu is not None else None))
 
     def _emit_bucket(self) -> None:
         """The factors of the rows carried onto the current key state (merged per signal)."""

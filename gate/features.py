@@ -163,7 +163,11 @@ def build_sequences(t_gps_s: NDArray, key: NDArray, el_rad: NDArray, az_rad: NDA
     T = int(n_steps)
     if n == 0 or qry.size == 0:
         return np.zeros((qry.size, T, N_FEATURES), np.float32), np.zeros((qry.size, T), bool)
-    _, key_rank = np.unique(np.asarray(key), return_inverse=True)
+    key = np.asarray(key)
+    if key.dtype.kind in "iu" and key.min() >= 0 and key.max() < 1 << 20:
+        key_rank = key  # small non-negative codes (EpochFeatureBuilder's) are ranks already
+    else:
+        _, key_rank = np.unique(key, return_inverse=True)
     t0 = float(t.min())
     # One sortable number per observation: satellites are `span` seconds apart, more than
     # any time difference searched, so a match within the tolerance is the same satellite.

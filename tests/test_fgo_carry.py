@@ -88,6 +88,7 @@ def _values(keys: EpochKeys, st: EpochState) -> gtsam.Values:
 
 
 OMEGA = np.array([0.01, -0.02, 0.3])
+GRAVITY = np.array([0.0, 0.0, -9.81])
 
 
 def _factor_errors(st: EpochState, keys: EpochKeys, pr, dop) -> tuple[np.ndarray, np.ndarray]:
@@ -115,7 +116,7 @@ def test_merged_factors_give_the_weighted_mean_of_the_epochs_residuals():
         obs = _observations(st, rng)
         rows = carried_rows(a, st, obs, clock_index=np.where(obs.clock_system == "G", 0, 1),
                             antenna_ecef_m=_antenna(st), omega_body_radps=OMEGA, lever_body_m=LEVER,
-                            R_ecef_nav=FRAME.R_ecef_nav, use_doppler=True)
+                            R_ecef_nav=FRAME.R_ecef_nav, use_doppler=True, gravity_nav_mps2=GRAVITY)
         bucket.add(rows)
         # The referee: GTSAM's factors for the epoch at its own state.
         single = CarryBucket(KeyAnchor(9, st))
@@ -167,3 +168,24 @@ def test_carried_state_follows_the_key_state():
 
 def _antenna_nav(st: EpochState) -> np.ndarray:
     return st.pose.translation() + st.pose.rotation().matrix() @ LEVER
+
+
+def test_carried_state_is_the_imu_integration_from_the_key_estimate():
+    # GTSAM's preintegration as the referee: predicting from A and carrying to K's estimate must
+    # equal predicting from K's estimate (same IMU, same bias).
+    params = gtsam.PreintegrationCombinedParams.MakeSharedU(9.81)
+    bias = gtsam.imuBias.ConstantBias(np.array([0.02, -0.01, 0.03]), np.array([1e-3, 0.0, -2e-3]))
+    pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+    for i in range(40):  # 0.4 s at 100 Hz: turning, braking, a little pitch
+        pim.integrateMeasurement(np.array([-1.5, 1.2 + 0.01 * i, 9.9]), np.array([0.02, -0.01, 0.3]), 0.01)
+    a, _ = _drive()
+    a = EpochState(a.t_gps_s, a.pose, a.v_nav_mps, bias, a.clk_s, a.drift_sps)
+    nav = pim.predict(gtsam.NavState(a.pose, a.v_nav_mps), bias)
+    pred = EpochState(0.4, nav.pose(), np.asarray(nav.velocity()), bias, a.clk_s, a.drift_sps)
+    k = EpochState(0.0, a.pose.compose(gtsam.Pose3(gtsam.Rot3.Ypr(0.02, -0.01, 0.005), np.array([0.8, -0.4, 0.2]))),
+                   a.v_nav_mps + np.array([0.3, -0.2, 0.05]), bias, a.clk_s, a.drift_sps)
+    want = pim.predict(gtsam.NavState(k.pose, k.v_nav_mps), bias)
+    got = carry_state(k, a, pred, params.n_gravity)
+    np.testing.assert_allclose(got.pose.translation(), want.pose().translation(), atol=1e-9)
+    np.testing.assert_allclose(got.v_nav_mps, want.velocity(), atol=1e-9)
+    np.testing.assert_allclose(got.pose.rotation().matrix(), want.pose().rotation().matrix(), atol=1e-12)

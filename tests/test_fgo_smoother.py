@@ -192,10 +192,32 @@ def test_own_fixed_lag_engine_matches_gtsam_incremental_fixed_lag_smoother():
 
 @pytest.mark.parametrize("every_s", [0.0, 1.0])
 def test_update_batching_does_not_change_the_smoothed_answer(every_s):
-    base = FgoConfig(obs=NOISE, smoother=SmootherConfig(update_every_s=0.5))
+    # States at every epoch: only when the smoother is updated changes. (With key states the
+    # carried epochs are linearised at the prediction from the last update, so the cadence
+    # moves the answer by the prediction's velocity error times <= 0.4 s: see below.)
+    base = FgoConfig(obs=NOISE, smoother=SmootherConfig(update_every_s=0.5, key_interval_s=0.0))
     p_ref, _ = run(Scenario(seed=7, duration_s=10.0), base)
     p, _ = run(Scenario(seed=7, duration_s=10.0), replace(base, smoother=replace(base.smoother, update_every_s=every_s)))
     assert np.max(np.linalg.norm(p - p_ref, axis=1)) < 0.05
+
+
+def test_key_states_carry_the_epochs_between_them():
+    # 10 Hz with states every 0.5 s: four of five epochs are carried onto a key state. Same
+    # observations, a fifth of the states: the accuracy stays in the class of per-epoch states
+    # (0.07 m here: 1 m white noise averaged over the lag); carrying adds the error of the
+    # key state's velocity over <= 0.4 s (a few cm), so 0.15 m.
+    sc = Scenario(seed=1)
+    p, est = run(sc, FgoConfig(obs=NOISE, smoother=SmootherConfig(key_interval_s=0.5)))
+    assert h_rmse(p, truth(sc)) < 0.15
+    assert est.key_states == len(sc.t) // 5 + 1 and est.resets == 0
+
+
+def test_key_interval_leaves_one_hz_epochs_alone():
+    # Epochs 1 s apart are all key states: the same graph, the same numbers to the last bit.
+    p_every, _ = run(Scenario(seed=2, rate_hz=1.0, duration_s=30.0), FgoConfig(obs=NOISE, smoother=SmootherConfig(key_interval_s=0.0)))
+    p_key, est = run(Scenario(seed=2, rate_hz=1.0, duration_s=30.0), FgoConfig(obs=NOISE, smoother=SmootherConfig(key_interval_s=0.5)))
+    np.testing.assert_array_equal(p_key, p_every)
+    assert est.key_states == 31
 
 
 def test_receiver_clock_jump_is_absorbed():
