@@ -10,6 +10,8 @@ script, so the numbers share the machine's load of that moment:
   start to exit: start-up, reading, writing) beside the smoother's own time; ``fgo-spp`` on the
   same log the same way.
 - 60 / 600 / 3600 s (``--durations``): passthrough time per epoch and peak memory (max RSS).
+- every figure for each ``--key-intervals`` value (``fgo-run --key-interval``; 0, the default,
+  makes states at every epoch; 0.5 carries 4 of 5 epochs onto key states, docs/fgo.md).
 - ``--profile``: where the time of each 600 s ``fgo-run`` goes, sampled by py-spy (CPU samples
   of the process, shares of its total; ``pip install py-spy``), grouped as in docs/fgo.md.
 
@@ -76,9 +78,10 @@ def simulated_log(work: Path, duration_s: float) -> Path:
     return log
 
 
-def fgo_run(log: Path, gate: str, out: Path, prefix: Sequence[str] = ()) -> tuple[Proc, dict]:
+def fgo_run(log: Path, gate: str, out: Path, prefix: Sequence[str] = (), key_interval_s: float = 0.0
+            ) -> tuple[Proc, dict]:
     proc = _run([*prefix, _bin("fgo-run"), "--gate", gate, str(log), "--out", str(out), "--no-viewer",
-                 "--no-progress", "--force"])
+                 "--no-progress", "--force", "--key-interval", f"{key_interval_s:g}"])
     return proc, json.loads((out / "summary.json").read_text())
 
 
@@ -143,7 +146,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--durations", default="60,600,3600", help="drive lengths for the per-epoch table, s")
     p.add_argument("--profile", action="store_true", help="also profile the 600 s runs with py-spy")
     p.add_argument("--json", type=Path, default=None, help="write every figure here")
+    p.add_argument("--key-intervals", default="0,0.5",
+                   help="fgo-run --key-interval values to time, s (0: states at every epoch, the default)")
     args = p.parse_args(argv)
+    kis = [float(k) for k in args.key_intervals.split(",") if k.strip()]
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_speed_"))
     work.mkdir(parents=True, exist_ok=True)
     durations = [float(d) for d in args.durations.split(",") if d.strip()]
@@ -153,9 +159,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     proc, s = fgo_spp(log, work / "spp_600")
     rows.append(("fgo-spp", proc, s["solve_s"], None, s))  # its own time: the solution, not reading
-    for gate in SPEED_GATES:
-        proc, s = fgo_run(log, gate, work / f"run_600_{gate}")
-        rows.append((f"fgo-run --gate {gate}", proc, s["wall_s"], s["timings_s"]["cpu_s"], s))
+    for ki in kis:
+        for gate in SPEED_GATES:
+            proc, s = fgo_run(log, gate, work / f"run_600_{gate}_k{ki:g}", key_interval_s=ki)
+            rows.append((f"fgo-run --gate {gate} --key-interval {ki:g}", proc, s["wall_s"], s["timings_s"]["cpu_s"], s))
     print(f"\n600 s urban, 10 Hz, GECR, 100 Hz IMU ({log.name}): realtime factor = duration / time")
     print("| command | obs/epoch | own wall s | own CPU s | RTF wall | RTF CPU | command wall s | command CPU s "
           "| command / own (wall) | (CPU) | peak RSS MB | summary command_s |")
@@ -171,16 +178,17 @@ def main(argv: list[str] | None = None) -> int:
         out["speed"].append({"command": name, "own_wall_s": own_wall, "own_cpu_s": own_cpu, **asdict(proc)})
 
     print("\nfgo-run --gate passthrough per drive length (time per epoch: the smoother's own; peak RSS of the command)")
-    print("| duration s | epochs | own wall ms/epoch | own CPU ms/epoch | command wall s | peak RSS MB |")
-    print("|---|---|---|---|---|---|")
-    for d in durations:
-        lg = simulated_log(work, d)
-        proc, s = fgo_run(lg, "passthrough", work / f"run_{d:g}_passthrough")
-        n = s["epochs"]
-        print(f"| {d:g} | {n} | {1e3 * s['wall_s'] / n:.2f} | {1e3 * s['timings_s']['cpu_s'] / n:.2f} "
-              f"| {proc.wall_s:.1f} | {proc.max_rss_mb:.0f} |")
-        out["length"].append({"duration_s": d, "epochs": n, "own_wall_s": s["wall_s"],
-                              "own_cpu_s": s["timings_s"]["cpu_s"], **asdict(proc)})
+    print("| --key-interval | duration s | epochs | own wall ms/epoch | own CPU ms/epoch | command wall s | peak RSS MB |")
+    print("|---|---|---|---|---|---|---|")
+    for ki in kis:
+        for d in durations:
+            lg = simulated_log(work, d)
+            proc, s = fgo_run(lg, "passthrough", work / f"run_{d:g}_passthrough_k{ki:g}", key_interval_s=ki)
+            n = s["epochs"]
+            print(f"| {ki:g} | {d:g} | {n} | {1e3 * s['wall_s'] / n:.2f} | {1e3 * s['timings_s']['cpu_s'] / n:.2f} "
+                  f"| {proc.wall_s:.1f} | {proc.max_rss_mb:.0f} |")
+            out["length"].append({"key_interval_s": ki, "duration_s": d, "epochs": n, "own_wall_s": s["wall_s"],
+                                  "own_cpu_s": s["timings_s"]["cpu_s"], **asdict(proc)})
 
     if args.profile:
         for gate in SPEED_GATES:

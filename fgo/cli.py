@@ -24,9 +24,10 @@ def add_smoother_options(p) -> None:
                         "batch: the same pass, then Levenberg-Marquardt over the whole graph")
     p.add_argument("--update-every", type=nonneg_float, default=1.0, metavar="S",
                    help="smoother update interval, s (0: every epoch; default %(default)s)")
-    p.add_argument("--key-interval", type=nonneg_float, default=0.5, metavar="S",
+    p.add_argument("--key-interval", type=nonneg_float, default=0.0, metavar="S",
                    help="with an IMU, new states at most every S seconds; epochs in between are carried onto "
-                        "the last key state by the IMU (docs/fgo.md; 0: states at every epoch; default %(default)s)")
+                        "the last key state by the IMU: ~2x faster at 10 Hz, but see docs/fgo.md 'Key states' "
+                        "for what it costs on a receiver with a noisy clock (default %(default)s: states at every epoch)")
     p.add_argument("--robust", choices=("none", "huber", "cauchy"), default="none",
                    help="M-estimator on the GNSS factors (default %(default)s)")
     p.add_argument("--robust-k", type=positive_float, default=None, metavar="K",

@@ -65,7 +65,7 @@ class SmootherConfig:
     wildfire_threshold: float = 0.001
     factorization: Factorization = Factorization.QR
     update_every_s: float = 1.0
-    key_interval_s: float = 0.5
+    key_interval_s: float = 0.0
     batch_max_iterations: int = 100
 
 

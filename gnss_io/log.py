@@ -24,6 +24,7 @@ Log-level metadata sits in the MCAP metadata record named ``fgo``.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 from dataclasses import asdict, fields
@@ -465,14 +466,17 @@ def _obs_from_msgs(msgs: list) -> ObservationTable:
     counts = np.array([len(m.sat_id) for m in msgs], dtype=np.int64)
     start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     cols = {}
+    total = int(start[-1])
     for c in OBS_COLUMNS:
-        flat = [v for m in msgs for v in getattr(m, c)]
+        # One C-level pass over the messages' repeated fields (a Python list of ~30 values
+        # per epoch per column was a third of reading a 10 Hz log).
+        flat = itertools.chain.from_iterable(getattr(m, c) for m in msgs)
         if c in ("sat_id", "signal"):
-            cols[c] = np.array(flat, dtype="<U3")
+            cols[c] = np.array(list(flat), dtype="<U3")
         elif c == "lli":
-            cols[c] = np.array(flat, dtype=np.int32)
+            cols[c] = np.fromiter(flat, dtype=np.int32, count=total)
         else:
-            cols[c] = np.array(flat, dtype=np.float64)
+            cols[c] = np.fromiter(flat, dtype=np.float64, count=total)
     order = np.argsort(t, kind="stable")
     table = ObservationTable(t, start, **cols)
     if np.all(order == np.arange(len(t))):
