@@ -284,16 +284,19 @@ def _compare_fleet(args: Namespace) -> None:
     outs = OutputSet(force=args.force)
     outs.folder(args.out, [])  # checked before the work, nothing created
     t0 = time.perf_counter()
-    # the gates are checked (built) once, not once per log: building loads the learned models
-    specs, skipped = resolve_gates(gates, explicit=explicit, params=params)
-    needs_labels = {s.key: bool(getattr(s.build(), "needs_labels", False)) for s in specs}
     from evaluation.compare import MIN_PARALLEL_EPOCHS
 
-    executor, where = _executor(args, len(paths) * len(specs), MIN_PARALLEL_EPOCHS)
-    if isinstance(executor, LocalExecutor):  # the workers start (import GTSAM, the gates) while the logs are read
+    executor, where = _executor(args, len(paths) * len(gates), MIN_PARALLEL_EPOCHS)
+    if isinstance(executor, LocalExecutor):
+        # The workers start (import GTSAM, the gates' libraries: xgboost alone takes ~2 s) while
+        # this process checks the gates and reads the logs.
+        heavy = ("gate.classical", "xgboost") if "xgboost" in gates else ("gate.classical",) if "svm" in gates else ()
         executor.prestart(("evaluation.compare", "gate.learned", "evaluation.fleet", "evaluation.compare_view",
-                           "evaluation.plots", "matplotlib", "rerun"))
+                           "evaluation.plots", "matplotlib", "rerun", *heavy))
     try:
+        # the gates are checked (built) once, not once per log: building loads the learned models
+        specs, skipped = resolve_gates(gates, explicit=explicit, params=params)
+        needs_labels = {s.key: bool(getattr(s.build(), "needs_labels", False)) for s in specs}
         logs, fleet = {}, []
         for name, path in zip(names, paths):
             logs[name] = read_log(path)
