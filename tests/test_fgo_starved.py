@@ -334,3 +334,16 @@ def test_static_receiver_option_holds_the_receiver_still():
         if static:
             assert np.max(np.linalg.norm(result.v_ecef_mps, axis=1)) < 0.01
     assert spread[True] < 0.6 * spread[False]
+
+
+def test_key_states_survive_every_damage_at_10_hz():
+    # Key states (fgo.carry) at 10 Hz through all damages at once: the carried epochs across the
+    # outage, the two-satellite stretch, the clock jump (a forced key state) and the duplicate
+    # must neither abort nor reset the smoother. Measured: 4.45 m with key states against 2.94 m
+    # with states at every epoch (after the outage the prediction's velocity error, times up to
+    # 0.4 s, enters the carried pseudoranges); twice the per-epoch error plus 1 m bounds it.
+    log = everything(simulate(SimConfig(preset="urban", duration_s=90.0, seed=3, rate_hz=10.0)).log)
+    _r, s_every, _e = run(log, "raim", FgoConfig(smoother=SmootherConfig(key_interval_s=0.0)))
+    _r, s_key, _e = run(log, "raim", FgoConfig(smoother=SmootherConfig(key_interval_s=0.5)))
+    assert s_key["smoother_resets"] == 0 and s_key["epochs_fgo"] == s_every["epochs_fgo"]
+    assert s_key["h_rmse_m"] < 2 * s_every["h_rmse_m"] + 1.0
