@@ -262,7 +262,7 @@ def _compare_one(args: Namespace) -> None:
 
 
 def _compare_fleet(args: Namespace) -> None:
-    from evaluation.compare import DEFAULT_GATES, parse_gate_list, resolve_gates
+    from evaluation.compare import DEFAULT_GATES, check_gate_names, check_gates, parse_gate_list, warn_skipped
     from evaluation.fleet import FleetLog, fleet_json, fleet_md, fleet_products, fleet_table_md, run_fleet, write_log_outputs
     from gnss_io.log import read_log
     from plumbing.errors import FgoError
@@ -294,12 +294,23 @@ def _compare_fleet(args: Namespace) -> None:
         executor.prestart(("evaluation.compare", "gate.learned", "evaluation.fleet", "evaluation.compare_view",
                            "evaluation.plots", "matplotlib", "rerun", *heavy))
     try:
-        # the gates are checked (built) once, not once per log: building loads the learned models
-        specs, skipped = resolve_gates(gates, explicit=explicit, params=params)
-        needs_labels = {s.key: bool(getattr(s.build(), "needs_labels", False)) for s in specs}
-        logs, fleet = {}, []
+        check_gate_names(gates, params)  # a misspelt gate is one line at once
+        # The gates are checked (built: their models read) once, not once per log. With local
+        # workers a worker checks them while this process reads the logs: the worker loads the
+        # gates' libraries for the runs anyway (xgboost ~2 s of CPU), and this process, which
+        # reads the logs and writes the summary, then never does.
+        pending = executor.submit(check_gates, gates, explicit, params, False) \
+            if isinstance(executor, LocalExecutor) and executor.workers > 1 else None
+        logs = {}
         for name, path in zip(names, paths):
+            if pending is not None and pending.done():
+                pending.result()  # a gate that cannot run stops the command now, not after the logs
             logs[name] = read_log(path)
+        checked = pending.result() if pending is not None else check_gates(gates, explicit, params, False)
+        warn_skipped(checked.skipped)
+        specs, skipped, needs_labels = checked.specs, checked.skipped, checked.needs_labels
+        fleet = []
+        for name, path in zip(names, paths):
             has_labels = logs[name].labels is not None and len(logs[name].labels) > 0
             cannot = [s.key for s in specs if needs_labels[s.key] and not has_labels]
             if cannot and explicit:

@@ -59,6 +59,9 @@ __all__ = [
     "Comparison",
     "parse_gate_list",
     "resolve_gates",
+    "check_gate_names",
+    "CheckedGates",
+    "check_gates",
     "run_gate",
     "compare_gates",
     "compare_many",
@@ -185,7 +188,7 @@ def parse_gate_list(text: str) -> tuple[str, ...]:
 
 
 def resolve_gates(names: Sequence[str], *, explicit: bool, params: dict[str, dict[str, object]] | None = None,
-                  log: GnssLog | None = None) -> tuple[list[GateSpec], list[tuple[str, str]]]:
+                  log: GnssLog | None = None, warn: bool = True) -> tuple[list[GateSpec], list[tuple[str, str]]]:
     """Check that every gate in ``names`` exists and can run; returns (specs, skipped).
 
     Parameters
@@ -195,6 +198,7 @@ def resolve_gates(names: Sequence[str], *, explicit: bool, params: dict[str, dic
         Otherwise (the default list) those are skipped and returned as ``(name, reason)``.
     params : per gate name, keyword parameters (e.g. ``{"attn_lstm": {"model": path}}``).
     log : when given, gates that need labels are unavailable on a log without them.
+    warn : log a warning for each skipped gate (:func:`warn_skipped`).
 
     Raises
     ------
@@ -203,17 +207,7 @@ def resolve_gates(names: Sequence[str], *, explicit: bool, params: dict[str, dic
         in ``names``, and (``explicit``) for gates that cannot be built here.
     """
     params = dict(params or {})
-    # module:Class texts count as known (building them says what is wrong); the learned gates'
-    # module is only imported when a name needs it
-    unknown = [n for n in names if not is_known_gate(n)]
-    known = available_gates() if unknown else ()
-    if unknown:
-        raise InputError(f"unknown gate{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; "
-                         f"known gates: {', '.join(known)}")
-    stray = sorted(set(params) - set(names))
-    if stray:
-        raise InputError(f"parameters given for {', '.join(stray)}, which {'is' if len(stray) == 1 else 'are'} "
-                         f"not among the gates to run ({', '.join(names)})")
+    check_gate_names(names, params)
     has_labels = log is not None and log.labels is not None and len(log.labels) > 0
     specs: list[GateSpec] = []
     bad: list[tuple[str, str]] = []
@@ -236,9 +230,52 @@ def resolve_gates(names: Sequence[str], *, explicit: bool, params: dict[str, dic
     if bad and explicit:
         raise InputError("gate" + ("s " if len(bad) > 1 else " ") + ", ".join(n for n, _ in bad)
                          + " cannot run: " + "; ".join(f"{n}: {why}" for n, why in bad))
-    for n, why in bad:
-        logger.warning("skipping gate %s: %s", n, why)
+    if warn:
+        warn_skipped(bad)
     return specs, bad
+
+
+def warn_skipped(skipped: Sequence[tuple[str, str]]) -> None:
+    """One warning per gate of the default list that cannot run here: ``(name, reason)``."""
+    for n, why in skipped:
+        logger.warning("skipping gate %s: %s", n, why)
+
+
+def check_gate_names(names: Sequence[str], params: dict[str, dict[str, object]] | None = None) -> None:
+    """The cheap part of :func:`resolve_gates` (no gate is built, no model read): InputError for
+    unknown names (listing the known gates) and for parameters of gates not in ``names``."""
+    # module:Class texts count as known (building them says what is wrong); the learned gates'
+    # module is only imported when a name needs it
+    unknown = [n for n in names if not is_known_gate(n)]
+    known = available_gates() if unknown else ()
+    if unknown:
+        raise InputError(f"unknown gate{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; "
+                         f"known gates: {', '.join(known)}")
+    stray = sorted(set(params or {}) - set(names))
+    if stray:
+        raise InputError(f"parameters given for {', '.join(stray)}, which {'is' if len(stray) == 1 else 'are'} "
+                         f"not among the gates to run ({', '.join(names)})")
+
+
+@dataclass(frozen=True)
+class CheckedGates:
+    """What :func:`check_gates` found: the gates that can run (``specs``), those of the default
+    list that cannot (``skipped``: (name, reason)), and per spec key whether the gate needs the
+    log's NLOS labels (``needs_labels``, e.g. the oracle)."""
+
+    specs: tuple[GateSpec, ...]
+    skipped: tuple[tuple[str, str], ...]
+    needs_labels: dict[str, bool]
+
+
+def check_gates(names: Sequence[str], explicit: bool, params: dict[str, dict[str, object]] | None = None,
+                warn: bool = True) -> CheckedGates:
+    """:func:`resolve_gates` (every gate built once, its model read) and which gates need labels.
+    Module level with positional arguments: a worker process can run it (``fgo-compare`` of many
+    logs does, so that its own process never loads the gates' libraries)."""
+    specs, skipped = resolve_gates(names, explicit=explicit, params=params, warn=warn)
+    return CheckedGates(tuple(specs), tuple(skipped),
+                        {s.key: bool(getattr(s.build(), "needs_labels", False)) for s in specs})
 
 
 # --------------------------------------------------------------------------- scores

@@ -26,6 +26,7 @@ its pseudorange (``GateDecision.bias_m``). ``threshold=1`` turns exclusion off.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import platform
@@ -391,8 +392,29 @@ def load_model(name_or_path: str | Path, *, inference_only: bool = False) -> Nlo
     finite, and the model must predict finite probabilities on a probe input. A stored ONNX
     graph is used only if it is the project exporter's graph of these weights
     (:func:`gate.nets.stored_graph_problem`). Every failure is an :class:`InputError`.
+
+    With ``inference_only`` the model is read once per process and file version (path, size,
+    modification time): every gate built on the same file shares it and must not change it.
+    A run of many logs builds each gate once per run (``fgo-compare``: 12 logs × xgboost
+    reload a 0.1 s booster 12 times otherwise).
     """
     path = resolve_model_path(name_or_path)
+    if inference_only:
+        try:
+            st = path.stat()
+        except OSError as err:
+            raise InputError(f"{path}: cannot read the model file ({err.strerror or err})") from None
+        return _load_shared(str(path.resolve()), st.st_mtime_ns, st.st_size, st.st_ino)
+    return _load(path, inference_only=False)
+
+
+@functools.lru_cache(maxsize=8)
+def _load_shared(path: str, _mtime_ns: int, _size: int, _inode: int) -> NlosModel:
+    """:func:`load_model` with ``inference_only``, once per file version (the key's stat fields)."""
+    return _load(Path(path), inference_only=True)
+
+
+def _load(path: Path, *, inference_only: bool) -> NlosModel:
     _check_archive(path)
     try:
         with np.load(path, allow_pickle=False) as z:

@@ -205,13 +205,27 @@ class LocalExecutor:
         for _ in range(self._workers):
             _submit(pool, _import_modules, tuple(modules))
 
+    def submit(self, fn: Callable, *args: Any) -> Future:
+        """``fn(*args)`` on a worker, now, beside this process's own work (one worker: here, at
+        once); the future's ``result()`` returns or raises what ``fn`` did. For work ahead of a
+        :meth:`map` (e.g. checking the gates while this process reads the logs)."""
+        if self._workers <= 1:
+            fut: Future = Future()
+            try:
+                fut.set_result(fn(*args))
+            except Exception as err:  # noqa: BLE001 - handed to the caller by result()
+                fut.set_exception(err)
+            return fut
+        return _submit(self._process_pool(), fn, *args)
+
     def close(self, *, cancel: bool = False) -> None:
+        """Release the workers. They are idle here (:meth:`map` returns when its last job is
+        done, a :meth:`prestart` only imports), so they are stopped, with or without
+        ``cancel``: an orderly exit would run every library's exit handlers first (~0.7 s of
+        each worker at the end of a run, measured with GTSAM, Rerun and xgboost loaded)."""
         if self._pool is None:
             return
-        if cancel:
-            _terminate(self._pool)
-        else:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+        _terminate(self._pool)
         self._pool = None
 
     def __enter__(self) -> "LocalExecutor":

@@ -186,6 +186,9 @@ def test_no_progress_silences_the_job_lines(fleet_dir, tmp_path, capsys):
      "expected auto, local, HOST:PORT"),
     (["{d}/drive_601.mcap", "{d}/drive_602.mcap", "--save", "x.rrd"], "--save names one file"),
     (["--manifest", "{d}/none.txt"], "no such manifest file"),
+    # checked by a worker while the logs are read: the error still is this process's one line
+    (["{d}/drive_601.mcap", "{d}/drive_602.mcap", "--gates", "passthrough,xgboost", "--model", "xgboost={d}/drive_601.mcap"],
+     "gate xgboost cannot run: xgboost: "),
 ])
 def test_bad_input_is_one_error_line(fleet_dir, tmp_path, capsys, argv, message):
     if "--ray" in argv:

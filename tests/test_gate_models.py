@@ -326,3 +326,14 @@ def test_a_model_file_without_the_onnx_graph_still_gets_the_fast_path(tmp_path, 
     est = load_model(tmp_path / "old.npz").estimator
     assert est.onnx_epoch_ is None
     assert est.compile_epoch_path() == "onnxruntime"  # exported at load instead
+
+
+def test_a_gate_model_is_read_once_per_file_version(tmp_path, drives):
+    # every gate on the same file shares one read model; a file rewritten since is read again
+    path = save_model(_fitted("xgboost", drives[1]), tmp_path / "x.npz")
+    a = load_model(path, inference_only=True)
+    assert load_model(path, inference_only=True) is a
+    assert load_model(path) is not a  # the full estimator (fgo-train --init changes it) is never shared
+    save_model(_fitted("svm", drives[1]), path, force=True)
+    b = load_model(path, inference_only=True)
+    assert b is not a and b.kind == "svm"

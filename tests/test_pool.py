@@ -86,3 +86,26 @@ def test_workers_limit_torch_to_one_thread_without_importing_it():
     with LocalExecutor(2) as ex:
         res = ex.map(_torch_threads_after_import, [(), ()])
     assert res == [(False, 1), (False, 1)]
+
+
+def test_submit_runs_beside_the_caller_and_hands_back_result_or_error():
+    import pytest
+
+    with LocalExecutor(2) as ex:
+        fut = ex.submit(_square_and_pid, 7)
+        bad = ex.submit(_fail_first_time, "/nonexistent", 3)
+        assert fut.result()[0] == 49 and fut.result()[1] != os.getpid()
+        with pytest.raises(ValueError, match="always"):
+            bad.result()
+    with LocalExecutor(1) as ex:  # one worker: at once, in this process
+        assert ex.submit(_square_and_pid, 3).result() == (9, os.getpid())
+
+
+def test_close_stops_the_idle_workers_at_once():
+    import psutil
+
+    ex = LocalExecutor(2)
+    pids = {pid for _r, pid in ex.map(_square_and_pid, [(i,) for i in range(4)])}
+    assert pids and all(psutil.pid_exists(p) for p in pids)
+    ex.close()
+    assert not any(psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE for p in pids)
