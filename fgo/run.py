@@ -216,7 +216,11 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     window: deque[GateEpoch] = deque()
     window_s = float(getattr(gate, "window_s", 0.0) or 0.0)
     static_since: float | None = None
-    gate_s = 0.0
+    tg = time.perf_counter()
+    prepare = getattr(gate, "prepare", None)
+    if callable(prepare):  # optional gate hook: the whole stream before the first epoch
+        prepare(stream)
+    gate_s = time.perf_counter() - tg
     progress_every = max(n_ep // 200, 1)
     skip_reason = np.full(n_ep, "", dtype="<U20")
     copy_of = np.full(n_ep, -1, dtype=np.int64)  # duplicated epoch -> the epoch it repeats

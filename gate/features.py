@@ -74,6 +74,8 @@ __all__ = [
     "FeatureSet",
     "FeatureScaler",
     "build_sequences",
+    "stream_sequences",
+    "StreamFeatures",
     "features_from_log",
     "log_features",
     "load_feature_sets",
@@ -276,6 +278,19 @@ class FeatureSet:
             np.concatenate([s.pr_error_m for s in sets]), np.concatenate(src_idx), tuple(sources), cfg)
 
 
+def stream_sequences(stream, rows: NDArray[np.int64], config: FeatureConfig,
+                     query: NDArray[np.int64] | None = None) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    """Feature sequences (:func:`build_sequences`) of an epoch stream's feature ``rows``
+    (indices into its flat arrays, time order), for the rows ``query`` (positions in ``rows``;
+    default all). The one place where the stream's columns become a model's inputs."""
+    sat = stream.sat_id[rows]
+    # Key = satellite: the candidates hold one (primary) signal per satellite and epoch.
+    _, key = np.unique(sat, return_inverse=True)
+    return build_sequences(stream.t_gps_s[rows], key, stream.el_rad[rows], stream.az_rad[rows],
+                           stream.table.cn0_dbhz[rows], stream.ls_residual_m[rows], query,
+                           n_steps=config.n_steps, step_s=config.step_s)
+
+
 def features_from_log(log: GnssLog, config: FeatureConfig = FeatureConfig(), *, name: str = "log") -> FeatureSet:
     """The sequences and labels of the epoch stream's feature rows (see the module docstring)."""
     stream = epoch_stream(log, StreamConfig(elevation_mask_deg=config.elevation_mask_deg,
@@ -283,10 +298,7 @@ def features_from_log(log: GnssLog, config: FeatureConfig = FeatureConfig(), *, 
     rows = np.flatnonzero(stream.feature_row)
     t = stream.t_gps_s[rows]
     sat = stream.sat_id[rows]
-    # Key = satellite: the candidates hold one (primary) signal per satellite and epoch.
-    _, key = np.unique(sat, return_inverse=True)
-    X, valid = build_sequences(t, key, stream.el_rad[rows], stream.az_rad[rows], stream.table.cn0_dbhz[rows],
-                               stream.ls_residual_m[rows], n_steps=config.n_steps, step_s=config.step_s)
+    X, valid = stream_sequences(stream, rows, config)
     if stream.nlos is None:
         nlos, err = np.full(rows.size, -1, dtype=np.int8), np.full(rows.size, np.nan)
     else:
@@ -462,6 +474,64 @@ class EpochFeatureBuilder:
         m = a.shape[0]
         return build_sequences(a[:, 0], a[:, 1].astype(np.int64), a[:, 2], a[:, 3], a[:, 4], a[:, 5],
                                np.arange(m - n, m), n_steps=cfg.n_steps, step_s=cfg.step_s)
+
+
+class StreamFeatures:
+    """The feature sequences of a run's epoch stream, built ``block_epochs`` epochs at a time.
+
+    A learned gate called epoch after epoch builds each epoch's sequences from its window
+    (:class:`EpochFeatureBuilder`: a concatenation and a kernel call per epoch, ~0.3 ms at
+    10 Hz with ~27 satellites). The epochs with a fix are the stream's feature rows, and their
+    sequences are those of the whole stream (``tests/test_epoch_stream.py``: element by
+    element), so here they are built for a block of epochs in one kernel call, with the
+    feature rows of the ``window_s`` before the block as the past. :meth:`get` gives an
+    epoch's sequences when it is one of the stream's feature epochs, as the stream holds it
+    (same candidate rows, same elevations), else None (an epoch without a fix is evaluated
+    at the smoother's prediction, see :meth:`epochs.stream.EpochStream.at_position`; the
+    caller builds it from its window). The past is the stream's: this is for
+    :func:`fgo.run.run_fgo`'s own window, not for an arbitrary one.
+    """
+
+    def __init__(self, stream, config: FeatureConfig, *, block_epochs: int = 256):
+        self.stream, self.config, self.block_epochs = stream, config, max(int(block_epochs), 1)
+        s = stream
+        n_cand = np.diff(s.start)
+        self._is_feature = s.epoch_solved & s.epoch_new_time & (n_cand > 0)
+        self._feature_epochs = np.flatnonzero(self._is_feature)
+        self._t_feature = s.epoch_t_gps_s[self._feature_epochs]  # strictly increasing (new times)
+        self._lo = self._hi = 0  # epochs [lo, hi) built
+        self._row0 = 0
+        self._X = np.zeros((0, config.n_steps, N_FEATURES), np.float32)
+
+    def get(self, epoch) -> NDArray[np.float32] | None:
+        """``(n, T, 5)`` sequences of ``epoch`` (a GateEpoch of this stream), or None."""
+        s = self.stream
+        i = int(epoch.index)
+        if not 0 <= i < s.n_epochs or not self._is_feature[i]:
+            return None
+        a, b = int(s.start[i]), int(s.start[i + 1])
+        if (len(epoch) != b - a or not np.array_equal(epoch.obs_row, s.row[a:b])
+                or not np.array_equal(epoch.el_rad, s.el_rad[a:b])):
+            return None
+        if not self._lo <= i < self._hi:
+            self._build(i)
+        return self._X[a - self._row0:b - self._row0]
+
+    def _build(self, i: int) -> None:
+        s, cfg = self.stream, self.config
+        lo, hi = i, min(i + self.block_epochs, s.n_epochs)
+        r0, r1 = int(s.start[lo]), int(s.start[hi])
+        # the past: feature epochs from the oldest time a window of epoch `lo` holds
+        first = np.searchsorted(self._t_feature, s.epoch_t_gps_s[lo] - cfg.window_s - 1e-6, side="left")
+        past0 = int(s.start[self._feature_epochs[first]]) if first < self._feature_epochs.size else r0
+        c0 = min(past0, r0)
+        rows = c0 + np.flatnonzero(s.feature_row[c0:r1])
+        query = np.flatnonzero(rows >= r0)
+        X = np.zeros((r1 - r0, cfg.n_steps, N_FEATURES), np.float32)
+        if query.size:
+            Xq, _valid = stream_sequences(s, rows, cfg, query)
+            X[rows[query] - r0] = Xq
+        self._lo, self._hi, self._row0, self._X = lo, hi, r0, X
 
 
 # --------------------------------------------------------------------------- normalisation

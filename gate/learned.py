@@ -41,7 +41,8 @@ from numpy.typing import NDArray
 
 from gate.base import GateEpoch, PredictedState, register_gate
 from gate.onnx_graph import onnx_session, run_epoch_graph, stored_graph_problem
-from gate.features import FEATURE_NAMES, FEATURE_VERSION, EpochFeatureBuilder, FeatureConfig, FeatureScaler, FeatureSet
+from gate.features import (FEATURE_NAMES, FEATURE_VERSION, EpochFeatureBuilder, FeatureConfig, FeatureScaler, FeatureSet,
+                           StreamFeatures)
 from gnss_io import __version__ as TOOLKIT_VERSION
 from plumbing.errors import FgoError, InputError, OutputExistsError
 from epochs.types import GateDecision
@@ -558,6 +559,7 @@ class LearnedGate:
                            f"error (attn_lstm, lstm)")
         self.window_s = self.model_.features.window_s
         self._features = EpochFeatureBuilder(self.model_.features)
+        self._stream_features: StreamFeatures | None = None
         if isinstance(self.model_.estimator, OnnxEpochNet):
             logger.info("%s: per-epoch inference on %s", self.kind, self.model_.estimator.compile_epoch_path())
         elif self.kind in ("attn_lstm", "lstm"):
@@ -568,13 +570,22 @@ class LearnedGate:
         elif self.kind == "xgboost":
             self.model_.estimator.booster_.set_param({"nthread": max(1, int(threads))})
 
+    def prepare(self, stream) -> None:
+        """Gate hook (:func:`fgo.run.run_fgo` calls it once, before the first epoch, with the
+        run's epoch stream): the sequences of the epochs with a fix are then built for blocks
+        of epochs at once (:class:`gate.features.StreamFeatures`; the same numbers as from each
+        epoch's window, the per-epoch network call unchanged)."""
+        self._stream_features = StreamFeatures(stream, self.model_.features)
+
     def decide(self, epoch: GateEpoch, window: Sequence[GateEpoch], predicted: PredictedState) -> GateDecision:
         n = len(epoch)
         if n == 0:
             err = np.zeros(0) if self.model_.predicts_error else None
             p = np.zeros(0)
         else:
-            X, _ = self._features(epoch, window)
+            X = self._stream_features.get(epoch) if self._stream_features is not None else None
+            if X is None:
+                X, _ = self._features(epoch, window)
             p, err = self.model_.predict_epoch(X)
         keep = ~(p > float(self.threshold))
         if err is None:

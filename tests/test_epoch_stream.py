@@ -144,3 +144,39 @@ def test_stream_sigmas_follow_the_noise_rule(std):
         cn0 = np.where(np.isfinite(s.table.cn0_dbhz), s.table.cn0_dbhz, 45.0)
         expected = 3.0 / sin_el * 10.0 ** (np.maximum(45.0 - cn0, 0.0) / 20.0)
     np.testing.assert_allclose(s.pr_sigma_m, expected, rtol=1e-12)
+
+
+class _PerEpochOnly:
+    """The learned gate ``kind`` without its stream hook: every epoch from its window."""
+
+    def __init__(self, kind: str):
+        from gate.base import make_gate
+
+        self._gate = make_gate(kind)
+        self.name, self.window_s, self.needs_labels = self._gate.name, self._gate.window_s, False
+
+    def decide(self, epoch, window, predicted):
+        return self._gate.decide(epoch, window, predicted)
+
+
+@pytest.mark.parametrize("block", [3, 256])
+def test_a_learned_gate_given_the_stream_decides_as_from_each_window(block, monkeypatch):
+    # blocks of epochs (gate.features.StreamFeatures) against each epoch's own window, on a drive
+    # with epochs without a fix (their features come from the window) and a repeated time stamp
+    import gate.features as gf
+    from gate.base import make_gate
+
+    log = simulate(SimConfig(preset="deep_urban", duration_s=60.0, seed=3, rate_hz=2.0)).log
+    log = _without_fix(log, range(40, 44))
+    t = log.obs.epoch_t_gps_s.copy()
+    t[80] = t[79]
+    log = replace(log, obs=replace(log.obs, epoch_t_gps_s=t))
+    init = gf.StreamFeatures.__init__
+    monkeypatch.setattr(gf.StreamFeatures, "__init__",
+                        lambda self, stream, config, block_epochs=256: init(self, stream, config, block_epochs=block))
+    given = run_fgo(log, make_gate("attn_lstm"), FgoConfig())
+    alone = run_fgo(log, _PerEpochOnly("attn_lstm"), FgoConfig())
+    assert np.isfinite(given.p_nlos).sum() > 1000
+    assert np.array_equal(given.p_nlos, alone.p_nlos, equal_nan=True)
+    assert np.array_equal(given.sigma_pred_m, alone.sigma_pred_m, equal_nan=True)  # the predicted errors
+    assert np.array_equal(given.p_ecef_m, alone.p_ecef_m, equal_nan=True)
