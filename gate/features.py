@@ -56,7 +56,7 @@ import zipfile
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -492,8 +492,14 @@ class StreamFeatures:
     :func:`fgo.run.run_fgo`'s own window, not for an arbitrary one.
     """
 
-    def __init__(self, stream, config: FeatureConfig, *, block_epochs: int = 256):
+    def __init__(self, stream, config: FeatureConfig, *, block_epochs: int = 256,
+                 predict: Callable[[NDArray[np.float32]], tuple[NDArray, NDArray | None]] | None = None):
         self.stream, self.config, self.block_epochs = stream, config, max(int(block_epochs), 1)
+        #: ``predict(X) -> (p, err or None)`` per row of a block, for a model whose prediction
+        #: of a sequence does not depend on the other rows it is called with (:meth:`predictions`)
+        self.predict = predict
+        self._p: NDArray | None = None
+        self._err: NDArray | None = None
         s = stream
         n_cand = np.diff(s.start)
         self._is_feature = s.epoch_solved & s.epoch_new_time & (n_cand > 0)
@@ -505,6 +511,20 @@ class StreamFeatures:
 
     def get(self, epoch) -> NDArray[np.float32] | None:
         """``(n, T, 5)`` sequences of ``epoch`` (a GateEpoch of this stream), or None."""
+        sl = self._rows(epoch)
+        return None if sl is None else self._X[sl]
+
+    def predictions(self, epoch) -> tuple[NDArray, NDArray | None] | None:
+        """``predict``'s (p, err) of ``epoch``'s rows, made for the whole block at once, or None
+        (no ``predict``, or not a feature epoch of this stream)."""
+        if self.predict is None:
+            return None
+        sl = self._rows(epoch)
+        if sl is None:
+            return None
+        return self._p[sl], None if self._err is None else self._err[sl]
+
+    def _rows(self, epoch) -> slice | None:
         s = self.stream
         i = int(epoch.index)
         if not 0 <= i < s.n_epochs or not self._is_feature[i]:
@@ -515,7 +535,7 @@ class StreamFeatures:
             return None
         if not self._lo <= i < self._hi:
             self._build(i)
-        return self._X[a - self._row0:b - self._row0]
+        return slice(a - self._row0, b - self._row0)
 
     def _build(self, i: int) -> None:
         s, cfg = self.stream, self.config
@@ -532,6 +552,16 @@ class StreamFeatures:
             Xq, _valid = stream_sequences(s, rows, cfg, query)
             X[rows[query] - r0] = Xq
         self._lo, self._hi, self._row0, self._X = lo, hi, r0, X
+        if self.predict is not None:
+            p = np.full(r1 - r0, np.nan)
+            err = None
+            if query.size:
+                pq, eq = self.predict(Xq)
+                p[rows[query] - r0] = pq
+                if eq is not None:
+                    err = np.full(r1 - r0, np.nan)
+                    err[rows[query] - r0] = eq
+            self._p, self._err = p, err
 
 
 # --------------------------------------------------------------------------- normalisation

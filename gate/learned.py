@@ -328,6 +328,14 @@ def _check_arrays(path: Path, kind: str, arrays: dict, features: FeatureConfig) 
                              f"{features.n_steps}")
 
 
+#: Model kinds whose prediction of one satellite's sequence does not depend on the other rows
+#: of the call: many epochs can be predicted at once with the same numbers (measured
+#: bit-identical: XGBoost's trees; ONNX Runtime's LSTM, each sequence alone). Not attn_lstm
+#: (its attention looks across the epoch's satellites) nor the SVM (its kernel sums round
+#: differently in a larger call, ~1e-13, and are no faster).
+ROW_INDEPENDENT_KINDS = frozenset({"xgboost", "lstm"})
+
+
 class OnnxEpochNet:
     """Inference-only form of a network (``attn_lstm``, ``lstm``) for the gates: the model file's
     per-epoch ONNX graph on ONNX Runtime, its feature scaler and error scale; no torch.
@@ -574,8 +582,10 @@ class LearnedGate:
         """Gate hook (:func:`fgo.run.run_fgo` calls it once, before the first epoch, with the
         run's epoch stream): the sequences of the epochs with a fix are then built for blocks
         of epochs at once (:class:`gate.features.StreamFeatures`; the same numbers as from each
-        epoch's window, the per-epoch network call unchanged)."""
-        self._stream_features = StreamFeatures(stream, self.model_.features)
+        epoch's window), and for the models of :data:`ROW_INDEPENDENT_KINDS` predicted for the
+        block in one call too."""
+        predict = self.model_.predict_epoch if self.model_.kind in ROW_INDEPENDENT_KINDS else None
+        self._stream_features = StreamFeatures(stream, self.model_.features, predict=predict)
 
     def decide(self, epoch: GateEpoch, window: Sequence[GateEpoch], predicted: PredictedState) -> GateDecision:
         n = len(epoch)
@@ -583,10 +593,15 @@ class LearnedGate:
             err = np.zeros(0) if self.model_.predicts_error else None
             p = np.zeros(0)
         else:
-            X = self._stream_features.get(epoch) if self._stream_features is not None else None
-            if X is None:
-                X, _ = self._features(epoch, window)
-            p, err = self.model_.predict_epoch(X)
+            sf = self._stream_features
+            made = sf.predictions(epoch) if sf is not None else None
+            if made is not None:
+                p, err = made
+            else:
+                X = sf.get(epoch) if sf is not None else None
+                if X is None:
+                    X, _ = self._features(epoch, window)
+                p, err = self.model_.predict_epoch(X)
         keep = ~(p > float(self.threshold))
         if err is None:
             return GateDecision(keep=keep, p_nlos=p)

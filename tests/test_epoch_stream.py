@@ -159,10 +159,11 @@ class _PerEpochOnly:
         return self._gate.decide(epoch, window, predicted)
 
 
-@pytest.mark.parametrize("block", [3, 256])
-def test_a_learned_gate_given_the_stream_decides_as_from_each_window(block, monkeypatch):
-    # blocks of epochs (gate.features.StreamFeatures) against each epoch's own window, on a drive
-    # with epochs without a fix (their features come from the window) and a repeated time stamp
+@pytest.mark.parametrize("kind, block", [("attn_lstm", 3), ("attn_lstm", 256), ("lstm", 3), ("xgboost", 3), ("svm", 3)])
+def test_a_learned_gate_given_the_stream_decides_as_from_each_window(kind, block, monkeypatch):
+    # blocks of epochs (gate.features.StreamFeatures; lstm and xgboost also predict a block at
+    # once) against each epoch's own window and one model call per epoch, on a drive with
+    # epochs without a fix (their features come from the window) and a repeated time stamp
     import gate.features as gf
     from gate.base import make_gate
 
@@ -173,9 +174,9 @@ def test_a_learned_gate_given_the_stream_decides_as_from_each_window(block, monk
     log = replace(log, obs=replace(log.obs, epoch_t_gps_s=t))
     init = gf.StreamFeatures.__init__
     monkeypatch.setattr(gf.StreamFeatures, "__init__",
-                        lambda self, stream, config, block_epochs=256: init(self, stream, config, block_epochs=block))
-    given = run_fgo(log, make_gate("attn_lstm"), FgoConfig())
-    alone = run_fgo(log, _PerEpochOnly("attn_lstm"), FgoConfig())
+                        lambda self, stream, config, block_epochs=256, **kw: init(self, stream, config, block_epochs=block, **kw))
+    given = run_fgo(log, make_gate(kind), FgoConfig())
+    alone = run_fgo(log, _PerEpochOnly(kind), FgoConfig())
     assert np.isfinite(given.p_nlos).sum() > 1000
     assert np.array_equal(given.p_nlos, alone.p_nlos, equal_nan=True)
     assert np.array_equal(given.sigma_pred_m, alone.sigma_pred_m, equal_nan=True)  # the predicted errors
