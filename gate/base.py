@@ -82,6 +82,11 @@ class ObservationGate(Protocol):
     ``window_s`` (how many seconds of past epochs it wants in ``window``; 0 for none) and
     ``needs_labels`` (true if it reads :attr:`GateEpoch.nlos_label`: the run then refuses
     logs without ``/labels/nlos``).
+
+    Optional: ``prepare(stream)``, called by :func:`fgo.run.run_fgo` once before the first
+    epoch with the run's :class:`epochs.stream.EpochStream`, for work a gate can do for many
+    epochs at once; its decisions must stay those of ``decide`` alone (the learned gates build
+    their inputs per block of epochs, :class:`gate.features.StreamFeatures`).
     """
 
     name: str

@@ -30,7 +30,10 @@ CLOCK_OF_SYSTEM = {"G": "G", "J": "G", "R": "R", "E": "E", "C": "C"}
 def clock_system(system: ArrayLike) -> NDArray[np.str_]:
     """(N,) receiver-clock letter of each constellation letter in ``system`` ("" for one
     without a clock of its own, e.g. SBAS)."""
-    return np.array([CLOCK_OF_SYSTEM.get(s, "") for s in np.asarray(system).tolist()], dtype="<U1")
+    system = np.asarray(system)
+    letters, inverse = np.unique(system, return_inverse=True)  # a handful of letters, ~10^5 rows
+    mapped = np.array([CLOCK_OF_SYSTEM.get(s, "") for s in letters.tolist()], dtype="<U1")
+    return mapped[inverse].reshape(system.shape)
 
 
 def corrected_pseudorange_m(pr_m: ArrayLike, sat_clk_s: ArrayLike, iono_m: ArrayLike,
