@@ -133,7 +133,7 @@ def test_compare_workers_import_the_plugin(log_path, candidates):
     specs, _ = resolve_gates(("passthrough", SPEC), explicit=True, log=log)
     comp = compare_gates(log, specs, jobs=2, log_path=str(log_path), min_parallel_epochs=0)
     assert comp.jobs == 2
-    assert comp.run(MyGate.name).summary["n_excluded"] == len(expected_excluded(candidates, MyGate()))
+    assert comp.run(MyGate.name).summary.n_excluded == len(expected_excluded(candidates, MyGate()))
 
 
 # --------------------------------------------------------------------------- entry points
