@@ -201,6 +201,11 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
                        ", ".join(no_eph[:20]))
     systems = sol.systems
     lever = np.asarray(log.info.mounting.lever_body_m) if log.info.mounting is not None else np.zeros(3)
+    if (config.smoother.key_interval_s > 0 and config.use_imu and log.imu is not None
+            and not np.any(np.asarray(lever, dtype=np.float64))):
+        # carried epochs take the IMU's motion as exact, antenna offset included (docs/fgo.md, "Key states")
+        logger.warning("%s: key states (--key-interval) with no lever arm declared: they assume the antenna "
+                       "sits at the IMU and lose precision when it does not (docs/fgo.md, 'Key states')", path)
     est = FgoEstimator(config, systems, imu=log.imu, odometry=log.odometry, lever_body_m=lever)
     est.prepare(obs.epoch_t_gps_s)
 

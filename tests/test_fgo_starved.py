@@ -347,3 +347,15 @@ def test_key_states_survive_every_damage_at_10_hz():
     _r, s_key, _e = run(log, "raim", FgoConfig(smoother=SmootherConfig(key_interval_s=0.5)))
     assert s_key["smoother_resets"] == 0 and s_key["epochs_fgo"] == s_every["epochs_fgo"]
     assert s_key["h_rmse_m"] < 2 * s_every["h_rmse_m"] + 1.0
+
+
+@pytest.mark.parametrize("lever", [(0.0, 0.0, 0.0), (0.3, 0.0, 0.9)])
+def test_key_states_warn_when_no_lever_arm_is_declared(lever, caplog):
+    # carried epochs take the IMU's motion as exact, antenna offset included: a log that declares
+    # none gets one warning (the walk's loss, docs/fgo.md), one that declares it gets none
+    log = simulate(SimConfig(preset="urban", duration_s=5.0, seed=3, rate_hz=10.0)).log
+    log = replace(log, info=replace(log.info, mounting=replace(log.info.mounting, lever_body_m=lever)))
+    with caplog.at_level("WARNING"):
+        run_fgo(log, make_gate("passthrough"), FgoConfig(smoother=SmootherConfig(key_interval_s=0.5)))
+    warned = [r for r in caplog.records if "no lever arm declared" in r.getMessage()]
+    assert len(warned) == (1 if not any(lever) else 0)
