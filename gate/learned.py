@@ -403,7 +403,8 @@ def load_model(name_or_path: str | Path, *, inference_only: bool = False) -> Nlo
     (:func:`gate.nets.stored_graph_problem`). Every failure is an :class:`InputError`.
 
     With ``inference_only`` the model is read once per process and file version (path, size,
-    modification time): every gate built on the same file shares it and must not change it.
+    modification time, inode): every gate built on the same file shares it and must not change
+    it (a gate only sets XGBoost's thread count, which does not change a prediction).
     A run of many logs builds each gate once per run (``fgo-compare``: 12 logs × xgboost
     reload a 0.1 s booster 12 times otherwise).
     """
