@@ -14,6 +14,7 @@ Units: GTSAM's GNSS factors take receiver clock biases in **seconds** and Dopple
 
 from __future__ import annotations
 
+import itertools
 import logging
 from dataclasses import dataclass, field
 
@@ -70,12 +71,9 @@ def add_pseudorange_factors(graph: gtsam.NonlinearFactorGraph, pose_key: int, cl
     T = ecef_T_nav
     lever = np.asarray(lever_body_m, dtype=np.float64)
     models = observation_models(sigma_m, noise)
-    if lever.ndim == 2:  # a lever per row (rows carried onto a key state, fgo.carry)
-        for key, rho, sat, lv, model in zip(clock_keys, pr_corrected_m.tolist(), sat_p_ecef_m, lever, models):
-            graph.add(gtsam.PseudorangeFactorArm(pose_key, key, rho, sat, lv, T, 0.0, model))
-        return
-    for key, rho, sat, model in zip(clock_keys, pr_corrected_m.tolist(), sat_p_ecef_m, models):
-        graph.add(gtsam.PseudorangeFactorArm(pose_key, key, rho, sat, lever, T, 0.0, model))
+    levers = lever if lever.ndim == 2 else itertools.repeat(lever)  # per row: rows carried onto a key state
+    for key, rho, sat, lv, model in zip(clock_keys, pr_corrected_m.tolist(), sat_p_ecef_m, levers, models):
+        graph.add(gtsam.PseudorangeFactorArm(pose_key, key, rho, sat, lv, T, 0.0, model))
 
 
 def add_doppler_factors(graph: gtsam.NonlinearFactorGraph, keys: EpochKeys, doppler_hz: NDArray,
@@ -101,17 +99,12 @@ def add_doppler_factors(graph: gtsam.NonlinearFactorGraph, keys: EpochKeys, dopp
     omega = np.asarray(omega_body_radps, dtype=np.float64)
     pose, vel, drift, zero = keys.pose, keys.velocity, keys.drift, ZERO_CLOCK_KEY
     models = observation_models(sigma_mps, noise)
-    if rx.ndim == 2:  # a nominal antenna and body rate per row (rows carried onto a key state, fgo.carry)
-        for d, lam, sp, sv, sd, rxi, om, model in zip(doppler_hz.tolist(), wavelength_m.tolist(), sat_p_ecef_m,
-                                                      sat_v_ecef_mps, sat_clk_drift_sps.tolist(), rx,
-                                                      np.broadcast_to(omega, rx.shape), models):
-            graph.add(gtsam.DopplerFactorArm(pose, vel, zero, drift, d, lam, sp, sv, rxi, lever, T, om,
-                                             1.0, sd, model))
-        return
-    for d, lam, sp, sv, sd, model in zip(doppler_hz.tolist(), wavelength_m.tolist(), sat_p_ecef_m, sat_v_ecef_mps,
-                                         sat_clk_drift_sps.tolist(), models):
-        graph.add(gtsam.DopplerFactorArm(pose, vel, zero, drift, d, lam, sp, sv, rx, lever, T, omega,
-                                         1.0, sd, model))
+    # a nominal antenna and body rate per row: rows of several epochs carried onto a key state
+    rxs = rx if rx.ndim == 2 else itertools.repeat(rx)
+    omegas = omega if omega.ndim == 2 else itertools.repeat(omega)
+    for d, lam, sp, sv, sd, rxi, om, model in zip(doppler_hz.tolist(), wavelength_m.tolist(), sat_p_ecef_m,
+                                                  sat_v_ecef_mps, sat_clk_drift_sps.tolist(), rxs, omegas, models):
+        graph.add(gtsam.DopplerFactorArm(pose, vel, zero, drift, d, lam, sp, sv, rxi, lever, T, om, 1.0, sd, model))
 
 
 _ZERO_CLOCK_MODEL = gtsam.noiseModel.Isotropic.Sigma(1, 1e-12)
