@@ -501,8 +501,9 @@ class StreamFeatures:
         self._p: NDArray | None = None
         self._err: NDArray | None = None
         s = stream
-        n_cand = np.diff(s.start)
-        self._is_feature = s.epoch_solved & s.epoch_new_time & (n_cand > 0)
+        # the stream's own rule (EpochStream.feature_row), per epoch
+        self._is_feature = np.zeros(s.n_epochs, dtype=bool)
+        self._is_feature[s.epoch[s.feature_row]] = True
         self._feature_epochs = np.flatnonzero(self._is_feature)
         self._t_feature = s.epoch_t_gps_s[self._feature_epochs]  # strictly increasing (new times)
         self._lo = self._hi = 0  # epochs [lo, hi) built
