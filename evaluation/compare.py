@@ -206,11 +206,19 @@ def resolve_gates(names: Sequence[str], *, explicit: bool, params: dict[str, dic
         for unknown names (listing the known gates), for gates named in ``params`` but not
         in ``names``, and (``explicit``) for gates that cannot be built here.
     """
+    specs, bad, _needs = _resolve(names, explicit, params, log, warn)
+    return specs, bad
+
+
+def _resolve(names: Sequence[str], explicit: bool, params: dict[str, dict[str, object]] | None,
+             log: GnssLog | None, warn: bool) -> tuple[list[GateSpec], list[tuple[str, str]], dict[str, bool]]:
+    """:func:`resolve_gates`, and per spec key whether its gate needs labels (from the one build)."""
     params = dict(params or {})
     check_gate_names(names, params)
     has_labels = log is not None and log.labels is not None and len(log.labels) > 0
     specs: list[GateSpec] = []
     bad: list[tuple[str, str]] = []
+    needs: dict[str, bool] = {}
     taken = set(names)
     for n in names:
         spec = GateSpec(n, tuple(sorted(params.get(n, {}).items())))
@@ -223,16 +231,18 @@ def resolve_gates(names: Sequence[str], *, explicit: bool, params: dict[str, dic
         if isinstance(own, str) and own != n and own not in taken:  # a plugin's own name labels its run
             spec = replace(spec, label=own)
             taken.add(own)
-        if log is not None and getattr(gate, "needs_labels", False) and not has_labels:
+        needs_labels = bool(getattr(gate, "needs_labels", False))
+        if log is not None and needs_labels and not has_labels:
             bad.append((n, "needs NLOS labels (/labels/nlos) and the log has none"))
             continue
         specs.append(spec)
+        needs[spec.key] = needs_labels
     if bad and explicit:
         raise InputError("gate" + ("s " if len(bad) > 1 else " ") + ", ".join(n for n, _ in bad)
                          + " cannot run: " + "; ".join(f"{n}: {why}" for n, why in bad))
     if warn:
         warn_skipped(bad)
-    return specs, bad
+    return specs, bad, needs
 
 
 def warn_skipped(skipped: Sequence[tuple[str, str]]) -> None:
@@ -273,9 +283,8 @@ def check_gates(names: Sequence[str], explicit: bool, params: dict[str, dict[str
     """:func:`resolve_gates` (every gate built once, its model read) and which gates need labels.
     Module level with positional arguments: a worker process can run it (``fgo-compare`` of many
     logs does, so that its own process never loads the gates' libraries)."""
-    specs, skipped = resolve_gates(names, explicit=explicit, params=params, warn=warn)
-    return CheckedGates(tuple(specs), tuple(skipped),
-                        {s.key: bool(getattr(s.build(), "needs_labels", False)) for s in specs})
+    specs, skipped, needs = _resolve(names, explicit, params, None, warn)
+    return CheckedGates(tuple(specs), tuple(skipped), needs)
 
 
 # --------------------------------------------------------------------------- scores
