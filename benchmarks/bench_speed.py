@@ -10,8 +10,9 @@ script, so the numbers share the machine's load of that moment:
   start to exit: start-up, reading, writing) beside the smoother's own time; ``fgo-spp`` on the
   same log the same way.
 - 60 / 600 / 3600 s (``--durations``): passthrough time per epoch and peak memory (max RSS).
-- every figure for each ``--key-intervals`` value (``fgo-run --key-interval``; 0, the default,
-  makes states at every epoch; 0.5 carries 4 of 5 epochs onto key states, docs/fgo.md).
+- every figure for each ``--key-intervals`` value (``fgo-run --key-interval``; ``auto``, the
+  default, is 0.5 on these logs, which declare a lever arm: 4 of 5 epochs carried onto key
+  states; 0 makes states at every epoch, docs/fgo.md "Key states").
 - ``--profile``: where the time of each 600 s ``fgo-run`` goes, sampled by py-spy (CPU samples
   of the process, shares of its total; ``pip install py-spy``), grouped as in docs/fgo.md.
 
@@ -78,10 +79,10 @@ def simulated_log(work: Path, duration_s: float) -> Path:
     return log
 
 
-def fgo_run(log: Path, gate: str, out: Path, prefix: Sequence[str] = (), key_interval_s: float = 0.0
+def fgo_run(log: Path, gate: str, out: Path, prefix: Sequence[str] = (), key_interval_s: str = "auto"
             ) -> tuple[Proc, dict]:
     proc = _run([*prefix, _bin("fgo-run"), "--gate", gate, str(log), "--out", str(out), "--no-viewer",
-                 "--no-progress", "--force", "--key-interval", f"{key_interval_s:g}"])
+                 "--no-progress", "--force", "--key-interval", key_interval_s])
     return proc, json.loads((out / "summary.json").read_text())
 
 
@@ -146,10 +147,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--durations", default="60,600,3600", help="drive lengths for the per-epoch table, s")
     p.add_argument("--profile", action="store_true", help="also profile the 600 s runs with py-spy")
     p.add_argument("--json", type=Path, default=None, help="write every figure here")
-    p.add_argument("--key-intervals", default="0,0.5",
-                   help="fgo-run --key-interval values to time, s (0: states at every epoch, the default)")
+    p.add_argument("--key-intervals", default="auto,0",
+                   help="fgo-run --key-interval values to time, s or auto (auto, the default: 0.5 on these logs; "
+                        "0: states at every epoch)")
     args = p.parse_args(argv)
-    kis = [float(k) for k in args.key_intervals.split(",") if k.strip()]
+    kis = [k.strip() if k.strip() == "auto" else f"{float(k):g}" for k in args.key_intervals.split(",") if k.strip()]
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_speed_"))
     work.mkdir(parents=True, exist_ok=True)
     durations = [float(d) for d in args.durations.split(",") if d.strip()]
@@ -161,8 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(("fgo-spp", proc, s["solve_s"], None, s))  # its own time: the solution, not reading
     for ki in kis:
         for gate in SPEED_GATES:
-            proc, s = fgo_run(log, gate, work / f"run_600_{gate}_k{ki:g}", key_interval_s=ki)
-            rows.append((f"fgo-run --gate {gate} --key-interval {ki:g}", proc, s["wall_s"], s["timings_s"]["cpu_s"], s))
+            proc, s = fgo_run(log, gate, work / f"run_600_{gate}_k{ki}", key_interval_s=ki)
+            rows.append((f"fgo-run --gate {gate} --key-interval {ki}", proc, s["wall_s"], s["timings_s"]["cpu_s"], s))
     print(f"\n600 s urban, 10 Hz, GECR, 100 Hz IMU ({log.name}): realtime factor = duration / time")
     print("| command | obs/epoch | own wall s | own CPU s | RTF wall | RTF CPU | command wall s | command CPU s "
           "| command / own (wall) | (CPU) | peak RSS MB | summary command_s |")
@@ -183,9 +185,9 @@ def main(argv: list[str] | None = None) -> int:
     for ki in kis:
         for d in durations:
             lg = simulated_log(work, d)
-            proc, s = fgo_run(lg, "passthrough", work / f"run_{d:g}_passthrough_k{ki:g}", key_interval_s=ki)
+            proc, s = fgo_run(lg, "passthrough", work / f"run_{d:g}_passthrough_k{ki}", key_interval_s=ki)
             n = s["epochs"]
-            print(f"| {ki:g} | {d:g} | {n} | {1e3 * s['wall_s'] / n:.2f} | {1e3 * s['timings_s']['cpu_s'] / n:.2f} "
+            print(f"| {ki} | {d:g} | {n} | {1e3 * s['wall_s'] / n:.2f} | {1e3 * s['timings_s']['cpu_s'] / n:.2f} "
                   f"| {proc.wall_s:.1f} | {proc.max_rss_mb:.0f} |")
             out["length"].append({"key_interval_s": ki, "duration_s": d, "epochs": n, "own_wall_s": s["wall_s"],
                                   "own_cpu_s": s["timings_s"]["cpu_s"], **asdict(proc)})

@@ -40,9 +40,29 @@ from gnss_io.corrections import geometric_range_m
 from gnss_io.types import SPEED_OF_LIGHT_MPS
 
 __all__ = ["KeyAnchor", "CarriedRows", "CarryBucket", "MergedPseudoranges", "MergedDopplers", "carry_state",
-           "carried_lever_m", "carried_rows"]
+           "carried_lever_m", "carried_rows", "AUTO_KEY_INTERVAL_S", "SETTLE_S", "resolve_key_interval"]
 
 FloatArray = NDArray[np.float64]
+
+#: the key interval ``key_interval_s = None`` ("auto") chooses for a log with an IMU and a lever
+#: arm declared (docs/fgo.md, "Key states": as accurate as states at every epoch there, ~2x faster)
+AUTO_KEY_INTERVAL_S = 0.5
+#: after the smoother (re)starts, or GNSS returns after more than a second without, every epoch
+#: gets states of its own for this long: the prediction's velocity is then least certain, and a
+#: carried epoch takes it as exact (measured on tests/test_fgo_starved.py's damages, docs/fgo.md)
+SETTLE_S = 5.0
+
+
+def resolve_key_interval(key_interval_s: float | None, has_imu: bool, lever_body_m) -> float:
+    """The key interval an estimator uses, s: ``key_interval_s`` as given, or for ``None``
+    ("auto") :data:`AUTO_KEY_INTERVAL_S` when there is an IMU and a non-zero lever arm, else 0
+    (states at every epoch). A log that declares no lever arm leaves the antenna's motion about
+    the IMU unmodelled, which per-epoch velocity states absorb and carried epochs do not (the
+    walk, docs/fgo.md)."""
+    if key_interval_s is not None:
+        return float(key_interval_s)
+    declared = lever_body_m is not None and bool(np.any(np.asarray(lever_body_m, dtype=np.float64) != 0.0))
+    return AUTO_KEY_INTERVAL_S if (has_imu and declared) else 0.0
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from plumbing.cli_types import float_in, nonneg_float, positive_float
+from plumbing.cli_types import float_in, nonneg_float, nonneg_float_or_auto, positive_float
 from plumbing.errors import InputError
 
 __all__ = ["add_smoother_options", "smoother_config"]
@@ -24,10 +24,11 @@ def add_smoother_options(p) -> None:
                         "batch: the same pass, then Levenberg-Marquardt over the whole graph")
     p.add_argument("--update-every", type=nonneg_float, default=1.0, metavar="S",
                    help="smoother update interval, s (0: every epoch; default %(default)s)")
-    p.add_argument("--key-interval", type=nonneg_float, default=0.0, metavar="S",
+    p.add_argument("--key-interval", type=nonneg_float_or_auto, default=None, metavar="S|auto",
                    help="with an IMU, new states at most every S seconds; epochs in between are carried onto "
-                        "the last key state by the IMU: ~2x faster at 10 Hz, but see docs/fgo.md 'Key states' "
-                        "for what it costs on a receiver with a noisy clock (default %(default)s: states at every epoch)")
+                        "the last key state by the IMU (~2x faster at 10 Hz; 0: states at every epoch). "
+                        "Default auto: 0.5 when the log declares a lever arm, else 0, because carried epochs "
+                        "need the antenna's offset from the IMU (docs/fgo.md 'Key states')")
     p.add_argument("--robust", choices=("none", "huber", "cauchy"), default="none",
                    help="M-estimator on the GNSS factors (default %(default)s)")
     p.add_argument("--robust-k", type=positive_float, default=None, metavar="K",
@@ -64,14 +65,14 @@ def smoother_config(args: argparse.Namespace):
     robust = RobustKernel(args.robust)
     noise = ObservationNoise(robust=robust, robust_k=args.robust_k, weighting=Weighting(args.weighting),
                              elevation_mask_deg=args.elevation_mask_deg, pr_sigma_zenith_m=args.pr_sigma)
-    if args.key_interval < 0:
+    if args.key_interval is not None and args.key_interval < 0:
         raise InputError(f"--key-interval: must be >= 0, got {args.key_interval}")
     smoother = SmootherConfig(lag_s=args.lag, solver=SolverKind(args.solver), update_every_s=args.update_every,
                               key_interval_s=args.key_interval)
     fgo = FgoConfig(smoother=smoother, obs=noise, use_imu=not args.no_imu, use_odometry=not args.no_odometry,
                     use_doppler=not args.no_doppler, static=args.static)
     settings = {"solver": args.solver, "lag_s": args.lag, "update_every_s": args.update_every,
-                "key_interval_s": args.key_interval,
+                "key_interval_s": "auto" if args.key_interval is None else args.key_interval,
                 "robust": args.robust, "robust_k": noise.kernel_width if robust is not RobustKernel.NONE else None,
                 "weighting": args.weighting, "elevation_mask_deg": args.elevation_mask_deg,
                 "pr_sigma_zenith_m": args.pr_sigma,

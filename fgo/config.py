@@ -46,10 +46,12 @@ class SmootherConfig:
     update_every_s : collect epochs and update the smoother once per this interval (0: every
     epoch). Epochs in between are predicted by the motion model (what the gate sees) and get
     their estimates at the next update; trades output latency for speed.
-    key_interval_s : new states at most this often (0: at every epoch). An epoch less than
-    this after the last key state is carried onto it by the motion model's prediction and its
-    observations merged per signal (:mod:`fgo.carry`); epochs at 1 Hz or slower are all key
-    states for any value below 1 s.
+    key_interval_s : new states at most this often, s (0: at every epoch; ``None``, the
+    default: :data:`fgo.carry.AUTO_KEY_INTERVAL_S` with an IMU and a lever arm declared, else
+    0, see :func:`fgo.carry.resolve_key_interval`). An epoch less than this after the last key
+    state is carried onto it by the IMU's prediction and its observations merged per signal
+    (:mod:`fgo.carry`); epochs at 1 Hz or slower are all key states for any value below 1 s,
+    and for ``fgo.carry.SETTLE_S`` after a (re)start or a GNSS gap every epoch is one.
     batch_max_iterations : Levenberg-Marquardt iterations for ``SolverKind.BATCH``.
     """
 
@@ -65,7 +67,7 @@ class SmootherConfig:
     wildfire_threshold: float = 0.001
     factorization: Factorization = Factorization.QR
     update_every_s: float = 1.0
-    key_interval_s: float = 0.0
+    key_interval_s: float | None = None
     batch_max_iterations: int = 100
 
 

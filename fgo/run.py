@@ -93,7 +93,9 @@ class RunResult:
     ("" for epochs with a smoother state); ``resets``: GTSAM failures recovered by a restart
     from the prediction; ``restarts``: restarts from a fix after an outage;
     ``restarts_diverged``: restarts from a fix after the smoother stayed far from every fix
-    (``FgoConfig.divergence_restart_m``); ``clock_jumps``.
+    (``FgoConfig.divergence_restart_m``); ``clock_jumps``; ``key_interval_s``: the key
+    interval the run used (``SmootherConfig.key_interval_s`` resolved, fgo.carry) and
+    ``key_states``: smoother epochs with states of their own (the others were carried).
 
     ``p_sd_enu_m`` (E, 3): standard deviation of the final antenna position, east/north/up
     in the local frame of each epoch (m), from the smoother's marginal covariance: the
@@ -140,6 +142,8 @@ class RunResult:
     restarts: int = 0
     restarts_diverged: int = 0
     p_sd_enu_m: NDArray[np.float64] | None = None
+    key_interval_s: float = 0.0
+    key_states: int = 0
 
     @property
     def n_epochs(self) -> int:
@@ -201,12 +205,12 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
                        ", ".join(no_eph[:20]))
     systems = sol.systems
     lever = np.asarray(log.info.mounting.lever_body_m) if log.info.mounting is not None else np.zeros(3)
-    if (config.smoother.key_interval_s > 0 and config.use_imu and log.imu is not None
-            and not np.any(np.asarray(lever, dtype=np.float64))):
-        # carried epochs take the IMU's motion as exact, antenna offset included (docs/fgo.md, "Key states")
+    est = FgoEstimator(config, systems, imu=log.imu, odometry=log.odometry, lever_body_m=lever)
+    if est.key_interval_s > 0 and est.imu is not None and not np.any(np.asarray(lever, dtype=np.float64)):
+        # carried epochs take the IMU's motion as exact, antenna offset included; only when asked
+        # for: "auto" carries nothing without a lever arm (docs/fgo.md, "Key states")
         logger.warning("%s: key states (--key-interval) with no lever arm declared: they assume the antenna "
                        "sits at the IMU and lose precision when it does not (docs/fgo.md, 'Key states')", path)
-    est = FgoEstimator(config, systems, imu=log.imu, odometry=log.odometry, lever_body_m=lever)
     est.prepare(obs.epoch_t_gps_s)
 
     n_ep, m = obs.n_epochs, stream.row.size
@@ -515,5 +519,6 @@ def _assemble(gate, obs, sol, stream, est, final, k_of_epoch, keep, p_nlos, sigm
         v_ecef_mps=v, clk_m=clk, drift_mps=drift, systems=sol.systems, n_candidates=n_cand.astype(np.int64),
         n_kept=n_kept.astype(np.int64), obs_row=stream.row, obs_epoch=stream.epoch, keep=keep, p_nlos=p_nlos,
         sigma_pred_m=sigma_pred, el_rad=el, az_rad=az, pr_sigma_m=sigma_used, residual_m=residual, ls_residual_m=stream.ls_residual_m, wall_s=wall_s,
-        resets=est.resets, clock_jumps=est.clock_jumps, origin_ecef_m=origin, timings_s=timings, p_sd_enu_m=p_sd,
+        resets=est.resets, clock_jumps=est.clock_jumps, key_interval_s=est.key_interval_s,
+        key_states=est.key_states, origin_ecef_m=origin, timings_s=timings, p_sd_enu_m=p_sd,
     )

@@ -29,7 +29,7 @@ import pymap3d
 from numpy.typing import NDArray
 
 from epochs.types import PredictedState, PredictionSource
-from fgo.carry import CarryBucket, KeyAnchor, carried_rows, carry_state
+from fgo.carry import SETTLE_S, CarryBucket, KeyAnchor, carried_rows, carry_state, resolve_key_interval
 from fgo.config import FgoConfig, SolverKind
 from fgo.engines import EpochState, FixedLagEngine, IflEngine, SmootherFailure
 from fgo.factors import (
@@ -176,6 +176,11 @@ class FgoEstimator:
         self._imu_grid: ImuGrid | None = None
         self.odometry = odometry if (config.use_odometry and odometry is not None and len(odometry) > 1) else None
         self.lever_body_m = np.zeros(3) if lever_body_m is None else np.asarray(lever_body_m, dtype=np.float64)
+        #: new states at most this often, s (0: every epoch); ``key_interval_s = None`` resolved (fgo.carry)
+        self.key_interval_s = resolve_key_interval(config.smoother.key_interval_s, self.imu is not None,
+                                                   self.lever_body_m)
+        self._carry_from_t = math.inf  # epochs before this time get states of their own (SETTLE_S)
+        self._gnss_t = -math.inf  # the last epoch with GNSS rows
         self.frame: EnuFrame | None = None
         self._ecef_T_nav: gtsam.Pose3 | None = None  # the frame as GTSAM's GNSS factors take it
         self._imu_params = None
@@ -390,6 +395,9 @@ class FgoEstimator:
         self.epoch_time[k] = state.t_gps_s
         self._key_k = k
         self.key_states += 1
+        self._carry_from_t = state.t_gps_s + SETTLE_S
+        if obs.pr_corrected_m.shape[0]:
+            self._gnss_t = state.t_gps_s
         self._pending = _Pending(KeyAnchor(k, state))
         self._pending.add(k, state, graph, values, new_keys)
         self._carry(state, obs)
@@ -619,7 +627,12 @@ class FgoEstimator:
         self._k += 1
         k = self._k
         self.epoch_time[k] = t
-        if self.imu is not None and not jump and t - t_key < cfg.smoother.key_interval_s - 1e-6:
+        if obs.pr_corrected_m.shape[0]:
+            if t - self._gnss_t > 1.0 + 1e-6:  # GNSS back after a gap: settle before carrying again
+                self._carry_from_t = t + SETTLE_S
+            self._gnss_t = t
+        if (self.imu is not None and not jump and t - t_key < self.key_interval_s - 1e-6
+                and t >= self._carry_from_t - 1e-6):
             # Between key states: the epoch is carried onto the last one (fgo.carry).
             self._carry(pred, obs)
             self._pending.carried.append(k)

@@ -64,7 +64,9 @@ class EpochCounts:
     restarts from a fix after more than ``max_prediction_s`` without GNSS factors.
     restarts_after_divergence : restarts from a fix after the smoother stayed more than
     ``divergence_restart_m`` from every fix for ``divergence_restart_s``.
-    clock_jumps : receiver clock jumps detected (clocks re-initialised).
+    clock_jumps : receiver clock jumps detected (clocks re-initialised). key_interval_s :
+    the key interval used (``--key-interval``, "auto" resolved; 0: states at every epoch).
+    key_states : smoother epochs with states of their own (the rest were carried onto them).
     """
 
     epochs_fgo: int
@@ -81,6 +83,8 @@ class EpochCounts:
     restarts_after_outage: int
     restarts_after_divergence: int
     clock_jumps: int
+    key_interval_s: float
+    key_states: int
 
 
 def epoch_counts(result: RunResult) -> EpochCounts:
@@ -100,7 +104,8 @@ def epoch_counts(result: RunResult) -> EpochCounts:
         epochs_fgo_any=n["fgo"] + n["predicted"] + n["reset"] + n["restart"],
         epochs_predicted_why=why, epochs_skipped=skipped, smoother_resets=int(result.resets),
         restarts_after_outage=int(result.restarts), restarts_after_divergence=int(result.restarts_diverged),
-        clock_jumps=int(result.clock_jumps))
+        clock_jumps=int(result.clock_jumps), key_interval_s=float(result.key_interval_s),
+        key_states=int(result.key_states))
 
 
 @dataclass(frozen=True)

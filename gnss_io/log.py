@@ -502,8 +502,8 @@ def _ephemeris_from_msg(msg) -> Ephemeris:
 def _imu_from_msgs(msgs: list) -> ImuSamples | None:
     if not msgs:
         return None
-    def col(name: str) -> np.ndarray:
-        return np.array([v for m in msgs for v in getattr(m, name)], dtype=np.float64)
+    def col(name: str) -> np.ndarray:  # one C-level pass over the repeated field (see _obs_from_msgs)
+        return np.fromiter(itertools.chain.from_iterable(getattr(m, name) for m in msgs), dtype=np.float64)
     t = col("t_gps_s")
     f = np.column_stack([col("f_body_x_mps2"), col("f_body_y_mps2"), col("f_body_z_mps2")])
     w = np.column_stack([col("w_body_x_radps"), col("w_body_y_radps"), col("w_body_z_radps")])
@@ -533,7 +533,8 @@ def _truth_from_msgs(msgs: list) -> TruthSamples | None:
 def _labels_from_msgs(msgs: list) -> NlosLabels | None:
     if not msgs:
         return None
-    t = np.array([m.gps_week * 604800.0 + m.gps_tow_s for m in msgs for _ in m.sat_id], dtype=np.float64)
+    counts = np.fromiter((len(m.sat_id) for m in msgs), dtype=np.int64, count=len(msgs))
+    t = np.repeat(np.array([m.gps_week * 604800.0 + m.gps_tow_s for m in msgs], dtype=np.float64), counts)
     # One source per log. Messages of logs written before the field existed decode with their own
     # (older) schema, which has no such attribute: their source is "" (unknown).
     sources = sorted({getattr(m, "source", "") for m in msgs})
@@ -546,10 +547,10 @@ def _labels_from_msgs(msgs: list) -> NlosLabels | None:
                          f"{', '.join(repr(s.value) for s in LabelSource)})") from None
     return NlosLabels(
         t_gps_s=t,
-        sat_id=np.array([s for m in msgs for s in m.sat_id], dtype="<U3"),
-        signal=np.array([s for m in msgs for s in m.signal], dtype="<U3"),
-        nlos=np.array([s for m in msgs for s in m.nlos], dtype=np.int8),
-        pr_error_m=np.array([s for m in msgs for s in m.pr_error_m], dtype=np.float64),
+        sat_id=np.array(list(itertools.chain.from_iterable(m.sat_id for m in msgs)), dtype="<U3"),
+        signal=np.array(list(itertools.chain.from_iterable(m.signal for m in msgs)), dtype="<U3"),
+        nlos=np.fromiter(itertools.chain.from_iterable(m.nlos for m in msgs), dtype=np.int8),
+        pr_error_m=np.fromiter(itertools.chain.from_iterable(m.pr_error_m for m in msgs), dtype=np.float64),
         source=source,
     )
 

@@ -133,6 +133,11 @@ def nonneg_float(text: str) -> float:
     return v
 
 
+def nonneg_float_or_auto(text: str) -> float | None:
+    """A finite float >= 0, or ``auto`` (None: the program chooses)."""
+    return None if text.strip().lower() == "auto" else nonneg_float(text)
+
+
 #: probability in the open interval (0, 1) (a false-alarm rate, a validation share)
 probability = float_in(0.0, 1.0, lo_open=True, hi_open=True)
 

@@ -576,9 +576,9 @@ def write_columns_csv(path: Path, columns: Mapping[str, NDArray]) -> None:
         if a.dtype.kind in "iub":
             fmt_cols.append(a.astype(np.int64).astype(str))
         elif a.dtype.kind == "f":
-            s = np.char.mod("%.10g", a)
-            s = np.where(np.abs(a) > 1e5, np.char.mod("%.4f", a), s)
-            fmt_cols.append(np.where(np.isfinite(a), s, ""))
+            # one format per value, chosen by its size (np.char.mod of both was 6x slower)
+            fmt_cols.append(["" if not math.isfinite(x) else ("%.4f" % x if abs(x) > 1e5 else "%.10g" % x)
+                             for x in a.tolist()])
         else:
             fmt_cols.append(a.astype(str))
     with open(path, "w") as f:

@@ -16,6 +16,7 @@ import numpy as np
 import pymap3d
 import pytest
 
+from fgo.carry import SETTLE_S
 from fgo.factors import ecef_T_nav_pose
 from fgo.keys import EpochKeys
 from fgo.noise import ObservationNoise
@@ -209,7 +210,12 @@ def test_key_states_carry_the_epochs_between_them():
     sc = Scenario(seed=1)
     p, est = run(sc, FgoConfig(obs=NOISE, smoother=SmootherConfig(key_interval_s=0.5)))
     assert h_rmse(p, truth(sc)) < 0.15
-    assert est.key_states == len(sc.t) // 5 + 1 and est.resets == 0
+    # every epoch of the first SETTLE_S after the start is a key state, then one per 0.5 s
+    rel = sc.t - sc.t[0]
+    settling = int(np.sum(rel < SETTLE_S - 1e-6))
+    after = np.floor((rel[settling:] - rel[settling - 1]) / 0.5 + 1e-6)  # 0: carried onto the last settling epoch
+    assert est.key_states == settling + len(np.unique(after[after >= 1]))
+    assert est.resets == 0
 
 
 def test_key_interval_leaves_one_hz_epochs_alone():

@@ -336,17 +336,45 @@ def test_static_receiver_option_holds_the_receiver_still():
     assert spread[True] < 0.6 * spread[False]
 
 
-def test_key_states_survive_every_damage_at_10_hz():
+@pytest.fixture(scope="module")
+def damaged_10_hz() -> GnssLog:
+    return everything(simulate(SimConfig(preset="urban", duration_s=90.0, seed=3, rate_hz=10.0)).log)
+
+
+def test_key_states_survive_every_damage_at_10_hz(damaged_10_hz):
     # Key states (fgo.carry) at 10 Hz through all damages at once: the carried epochs across the
     # outage, the two-satellite stretch, the clock jump (a forced key state) and the duplicate
-    # must neither abort nor reset the smoother. Measured: 4.45 m with key states against 2.94 m
-    # with states at every epoch (after the outage the prediction's velocity error, times up to
-    # 0.4 s, enters the carried pseudoranges); twice the per-epoch error plus 1 m bounds it.
-    log = everything(simulate(SimConfig(preset="urban", duration_s=90.0, seed=3, rate_hz=10.0)).log)
-    _r, s_every, _e = run(log, "raim", FgoConfig(smoother=SmootherConfig(key_interval_s=0.0)))
-    _r, s_key, _e = run(log, "raim", FgoConfig(smoother=SmootherConfig(key_interval_s=0.5)))
+    # must neither abort nor reset the smoother. Measured: 3.54 m with key states against 2.94 m
+    # with states at every epoch; twice the per-epoch error plus 1 m bounds it.
+    _r, s_every, _e = run(damaged_10_hz, "raim", FgoConfig(smoother=SmootherConfig(key_interval_s=0.0)))
+    _r, s_key, _e = run(damaged_10_hz, "raim", FgoConfig(smoother=SmootherConfig(key_interval_s=0.5)))
     assert s_key["smoother_resets"] == 0 and s_key["epochs_fgo"] == s_every["epochs_fgo"]
     assert s_key["h_rmse_m"] < 2 * s_every["h_rmse_m"] + 1.0
+
+
+def test_key_states_settle_after_a_gnss_gap(damaged_10_hz, monkeypatch):
+    # After the outage (and after the start) the prediction's velocity is least certain and a
+    # carried epoch takes it as exact, times up to 0.4 s; so every epoch gets states of its own
+    # for fgo.carry.SETTLE_S. Measured on this log (raim): 3.54 m settling, 4.45 m without.
+    _r, s_settled, _e = run(damaged_10_hz, "raim", FgoConfig(smoother=SmootherConfig(key_interval_s=0.5)))
+    monkeypatch.setattr("fgo.smoother.SETTLE_S", 0.0)
+    _r, s_unsettled, _e = run(damaged_10_hz, "raim", FgoConfig(smoother=SmootherConfig(key_interval_s=0.5)))
+    assert s_settled["key_states"] > s_unsettled["key_states"]
+    assert s_settled["h_rmse_m"] < s_unsettled["h_rmse_m"]
+
+
+@pytest.mark.parametrize("lever,expected_s", [((0.0, 0.0, 0.0), 0.0), ((0.3, 0.0, 0.9), 0.5)])
+def test_automatic_key_interval_needs_a_declared_lever_arm(lever, expected_s, caplog):
+    # the default (key_interval_s None, --key-interval auto) carries epochs only where that is
+    # as accurate as states at every epoch: an IMU and a lever arm declared (docs/fgo.md)
+    log = simulate(SimConfig(preset="urban", duration_s=20.0, seed=3, rate_hz=10.0)).log
+    log = replace(log, info=replace(log.info, mounting=replace(log.info.mounting, lever_body_m=lever)))
+    with caplog.at_level("WARNING"):
+        result = run_fgo(log, make_gate("passthrough"), FgoConfig())
+    assert result.key_interval_s == expected_s
+    n_fgo = int(np.sum(result.status == "fgo"))
+    assert (result.key_states < n_fgo) == (expected_s > 0)
+    assert not [r for r in caplog.records if "no lever arm declared" in r.getMessage()]
 
 
 @pytest.mark.parametrize("lever", [(0.0, 0.0, 0.0), (0.3, 0.0, 0.9)])
