@@ -525,7 +525,15 @@ class StreamFeatures:
             return None
         return self._p[sl], None if self._err is None else self._err[sl]
 
-    def _rows(self, epoch) -> slice | None:
+    @property
+    def feature_epochs(self) -> NDArray[np.int64]:
+        """The stream's feature epochs (indices, increasing): those :meth:`get` answers for."""
+        return self._feature_epochs
+
+    def feature_index(self, epoch) -> int | None:
+        """``epoch``'s index in the stream if it is one of its feature epochs as the stream
+        holds it (same candidate rows, same elevations), else None. Reads only the stream:
+        safe beside a thread that builds (:meth:`sequences_at`)."""
         s = self.stream
         i = int(epoch.index)
         if not 0 <= i < s.n_epochs or not self._is_feature[i]:
@@ -534,9 +542,22 @@ class StreamFeatures:
         if (len(epoch) != b - a or not np.array_equal(epoch.obs_row, s.row[a:b])
                 or not np.array_equal(epoch.el_rad, s.el_rad[a:b])):
             return None
+        return i
+
+    def sequences_at(self, i: int) -> NDArray[np.float32]:
+        """``(n, T, 5)`` sequences of the stream's feature epoch ``i`` (built with its block)."""
+        sl = self._slice(i)  # first: it may build the block, which replaces self._X
+        return self._X[sl]
+
+    def _rows(self, epoch) -> slice | None:
+        i = self.feature_index(epoch)
+        return None if i is None else self._slice(i)
+
+    def _slice(self, i: int) -> slice:
         if not self._lo <= i < self._hi:
             self._build(i)
-        return slice(a - self._row0, b - self._row0)
+        s = self.stream
+        return slice(int(s.start[i]) - self._row0, int(s.start[i + 1]) - self._row0)
 
     def _build(self, i: int) -> None:
         s, cfg = self.stream, self.config

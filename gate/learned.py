@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 
 from gate.base import GateEpoch, PredictedState, register_gate
 from gate.onnx_graph import onnx_session, run_epoch_graph, stored_graph_problem
+from gate.prefetch import EpochPrefetch, prefetch_enabled
 from gate.features import (FEATURE_NAMES, FEATURE_VERSION, EpochFeatureBuilder, FeatureConfig, FeatureScaler, FeatureSet,
                            StreamFeatures)
 from gnss_io import __version__ as TOOLKIT_VERSION
@@ -560,6 +561,8 @@ class LearnedGate:
         if not float(deweight) >= 0.0:
             raise FgoError(f"{self.kind}: deweight must be >= 0, got {deweight}")
         self.model_ = load_model(self.kind if model is None else model, inference_only=True)
+        #: what load_model read: a shipped model's name, or the file's absolute path (the prefetch worker reads it too)
+        self.model_ref_ = self.kind if model is None else (str(Path(model).resolve()) if Path(model).is_file() else str(model))
         if self.model_.kind != self.kind:
             raise FgoError(f"{model}: holds a model of kind {self.model_.kind!r}, not {self.kind!r} "
                            f"(use --gate {self.model_.kind})")
@@ -569,6 +572,7 @@ class LearnedGate:
         self.window_s = self.model_.features.window_s
         self._features = EpochFeatureBuilder(self.model_.features)
         self._stream_features: StreamFeatures | None = None
+        self._prefetch: EpochPrefetch | None = None
         if isinstance(self.model_.estimator, OnnxEpochNet):
             logger.info("%s: per-epoch inference on %s", self.kind, self.model_.estimator.compile_epoch_path())
         elif self.kind in ("attn_lstm", "lstm"):
@@ -587,6 +591,13 @@ class LearnedGate:
         block in one call too."""
         predict = self.model_.predict_epoch if self.model_.kind in ROW_INDEPENDENT_KINDS else None
         self._stream_features = StreamFeatures(stream, self.model_.features, predict=predict)
+        if self._prefetch is not None:
+            self._prefetch.close()
+        self._prefetch = None
+        if (predict is None and isinstance(self.model_.estimator, OnnxEpochNet)
+                and prefetch_enabled(self._stream_features.feature_epochs.size)):
+            # one ONNX call per epoch: made ahead in a worker process, on the other core
+            self._prefetch = EpochPrefetch(stream, self.model_ref_, self._stream_features.feature_index)
 
     def decide(self, epoch: GateEpoch, window: Sequence[GateEpoch], predicted: PredictedState) -> GateDecision:
         n = len(epoch)
@@ -595,7 +606,9 @@ class LearnedGate:
             p = np.zeros(0)
         else:
             sf = self._stream_features
-            made = sf.predictions(epoch) if sf is not None else None
+            made = self._prefetch.get(epoch) if self._prefetch is not None else None
+            if made is None and sf is not None:
+                made = sf.predictions(epoch)
             if made is not None:
                 p, err = made
             else:

@@ -39,7 +39,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol, Sequence
 
-__all__ = ["limit_torch_threads", "MAX_WORKERS", "JobFailure", "Executor", "LocalExecutor", "local_executor", "n_workers", "parallel_map",
+__all__ = ["limit_torch_threads", "PREFETCH_ENV", "MAX_WORKERS", "JobFailure", "Executor", "LocalExecutor", "local_executor", "n_workers", "parallel_map",
            "call_catching", "JobProgress"]
 
 logger = logging.getLogger(__name__)
@@ -354,10 +354,16 @@ def _die_with_parent(parent_pid: int) -> None:
         threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
+#: environment variable a worker sets to "0": its job shares the cores with the other workers'
+#: jobs, so a helper process that would take another core (gate.prefetch) stays off
+PREFETCH_ENV = "FGO_GATE_PREFETCH"
+
+
 def _worker_init(n_threads: int, parent_pid: int | None = None) -> None:
     if parent_pid is not None:
         _die_with_parent(parent_pid)
     limit_torch_threads(n_threads)
+    os.environ[PREFETCH_ENV] = "0"
     logging.basicConfig(level=logging.WARNING, format="%(processName)s: %(levelname)s: %(message)s")
 
 

@@ -34,7 +34,7 @@ from pathlib import Path, PurePath
 from typing import Any, Callable, Sequence
 
 from plumbing.errors import InputError
-from plumbing.pool import JobFailure, OnDone, Progress, _give_up, _job_name, _Raised, _warn_retry, call_catching, limit_torch_threads
+from plumbing.pool import PREFETCH_ENV, JobFailure, OnDone, Progress, _give_up, _job_name, _Raised, _warn_retry, call_catching, limit_torch_threads
 
 __all__ = ["RayExecutor", "ray_executor"]
 
@@ -61,6 +61,7 @@ def _limit_threads() -> None:
         return
     _THREADS_LIMITED = True
     limit_torch_threads(1)
+    os.environ[PREFETCH_ENV] = "0"  # one job per core here too (plumbing.pool._worker_init)
 
 
 #: Seconds to wait for a head node's port to accept a connection (ray.init itself would keep
