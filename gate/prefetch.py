@@ -12,9 +12,10 @@ A thread would not do: the model call releases the GIL, but the smoother's threa
 between its short GTSAM calls, and the switch interval (5 ms) then throttles the model thread
 to a third of its speed (measured; the run got slower).
 
-The worker sends its results in blocks of ``block_epochs``; it runs at most one block ahead
-of what the run has read (the pipe's buffer holds it back), so memory does not grow with the
-drive. Until its first block arrives (process start and model load, ~1 s) and if it fails,
+The worker is a fresh interpreter (``python -m gate.prefetch JOB``; the job file holds the
+model's name or path and the stream's feature columns) that writes its results to its stdout
+in blocks of ``block_epochs``; it runs at most a block or two ahead of what the run has read
+(the pipe's buffer holds it back), so memory does not grow with the drive. Until its first block arrives (process start and model load, ~1 s) and if it fails,
 :meth:`EpochPrefetch.get` returns None and the gate computes the epoch itself, as without it.
 Turned off by ``FGO_GATE_PREFETCH=0`` (``fgo-compare``'s workers: there the other core runs
 another job).
@@ -22,11 +23,17 @@ another job).
 
 from __future__ import annotations
 
+import contextlib
 import logging
-import multiprocessing as mp
 import os
+import pickle
+import select
+import subprocess
+import sys
+import tempfile
 import weakref
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,9 +53,9 @@ MIN_EPOCHS = 3000
 
 def prefetch_enabled(n_feature_epochs: int) -> bool:
     """Whether a run of ``n_feature_epochs`` should have its predictions made ahead: not when
-    ``FGO_GATE_PREFETCH=0``, on a single core, or for fewer than :data:`MIN_EPOCHS`."""
+    ``FGO_GATE_PREFETCH=0``, on a single core, for fewer than :data:`MIN_EPOCHS`, or off POSIX."""
     return (os.environ.get(PREFETCH_ENV, "1") != "0" and (os.cpu_count() or 1) > 1
-            and n_feature_epochs >= MIN_EPOCHS)
+            and n_feature_epochs >= MIN_EPOCHS and os.name == "posix")  # select() on a pipe
 
 
 @dataclass(frozen=True)
@@ -82,39 +89,46 @@ class _FeatureColumns:
                    _Table(stream.table.cn0_dbhz))
 
 
-def _worker(conn, model_ref: str, columns: _FeatureColumns, block_epochs: int) -> None:
-    """The worker process: each feature epoch's (p, err) in order, sent a block at a time."""
+def _worker(model_ref: str, columns: _FeatureColumns, block_epochs: int, out) -> None:
+    """The worker: each feature epoch's (p, err) in order, pickled to ``out`` a block at a time."""
     from gate.features import StreamFeatures
     from gate.learned import load_model
 
+    model = load_model(model_ref, inference_only=True)
+    sf = StreamFeatures(columns, model.features)
+    epochs = sf.feature_epochs.tolist()
+    for b in range(0, len(epochs), block_epochs):
+        block = epochs[b:b + block_epochs]
+        ps, errs = [], []
+        for i in block:
+            p, err = model.predict_epoch(sf.sequences_at(i))
+            ps.append(np.asarray(p))
+            errs.append(None if err is None else np.asarray(err))
+        pickle.dump(("block", block, ps, errs), out, protocol=pickle.HIGHEST_PROTOCOL)
+        out.flush()
+    pickle.dump(("end", None, None, None), out)
+    out.flush()
+
+
+def _worker_main(job_path: str) -> int:
+    """``python -m gate.prefetch JOB``: the job file (model, columns, block size) is read and
+    removed, results go to stdout; an error is sent as one message, then exit 1."""
+    out = sys.stdout.buffer
     try:
-        model = load_model(model_ref, inference_only=True)
-        sf = StreamFeatures(columns, model.features)
-        epochs = sf.feature_epochs.tolist()
-        for b in range(0, len(epochs), block_epochs):
-            block = epochs[b:b + block_epochs]
-            ps, errs = [], []
-            for i in block:
-                p, err = model.predict_epoch(sf.sequences_at(i))
-                ps.append(np.asarray(p))
-                errs.append(None if err is None else np.asarray(err))
-            conn.send(("block", block, ps, errs))
-        conn.send(("end", None, None, None))
-    except (BrokenPipeError, EOFError, KeyboardInterrupt):
-        pass  # the run ended or was stopped
+        with open(job_path, "rb") as f:
+            model_ref, columns, block_epochs = pickle.load(f)
+        os.unlink(job_path)
+        _worker(model_ref, columns, block_epochs, out)
+        return 0
+    except (BrokenPipeError, KeyboardInterrupt):
+        return 0  # the run ended or was stopped
     except Exception as err:  # reported to the run, which then predicts by itself
         try:
-            conn.send(("error", f"{type(err).__name__}: {err}", None, None))
-        except (BrokenPipeError, OSError):
+            pickle.dump(("error", f"{type(err).__name__}: {err}", None, None), out)
+            out.flush()
+        except OSError:
             pass
-    finally:
-        conn.close()
-
-
-def _stop_process(proc) -> None:
-    if proc.is_alive():
-        proc.terminate()
-        proc.join(timeout=5.0)
+        return 1
 
 
 class EpochPrefetch:
@@ -125,6 +139,10 @@ class EpochPrefetch:
     it, or None when the worker has none for it yet (starting, failed, or not a feature epoch):
     the caller then predicts the epoch itself. ``feature_index(epoch) -> int | None`` says which
     stream epoch a gate epoch is (None: not one of the stream's feature epochs as it holds them).
+
+    The worker is a fresh interpreter (``python -m gate.prefetch``), not a multiprocessing child:
+    those re-run the caller's ``__main__`` script when it has no ``if __name__ == "__main__"``
+    guard, and a script's side effects must not happen twice.
     """
 
     def __init__(self, stream, model_ref: str, feature_index, *, block_epochs: int = 128):
@@ -137,19 +155,26 @@ class EpochPrefetch:
         #: epochs whose prediction came from the worker
         self.served = 0
         self._done = False
-        ctx = mp.get_context("spawn")  # not fork: the run's process holds GTSAM and ONNX Runtime threads
-        self._conn, child = ctx.Pipe(duplex=False)
-        self._proc = ctx.Process(target=_worker, args=(child, str(model_ref), _FeatureColumns.of(stream), block_epochs),
-                                 name="fgo-gate-prefetch", daemon=True)
+        self._proc = None
+        fd, job = tempfile.mkstemp(prefix="fgo-prefetch-", suffix=".pkl")
         try:
-            self._proc.start()
+            with os.fdopen(fd, "wb") as f:  # a file, not the pipe: the worker reads it after its start-up
+                pickle.dump((str(model_ref), _FeatureColumns.of(stream), int(block_epochs)), f,
+                            protocol=pickle.HIGHEST_PROTOCOL)
+            env = dict(os.environ)
+            root = str(Path(__file__).resolve().parents[1])  # this very checkout's code in the worker
+            env["PYTHONPATH"] = os.pathsep.join([root, env["PYTHONPATH"]]) if env.get("PYTHONPATH") else root
+            self._proc = subprocess.Popen([sys.executable, "-m", "gate.prefetch", job], stdin=subprocess.DEVNULL,
+                                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
         except OSError as err:
             logger.info("gate prefetch: no worker process (%s); predicting in the run", err)
-            self._proc = None
             self._done = True
-        child.close()
-        if self._proc is not None:  # a run that ends early (an error) must not leave it behind
-            weakref.finalize(self, _stop_process, self._proc)
+            with contextlib.suppress(OSError):
+                os.unlink(job)
+            return
+        self._job = job
+        # a run that ends early (an error) must not leave the worker behind
+        weakref.finalize(self, _stop_process, self._proc, job)
 
     def get(self, epoch) -> tuple[NDArray, NDArray | None] | None:
         i = self._feature_index(epoch)
@@ -158,7 +183,7 @@ class EpochPrefetch:
         for k in [k for k in self._results if k < i]:
             del self._results[k]  # epochs the run went past without asking (not as the stream holds them)
         while i not in self._results and not self._done:
-            if not self._started and not self._conn.poll():
+            if not self._started and not select.select([self._proc.stdout], [], [], 0)[0]:
                 return None  # still starting: the run predicts this epoch itself
             self._receive()
         made = self._results.pop(i, None)
@@ -169,8 +194,8 @@ class EpochPrefetch:
 
     def _receive(self) -> None:
         try:
-            kind, block, ps, errs = self._conn.recv()
-        except (EOFError, OSError):
+            kind, block, ps, errs = pickle.load(self._proc.stdout)
+        except (EOFError, OSError, pickle.UnpicklingError):
             kind, block = "error", "the worker process ended"
         if kind == "block":
             self._started = True
@@ -184,9 +209,23 @@ class EpochPrefetch:
         """Stop the worker (it ends by itself after the stream's last feature epoch)."""
         self._done = True
         self._results.clear()
-        try:
-            self._conn.close()
-        except OSError:
-            pass
         if self._proc is not None:
-            _stop_process(self._proc)
+            _stop_process(self._proc, self._job)
+
+
+def _stop_process(proc: subprocess.Popen, job: str) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    if proc.stdout is not None:
+        proc.stdout.close()
+    with contextlib.suppress(OSError):
+        os.unlink(job)  # if the worker never read it
+
+
+if __name__ == "__main__":
+    sys.exit(_worker_main(sys.argv[1]))

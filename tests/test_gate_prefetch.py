@@ -3,6 +3,8 @@ gate's own, and a worker that fails leaves the run to predict by itself."""
 
 from __future__ import annotations
 
+import select
+
 import numpy as np
 import pytest
 
@@ -38,7 +40,8 @@ def test_a_failed_worker_leaves_the_epochs_to_the_gate(log):
     stream = epoch_stream(log)
     gate.prepare(stream)  # the gate's own inputs, for what the worker stops giving
     pf = EpochPrefetch(stream, "attn_lstm", gate._stream_features.feature_index, block_epochs=16)
-    assert pf._conn.poll(60.0)  # the worker's first block (this loop is faster than its start-up)
+    # the worker's first block (this loop is faster than its start-up)
+    assert select.select([pf._proc.stdout], [], [], 60.0)[0]
     got = {}
     for i in range(stream.n_epochs):
         ge = stream.gate_epoch(i)
