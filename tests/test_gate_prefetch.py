@@ -27,9 +27,17 @@ def test_prefetched_predictions_are_the_gates_own(log, monkeypatch):
     alone = run_fgo(log, make_gate("attn_lstm"), FgoConfig())
     monkeypatch.setenv(PREFETCH_ENV, "1")
     monkeypatch.setattr("gate.prefetch.MIN_EPOCHS", 100)  # 400 epochs here
+    start = EpochPrefetch.__init__
+
+    def start_and_wait(self, *args, **kwargs):
+        # this short run would be over before the worker's start-up (~1 s): wait for its first block
+        start(self, *args, **kwargs)
+        assert select.select([self._proc.stdout], [], [], 60.0)[0]
+    monkeypatch.setattr(EpochPrefetch, "__init__", start_and_wait)
     gate = make_gate("attn_lstm")
     ahead = run_fgo(log, gate, FgoConfig())
-    assert gate._prefetch is not None and gate._prefetch.served > 100  # the worker did most epochs
+    n_feature = gate._stream_features.feature_epochs.size
+    assert gate._prefetch is not None and gate._prefetch.served >= 0.9 * n_feature  # the worker did them
     np.testing.assert_array_equal(ahead.p_nlos, alone.p_nlos)
     np.testing.assert_array_equal(ahead.keep, alone.keep)
     np.testing.assert_array_equal(ahead.p_ecef_m, alone.p_ecef_m)
