@@ -89,6 +89,32 @@ class _FeatureColumns:
                    _Table(stream.table.cn0_dbhz))
 
 
+#: a worker that sends nothing for this long is taken as hung: the run predicts by itself
+STALL_S = 60.0
+
+
+def _send(out, message) -> None:
+    """One message: its pickle's length (8 bytes, little-endian), then the pickle."""
+    data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+    out.write(len(data).to_bytes(8, "little") + data)
+    out.flush()
+
+
+def _read_exact(fd: int, n: int, timeout_s: float) -> bytes:
+    """``n`` bytes from the pipe ``fd``; EOFError at its end or after ``timeout_s`` without data.
+    (Unbuffered, so that select() on the pipe sees every byte not yet read.)"""
+    parts, left = [], n
+    while left:
+        if not select.select([fd], [], [], timeout_s)[0]:
+            raise EOFError(f"no data for {timeout_s:.0f} s")
+        b = os.read(fd, min(left, 1 << 20))
+        if not b:
+            raise EOFError("the worker process ended")
+        parts.append(b)
+        left -= len(b)
+    return b"".join(parts)
+
+
 def _worker(model_ref: str, columns: _FeatureColumns, block_epochs: int, out) -> None:
     """The worker: each feature epoch's (p, err) in order, pickled to ``out`` a block at a time."""
     from gate.features import StreamFeatures
@@ -104,10 +130,8 @@ def _worker(model_ref: str, columns: _FeatureColumns, block_epochs: int, out) ->
             p, err = model.predict_epoch(sf.sequences_at(i))
             ps.append(np.asarray(p))
             errs.append(None if err is None else np.asarray(err))
-        pickle.dump(("block", block, ps, errs), out, protocol=pickle.HIGHEST_PROTOCOL)
-        out.flush()
-    pickle.dump(("end", None, None, None), out)
-    out.flush()
+        _send(out, ("block", block, ps, errs))
+    _send(out, ("end", None, None, None))
 
 
 def _worker_main(job_path: str) -> int:
@@ -124,8 +148,7 @@ def _worker_main(job_path: str) -> int:
         return 0  # the run ended or was stopped
     except Exception as err:  # reported to the run, which then predicts by itself
         try:
-            pickle.dump(("error", f"{type(err).__name__}: {err}", None, None), out)
-            out.flush()
+            _send(out, ("error", f"{type(err).__name__}: {err}", None, None))
         except OSError:
             pass
         return 1
@@ -165,7 +188,7 @@ class EpochPrefetch:
             root = str(Path(__file__).resolve().parents[1])  # this very checkout's code in the worker
             env["PYTHONPATH"] = os.pathsep.join([root, env["PYTHONPATH"]]) if env.get("PYTHONPATH") else root
             self._proc = subprocess.Popen([sys.executable, "-m", "gate.prefetch", job], stdin=subprocess.DEVNULL,
-                                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
+                                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, bufsize=0)
         except OSError as err:
             logger.info("gate prefetch: no worker process (%s); predicting in the run", err)
             self._done = True
@@ -173,6 +196,7 @@ class EpochPrefetch:
                 os.unlink(job)
             return
         self._job = job
+        self._fd = self._proc.stdout.fileno()
         # a run that ends early (an error) must not leave the worker behind
         weakref.finalize(self, _stop_process, self._proc, job)
 
@@ -183,7 +207,7 @@ class EpochPrefetch:
         for k in [k for k in self._results if k < i]:
             del self._results[k]  # epochs the run went past without asking (not as the stream holds them)
         while i not in self._results and not self._done:
-            if not self._started and not select.select([self._proc.stdout], [], [], 0)[0]:
+            if not self._started and not select.select([self._fd], [], [], 0)[0]:
                 return None  # still starting: the run predicts this epoch itself
             self._receive()
         made = self._results.pop(i, None)
@@ -194,9 +218,10 @@ class EpochPrefetch:
 
     def _receive(self) -> None:
         try:
-            kind, block, ps, errs = pickle.load(self._proc.stdout)
-        except (EOFError, OSError, pickle.UnpicklingError):
-            kind, block = "error", "the worker process ended"
+            n = int.from_bytes(_read_exact(self._fd, 8, STALL_S), "little")
+            kind, block, ps, errs = pickle.loads(_read_exact(self._fd, n, STALL_S))
+        except (EOFError, OSError, pickle.UnpicklingError) as err:
+            kind, block = "error", str(err) or "the worker process ended"
         if kind == "block":
             self._started = True
             self._results.update(zip(block, zip(ps, errs)))
@@ -215,12 +240,8 @@ class EpochPrefetch:
 
 def _stop_process(proc: subprocess.Popen, job: str) -> None:
     if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        proc.kill()  # it holds nothing to save (and a stopped or hung one ignores SIGTERM)
+        proc.wait()
     if proc.stdout is not None:
         proc.stdout.close()
     with contextlib.suppress(OSError):

@@ -3,7 +3,9 @@ gate's own, and a worker that fails leaves the run to predict by itself."""
 
 from __future__ import annotations
 
+import os
 import select
+import signal
 
 import numpy as np
 import pytest
@@ -32,7 +34,7 @@ def test_prefetched_predictions_are_the_gates_own(log, monkeypatch):
     def start_and_wait(self, *args, **kwargs):
         # this short run would be over before the worker's start-up (~1 s): wait for its first block
         start(self, *args, **kwargs)
-        assert select.select([self._proc.stdout], [], [], 60.0)[0]
+        assert select.select([self._fd], [], [], 60.0)[0]
     monkeypatch.setattr(EpochPrefetch, "__init__", start_and_wait)
     gate = make_gate("attn_lstm")
     ahead = run_fgo(log, gate, FgoConfig())
@@ -43,13 +45,15 @@ def test_prefetched_predictions_are_the_gates_own(log, monkeypatch):
     np.testing.assert_array_equal(ahead.p_ecef_m, alone.p_ecef_m)
 
 
-def test_a_failed_worker_leaves_the_epochs_to_the_gate(log):
+@pytest.mark.parametrize("failure", ["killed", "hung"])
+def test_a_failed_worker_leaves_the_epochs_to_the_gate(log, failure, monkeypatch):
+    monkeypatch.setattr("gate.prefetch.STALL_S", 0.5)
     gate = make_gate("attn_lstm")
     stream = epoch_stream(log)
     gate.prepare(stream)  # the gate's own inputs, for what the worker stops giving
     pf = EpochPrefetch(stream, "attn_lstm", gate._stream_features.feature_index, block_epochs=16)
     # the worker's first block (this loop is faster than its start-up)
-    assert select.select([pf._proc.stdout], [], [], 60.0)[0]
+    assert select.select([pf._fd], [], [], 60.0)[0]
     got = {}
     for i in range(stream.n_epochs):
         ge = stream.gate_epoch(i)
@@ -59,7 +63,8 @@ def test_a_failed_worker_leaves_the_epochs_to_the_gate(log):
         if made is not None:
             got[i] = made
         if pf.served == 20:
-            pf._proc.kill()  # a crash in native code, an out-of-memory kill
+            # a crash in native code or an out-of-memory kill; a worker that stops answering
+            os.kill(pf._proc.pid, signal.SIGKILL if failure == "killed" else signal.SIGSTOP)
     pf.close()
     assert 20 <= len(got) < stream.n_epochs // 2
     for i, (p, err) in got.items():  # what it gave before it died is the model's answer
