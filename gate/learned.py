@@ -597,7 +597,7 @@ class LearnedGate:
         if (predict is None and isinstance(self.model_.estimator, OnnxEpochNet)
                 and prefetch_enabled(self._stream_features.feature_epochs.size)):
             # one ONNX call per epoch: made ahead in a worker process, on the other core
-            self._prefetch = EpochPrefetch(stream, self.model_ref_, self._stream_features.feature_index)
+            self._prefetch = EpochPrefetch(stream, self.model_ref_, self._stream_features)
 
     def decide(self, epoch: GateEpoch, window: Sequence[GateEpoch], predicted: PredictedState) -> GateDecision:
         n = len(epoch)

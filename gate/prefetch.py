@@ -160,19 +160,17 @@ class EpochPrefetch:
 
     :meth:`get` gives an epoch's ``(p, err or None)`` as ``predict_epoch`` of the model returns
     it, or None when the worker has none for it yet (starting, failed, or not a feature epoch):
-    the caller then predicts the epoch itself. ``feature_index(epoch) -> int | None`` says which
-    stream epoch a gate epoch is (None: not one of the stream's feature epochs as it holds them).
+    the caller then predicts the epoch itself. ``features``: the gate's
+    :class:`gate.features.StreamFeatures` of ``stream`` (which epochs are its feature epochs).
 
     The worker is a fresh interpreter (``python -m gate.prefetch``), not a multiprocessing child:
     those re-run the caller's ``__main__`` script when it has no ``if __name__ == "__main__"``
     guard, and a script's side effects must not happen twice.
     """
 
-    def __init__(self, stream, model_ref: str, feature_index, *, block_epochs: int = 128):
-        self._feature_index = feature_index
-        fe = np.zeros(stream.n_epochs, dtype=bool)
-        fe[stream.epoch[stream.feature_row]] = True
-        self._last = int(np.flatnonzero(fe)[-1]) if fe.any() else -1
+    def __init__(self, stream, model_ref: str, features, *, block_epochs: int = 128):
+        self._feature_index = features.feature_index
+        self._last = int(features.feature_epochs[-1]) if features.feature_epochs.size else -1
         self._results: dict[int, tuple[NDArray, NDArray | None]] = {}
         self._started = False  # the first block arrived: from now on get() waits for the worker
         #: epochs whose prediction came from the worker

@@ -51,7 +51,7 @@ def test_a_failed_worker_leaves_the_epochs_to_the_gate(log, failure, monkeypatch
     gate = make_gate("attn_lstm")
     stream = epoch_stream(log)
     gate.prepare(stream)  # the gate's own inputs, for what the worker stops giving
-    pf = EpochPrefetch(stream, "attn_lstm", gate._stream_features.feature_index, block_epochs=16)
+    pf = EpochPrefetch(stream, "attn_lstm", gate._stream_features, block_epochs=16)
     # the worker's first block (this loop is faster than its start-up)
     assert select.select([pf._fd], [], [], 60.0)[0]
     got = {}
