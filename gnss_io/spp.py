@@ -18,7 +18,9 @@ residuals) are kept: the gates and the smoother read them from :class:`SppSoluti
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -157,50 +159,73 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
     tropo_pad = np.zeros((n_ep, s_max))
     geometry_known = np.zeros(n_ep, dtype=bool)
     p_geometry = np.full((n_ep, 3), np.inf)  # receiver positions the geometry was computed at
+    dx = np.zeros((n_ep, n_x))
+    mask_rad = np.deg2rad(config.elevation_mask_deg)
+
+    def step(sl: slice, geometry_known: NDArray, stale: NDArray, any_stale: bool) -> None:
+        """One Gauss-Newton step of the epochs ``sl``: every quantity is per epoch, so a slice
+        gives the same numbers as the whole batch (the rule of :func:`_by_epoch_chunks`)."""
+        p_rx = x[sl, :3]
+        if any_stale:  # as one batch would: `use` is renewed for every epoch when any moved
+            st = stale[sl]
+            if st.any():
+                el_new, az_new, iono_new, tropo_new = _geometry_and_corrections(
+                    p_rx, p_sat[sl], cand_pad[sl], freq_pad[sl], obs.epoch_t_gps_s[sl], iono, config, st)
+                el[sl][st], az[sl][st] = el_new[st], az_new[st]
+                iono_pad[sl][st], tropo_pad[sl][st] = iono_new[st], tropo_new[st]
+                p_geometry[sl][st] = p_rx[st]
+            use[sl] = cand_pad[sl] & (~geometry_known[sl, None] | (el[sl] >= mask_rad))
+        diff = p_sat[sl] - p_rx[:, None, :]
+        rng = np.linalg.norm(diff, axis=2)
+        rng_safe = np.where(rng > 0, rng, 1.0)
+        los = diff / rng_safe[..., None]
+        pred = (rng + sagnac_m(rx_ecef_m=p_rx[:, None, :], sat_ecef_m=p_sat[sl])
+                + np.einsum("esj,ej->es", onehot[sl], x[sl, 3:]) + iono_pad[sl] + tropo_pad[sl])
+        res = np.where(use[sl], pr[sl] - pred, 0.0)
+        sigma = np.where(geometry_known[sl, None],
+                         elevation_cn0_sigma(el[sl], cn0_pad[sl], sigma_zenith=config.sigma_zenith_m,
+                                             cn0_ref_dbhz=config.cn0_ref_dbhz), config.sigma_zenith_m)
+        w = np.where(use[sl], 1.0 / sigma**2, 0.0)
+        H = np.concatenate([-los, onehot[sl]], axis=2)
+        dx[sl] = _weighted_step(H, w, res)
+
     for it in range(config.max_iterations):
         p_rx = x[:, :3]
         geometry_known = np.linalg.norm(p_rx, axis=1) > 6.0e6
         # A 1 m position change moves the troposphere by < 3 mm (height, at 10° elevation) and
         # elevation by 5e-8 rad: recompute the geometry only for epochs that moved more.
         stale = geometry_known & (np.linalg.norm(p_rx - p_geometry, axis=1) > 1.0)
-        if stale.any():
-            el_new, az_new, iono_new, tropo_new = _geometry_and_corrections(
-                p_rx, p_sat, cand_pad, freq_pad, obs.epoch_t_gps_s, iono, config, stale)
-            el[stale], az[stale] = el_new[stale], az_new[stale]
-            iono_pad[stale], tropo_pad[stale] = iono_new[stale], tropo_new[stale]
-            p_geometry[stale] = p_rx[stale]
-            use = cand_pad & (~geometry_known[:, None] | (el >= np.deg2rad(config.elevation_mask_deg)))
-        diff = p_sat - p_rx[:, None, :]
-        rng = np.linalg.norm(diff, axis=2)
-        rng_safe = np.where(rng > 0, rng, 1.0)
-        los = diff / rng_safe[..., None]
-        pred = rng + sagnac_m(rx_ecef_m=p_rx[:, None, :], sat_ecef_m=p_sat) + np.einsum("esj,ej->es", onehot, x[:, 3:]) + iono_pad + tropo_pad
-        res = np.where(use, pr - pred, 0.0)
-        sigma = np.where(geometry_known[:, None],
-                         elevation_cn0_sigma(el, cn0_pad, sigma_zenith=config.sigma_zenith_m,
-                                             cn0_ref_dbhz=config.cn0_ref_dbhz), config.sigma_zenith_m)
-        w = np.where(use, 1.0 / sigma**2, 0.0)
-        H = np.concatenate([-los, onehot], axis=2)
-        dx = _weighted_step(H, w, res)
+        any_stale = bool(stale.any())
+        _by_epoch_chunks(n_ep, lambda sl: step(sl, geometry_known, stale, any_stale))
         x = x + np.nan_to_num(dx)
         if it >= 2 and geometry_known.all() and np.all(np.linalg.norm(np.nan_to_num(dx[:, :3]), axis=1) < config.tol_m):
             break
 
     # Final residuals at the solution.
     p_rx = x[:, :3]
-    el, az, iono_pad, tropo_pad = _geometry_and_corrections(p_rx, p_sat, cand_pad, freq_pad, obs.epoch_t_gps_s, iono,
-                                                            config, np.ones(n_ep, dtype=bool))
-    use = cand_pad & (el >= np.deg2rad(config.elevation_mask_deg))
-    rng = np.linalg.norm(p_sat - p_rx[:, None, :], axis=2)
-    pred = rng + sagnac_m(rx_ecef_m=p_rx[:, None, :], sat_ecef_m=p_sat) + np.einsum("esj,ej->es", onehot, x[:, 3:]) + iono_pad + tropo_pad
-    res_pad = pr - pred
+    res_pad = np.empty((n_ep, s_max))
+    sigma_pad = np.empty((n_ep, s_max))
+    cov = np.empty((n_ep, n_x, n_x))
+
+    def final(sl: slice) -> None:  # per epoch, as step()
+        p = p_rx[sl]
+        g = _geometry_and_corrections(p, p_sat[sl], cand_pad[sl], freq_pad[sl], obs.epoch_t_gps_s[sl], iono,
+                                      config, np.ones(p.shape[0], dtype=bool))
+        el[sl], az[sl], iono_pad[sl], tropo_pad[sl] = g
+        use[sl] = cand_pad[sl] & (el[sl] >= mask_rad)
+        rng = np.linalg.norm(p_sat[sl] - p[:, None, :], axis=2)
+        pred = (rng + sagnac_m(rx_ecef_m=p[:, None, :], sat_ecef_m=p_sat[sl])
+                + np.einsum("esj,ej->es", onehot[sl], x[sl, 3:]) + iono_pad[sl] + tropo_pad[sl])
+        res_pad[sl] = pr[sl] - pred
+        sigma_pad[sl] = elevation_cn0_sigma(el[sl], cn0_pad[sl], sigma_zenith=config.sigma_zenith_m,
+                                            cn0_ref_dbhz=config.cn0_ref_dbhz)
+        H = np.concatenate([-(p_sat[sl] - p[:, None, :]) / np.where(rng > 0, rng, 1.0)[..., None], onehot[sl]], axis=2)
+        cov[sl] = _covariance(H, use[sl].astype(np.float64))  # unit weights: dilution of precision
+
+    _by_epoch_chunks(n_ep, final)
     n_used = use.sum(axis=1)
     sys_present = (onehot * use[..., None]).sum(axis=1) > 0
     n_unknown = 3 + sys_present.sum(axis=1)
-    sigma_pad = elevation_cn0_sigma(el, cn0_pad, sigma_zenith=config.sigma_zenith_m,
-                                    cn0_ref_dbhz=config.cn0_ref_dbhz)
-    H = np.concatenate([-(p_sat - p_rx[:, None, :]) / np.where(rng > 0, rng, 1.0)[..., None], onehot], axis=2)
-    cov = _covariance(H, use.astype(np.float64))  # unit weights: dilution of precision
     pdop = np.sqrt(np.trace(cov[:, :3, :3], axis1=1, axis2=2))
     solved = (n_used >= n_unknown + config.min_redundancy) & np.isfinite(pdop) & \
              (np.abs(np.linalg.norm(p_rx, axis=1) - 6.371e6) < 1.0e5)
@@ -230,12 +255,64 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
     )
 
 
+#: epochs below which a batch is not split (threads cost ~0.1 ms to hand work to)
+_CHUNK_MIN_EPOCHS = 2000
+
+
+def _by_epoch_chunks(n_ep: int, fn) -> None:
+    """``fn(slice)`` over the epochs ``0..n_ep`` in two halves on two threads (numpy releases
+    the GIL in its array loops: two single-point solutions of a 600 s 10 Hz log run side by
+    side in 1.06x the time of one). Only for work whose every number depends on its own epoch
+    alone, which gives the same bits in any split; ``fn`` writes disjoint rows."""
+    if n_ep < _CHUNK_MIN_EPOCHS or _threads() < 2:
+        fn(slice(0, n_ep))
+        return
+    half = n_ep // 2
+    futures = [_pool().submit(fn, slice(0, half)), _pool().submit(fn, slice(half, n_ep))]
+    for f in futures:
+        f.result()
+
+
+_POOL_WORKERS = min(2, os.cpu_count() or 1)
+_POOL = None
+
+
+def _threads() -> int:
+    """2, or 1 on one core and where the process is to use one thread (``OMP_NUM_THREADS=1``,
+    as ``fgo-compare``'s workers set it: the other core runs another job there)."""
+    return 1 if os.environ.get("OMP_NUM_THREADS") == "1" else _POOL_WORKERS
+
+
+def _pool():
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=_POOL_WORKERS, thread_name_prefix="spp")
+    return _POOL
+
+
 def _candidate_states(ephemerides: SatelliteSource, obs: ObservationTable, t_rx: NDArray,
                       candidate: NDArray[np.bool_]) -> SatelliteStates:
     """Transmit-time states of the candidate rows (NaN/invalid elsewhere), with each row's
     satellite clock for its own signal (group delay added back where it does not apply)."""
     idx = np.flatnonzero(candidate)
-    sub = ephemerides.transmit_states(obs.sat_id[idx], t_rx[idx], obs.pr_m[idx])
+    # rows are independent (fixed Kepler iterations, GLONASS grid per record): two halves on
+    # two threads give the same states
+    parts: list = [None, None] if idx.size >= 20 * _CHUNK_MIN_EPOCHS and _threads() > 1 else [None]
+    bounds = np.linspace(0, idx.size, len(parts) + 1).astype(np.int64)
+
+    def states(j: int) -> None:
+        r = idx[bounds[j]:bounds[j + 1]]
+        parts[j] = ephemerides.transmit_states(obs.sat_id[r], t_rx[r], obs.pr_m[r])
+
+    if len(parts) == 1:
+        states(0)
+    else:
+        for f in [_pool().submit(states, j) for j in range(len(parts))]:
+            f.result()
+    sub = parts[0] if len(parts) == 1 else SatelliteStates(
+        *(np.concatenate([getattr(q, f.name) for q in parts]) for f in dataclasses.fields(SatelliteStates)))
     no_tgd = ~applies_broadcast_group_delay(obs.sat_id[idx], obs.signal[idx])
     clk = np.where(no_tgd, sub.clk_s + sub.tgd_s, sub.clk_s)
     n = obs.n_obs

@@ -120,3 +120,28 @@ def test_simulated_open_sky_fix_and_velocity() -> None:
     # Doppler noise ~0.1 m/s per satellite averaged over ~30: centimetres per second; a wrong
     # Sagnac-rate sign would still pass (1e-2 m/s), a wrong Doppler sign or wavelength would not.
     assert np.nanmedian(np.linalg.norm(sol.v_ecef_mps - v_ref, axis=1)) < 0.05
+
+
+def test_two_threads_give_the_same_bits(monkeypatch) -> None:
+    # The solution is computed in two halves of the epochs (and of the rows for the orbits) on
+    # two threads: every number depends on its own epoch (row) alone, so the split must not
+    # change a bit. 10 Hz, four constellations (GLONASS's integrated orbits included).
+    from dataclasses import fields
+
+    import gnss_io.spp as spp
+    from gnss_io.sim.scenario import SimConfig, simulate
+
+    log = simulate(SimConfig(preset="deep_urban", duration_s=60.0, seed=3, rate_hz=10.0, systems="GECR")).log
+    eph = EphemerisTable.from_records(log.ephemerides)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)  # a one-thread process does not split
+    monkeypatch.setattr(spp, "_POOL_WORKERS", 1)
+    one = solve_spp(log.obs, eph, log.iono)
+    monkeypatch.setattr(spp, "_POOL_WORKERS", 2)
+    monkeypatch.setattr(spp, "_CHUNK_MIN_EPOCHS", 10)  # 601 epochs, ~16,000 rows: split here
+    two = solve_spp(log.obs, eph, log.iono)
+    for f in fields(one):
+        a, b = getattr(one, f.name), getattr(two, f.name)
+        if isinstance(a, np.ndarray):
+            assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), f.name
+        else:
+            assert a == b, f.name
