@@ -268,9 +268,14 @@ def _by_epoch_chunks(n_ep: int, fn) -> None:
         fn(slice(0, n_ep))
         return
     half = n_ep // 2
-    futures = [_pool().submit(fn, slice(0, half)), _pool().submit(fn, slice(half, n_ep))]
-    for f in futures:
-        f.result()
+    # the second half on the pool's one thread, the first here: one more malloc arena, not two
+    # (each thread's freed arrays stay in its own arena: with two pool threads the 3600 s log
+    # peaked ~480 MB higher)
+    other = _pool().submit(fn, slice(half, n_ep))
+    try:
+        fn(slice(0, half))
+    finally:
+        other.result()
 
 
 _POOL_WORKERS = min(2, os.cpu_count() or 1)
@@ -288,7 +293,7 @@ def _pool():
     if _POOL is None:
         from concurrent.futures import ThreadPoolExecutor
 
-        _POOL = ThreadPoolExecutor(max_workers=_POOL_WORKERS, thread_name_prefix="spp")
+        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="spp")
     return _POOL
 
 
@@ -309,10 +314,14 @@ def _candidate_states(ephemerides: SatelliteSource, obs: ObservationTable, t_rx:
     if len(parts) == 1:
         states(0)
     else:
-        for f in [_pool().submit(states, j) for j in range(len(parts))]:
-            f.result()
+        other = _pool().submit(states, 1)
+        try:
+            states(0)
+        finally:
+            other.result()
     sub = parts[0] if len(parts) == 1 else SatelliteStates(
         *(np.concatenate([getattr(q, f.name) for q in parts]) for f in dataclasses.fields(SatelliteStates)))
+    parts.clear()  # the halves: ~80 B a row, not to be held beside the whole
     no_tgd = ~applies_broadcast_group_delay(obs.sat_id[idx], obs.signal[idx])
     clk = np.where(no_tgd, sub.clk_s + sub.tgd_s, sub.clk_s)
     n = obs.n_obs
