@@ -151,7 +151,7 @@ def run_pipeline(cfg: RunConfig) -> dict:
     from fgo.run import check_log, run_fgo
     from fgo.summary import OUTPUT_FILES, run_errors_m, summarize, write_outputs
     from gate.base import make_gate
-    from gnss_io.log import read_log
+    from gnss_io.log import TOPICS, read_log
     from plumbing.products import OutputSet
 
     console = Console(stderr=True, soft_wrap=True)  # a line stays one line in a pipe or a log file
@@ -164,7 +164,10 @@ def run_pipeline(cfg: RunConfig) -> dict:
         outs.file(cfg.mcap_out, what="MCAP log with estimates (--mcap-out)")
     gate = make_gate(cfg.gate, **dict(cfg.gate_params))
     t0 = time.perf_counter()
-    log = read_log(cfg.log_path)
+    # /labels/nlos only where it is read (a gate that needs labels; --mcap-out copies the whole
+    # log): a labelled 10 Hz log decodes them in ~0.2 s of the command for nothing otherwise
+    needs_labels = gate.needs_labels or cfg.mcap_out is not None
+    log = read_log(cfg.log_path, topics=None if needs_labels else [k for k in TOPICS if k != "labels"])
     read_s = time.perf_counter() - t0
     check_log(log, gate, path=str(cfg.log_path))
 
