@@ -132,8 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-viewer", action="store_true", help="without --save: do not spawn a Rerun viewer")
     p.add_argument("--mcap-out", type=Path, metavar="FILE.mcap",
                    help="also write the log with the estimated trajectory as topic /estimate/<gate> "
-                        "(foxglove.LocationFix, WGS-84, beside /ground_truth in Foxglove's map; covariance "
-                        "type UNKNOWN: the smoother exports none yet); does not replace the default output folder")
+                        "(foxglove.LocationFix, WGS-84, beside /ground_truth in Foxglove's map; the smoother's "
+                        "rows carry their diagonal ENU covariance, DIAGONAL_KNOWN); does not replace the "
+                        "default output folder")
     add_smoother_options(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
