@@ -15,7 +15,8 @@ to a third of its speed (measured; the run got slower).
 The worker is a fresh interpreter (``python -m gate.prefetch JOB``; the job file holds the
 model's name or path and the stream's feature columns) that writes its results to its stdout
 in blocks of ``block_epochs``; it runs at most a block or two ahead of what the run has read
-(the pipe's buffer holds it back), so memory does not grow with the drive. Until its first block arrives (process start and model load, ~1 s) and if it fails,
+(the pipe's buffer holds it back), so memory does not grow with the drive. Until its first
+block arrives (process start and model load, ~1 s), and if it fails or stalls,
 :meth:`EpochPrefetch.get` returns None and the gate computes the epoch itself, as without it.
 Turned off by ``FGO_GATE_PREFETCH=0`` (``fgo-compare``'s workers: there the other core runs
 another job).
@@ -43,8 +44,6 @@ from plumbing.pool import PREFETCH_ENV  # "0" in fgo-compare's workers
 __all__ = ["PREFETCH_ENV", "MIN_EPOCHS", "EpochPrefetch", "prefetch_enabled"]
 
 logger = logging.getLogger(__name__)
-
-
 
 #: fewer feature epochs than this are predicted in the run itself: the worker's start (a
 #: Python process, ONNX Runtime, the model: ~1 s of CPU) costs more than 0.5 ms an epoch saves
