@@ -164,7 +164,7 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
 
     def step(sl: slice, geometry_known: NDArray, stale: NDArray, any_stale: bool) -> None:
         """One Gauss-Newton step of the epochs ``sl``: every quantity is per epoch, so a slice
-        gives the same numbers as the whole batch (the rule of :func:`_by_epoch_chunks`)."""
+        gives the same numbers as the whole batch (the rule of :func:`_in_halves`)."""
         p_rx = x[sl, :3]
         if any_stale:  # as one batch would: `use` is renewed for every epoch when any moved
             st = stale[sl]
@@ -175,12 +175,7 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
                 iono_pad[sl][st], tropo_pad[sl][st] = iono_new[st], tropo_new[st]
                 p_geometry[sl][st] = p_rx[st]
             use[sl] = cand_pad[sl] & (~geometry_known[sl, None] | (el[sl] >= mask_rad))
-        diff = p_sat[sl] - p_rx[:, None, :]
-        rng = np.linalg.norm(diff, axis=2)
-        rng_safe = np.where(rng > 0, rng, 1.0)
-        los = diff / rng_safe[..., None]
-        pred = (rng + sagnac_m(rx_ecef_m=p_rx[:, None, :], sat_ecef_m=p_sat[sl])
-                + np.einsum("esj,ej->es", onehot[sl], x[sl, 3:]) + iono_pad[sl] + tropo_pad[sl])
+        los, pred = _range_model(p_rx, p_sat[sl], onehot[sl], x[sl, 3:], iono_pad[sl], tropo_pad[sl])
         res = np.where(use[sl], pr[sl] - pred, 0.0)
         sigma = np.where(geometry_known[sl, None],
                          elevation_cn0_sigma(el[sl], cn0_pad[sl], sigma_zenith=config.sigma_zenith_m,
@@ -196,7 +191,7 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
         # elevation by 5e-8 rad: recompute the geometry only for epochs that moved more.
         stale = geometry_known & (np.linalg.norm(p_rx - p_geometry, axis=1) > 1.0)
         any_stale = bool(stale.any())
-        _by_epoch_chunks(n_ep, lambda sl: step(sl, geometry_known, stale, any_stale))
+        _in_halves(n_ep, lambda sl: step(sl, geometry_known, stale, any_stale), _CHUNK_MIN_EPOCHS)
         x = x + np.nan_to_num(dx)
         if it >= 2 and geometry_known.all() and np.all(np.linalg.norm(np.nan_to_num(dx[:, :3]), axis=1) < config.tol_m):
             break
@@ -213,16 +208,14 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
                                       config, np.ones(p.shape[0], dtype=bool))
         el[sl], az[sl], iono_pad[sl], tropo_pad[sl] = g
         use[sl] = cand_pad[sl] & (el[sl] >= mask_rad)
-        rng = np.linalg.norm(p_sat[sl] - p[:, None, :], axis=2)
-        pred = (rng + sagnac_m(rx_ecef_m=p[:, None, :], sat_ecef_m=p_sat[sl])
-                + np.einsum("esj,ej->es", onehot[sl], x[sl, 3:]) + iono_pad[sl] + tropo_pad[sl])
+        los, pred = _range_model(p, p_sat[sl], onehot[sl], x[sl, 3:], iono_pad[sl], tropo_pad[sl])
         res_pad[sl] = pr[sl] - pred
         sigma_pad[sl] = elevation_cn0_sigma(el[sl], cn0_pad[sl], sigma_zenith=config.sigma_zenith_m,
                                             cn0_ref_dbhz=config.cn0_ref_dbhz)
-        H = np.concatenate([-(p_sat[sl] - p[:, None, :]) / np.where(rng > 0, rng, 1.0)[..., None], onehot[sl]], axis=2)
+        H = np.concatenate([-los, onehot[sl]], axis=2)
         cov[sl] = _covariance(H, use[sl].astype(np.float64))  # unit weights: dilution of precision
 
-    _by_epoch_chunks(n_ep, final)
+    _in_halves(n_ep, final, _CHUNK_MIN_EPOCHS)
     n_used = use.sum(axis=1)
     sys_present = (onehot * use[..., None]).sum(axis=1) > 0
     n_unknown = 3 + sys_present.sum(axis=1)
@@ -257,35 +250,49 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
 
 #: epochs below which a batch is not split (threads cost ~0.1 ms to hand work to)
 _CHUNK_MIN_EPOCHS = 2000
+#: observation rows below which the satellite states are not split
+_CHUNK_MIN_ROWS = 20 * _CHUNK_MIN_EPOCHS
 
 
-def _by_epoch_chunks(n_ep: int, fn) -> None:
-    """``fn(slice)`` over the epochs ``0..n_ep`` in two halves on two threads (numpy releases
-    the GIL in its array loops: two single-point solutions of a 600 s 10 Hz log run side by
-    side in 1.06x the time of one). Only for work whose every number depends on its own epoch
-    alone, which gives the same bits in any split; ``fn`` writes disjoint rows."""
-    if n_ep < _CHUNK_MIN_EPOCHS or _threads() < 2:
-        fn(slice(0, n_ep))
-        return
-    half = n_ep // 2
+def _range_model(p_rx: NDArray, p_sat: NDArray, onehot: NDArray, clk_m: NDArray, iono_m: NDArray,
+                 tropo_m: NDArray) -> tuple[NDArray, NDArray]:
+    """Unit lines of sight receiver -> satellite (E, S, 3) and predicted pseudoranges (E, S), m,
+    of receivers ``p_rx`` (E, 3) with clocks ``clk_m`` (E, n_sys) (ECEF, padded layout)."""
+    diff = p_sat - p_rx[:, None, :]
+    rng = np.linalg.norm(diff, axis=2)
+    los = diff / np.where(rng > 0, rng, 1.0)[..., None]
+    pred = (rng + sagnac_m(rx_ecef_m=p_rx[:, None, :], sat_ecef_m=p_sat)
+            + np.einsum("esj,ej->es", onehot, clk_m) + iono_m + tropo_m)
+    return los, pred
+
+
+def _in_halves(n: int, fn, min_n: int) -> list:
+    """``[fn(slice)]`` over ``0..n``, in two halves on two threads from ``min_n`` on (numpy
+    releases the GIL in its array loops: two single-point solutions of a 600 s 10 Hz log run
+    side by side in 1.06x the time of one); the halves' results in order. Only for work whose
+    every number depends on its own row (epoch) alone, which gives the same bits in any split;
+    ``fn`` writes disjoint rows."""
+    if n < min_n or _threads() < 2:
+        return [fn(slice(0, n))]
+    half = n // 2
     # the second half on the pool's one thread, the first here: one more malloc arena, not two
     # (each thread's freed arrays stay in its own arena: with two pool threads the 3600 s log
     # peaked ~480 MB higher)
-    other = _pool().submit(fn, slice(half, n_ep))
+    other = _pool().submit(fn, slice(half, n))
     try:
-        fn(slice(0, half))
+        first = fn(slice(0, half))
     finally:
-        other.result()
+        second = other.result()
+    return [first, second]
 
 
-_POOL_WORKERS = min(2, os.cpu_count() or 1)
 _POOL = None
 
 
 def _threads() -> int:
     """2, or 1 on one core and where the process is to use one thread (``OMP_NUM_THREADS=1``,
     as ``fgo-compare``'s workers set it: the other core runs another job there)."""
-    return 1 if os.environ.get("OMP_NUM_THREADS") == "1" else _POOL_WORKERS
+    return 1 if os.environ.get("OMP_NUM_THREADS") == "1" else min(2, os.cpu_count() or 1)
 
 
 def _pool():
@@ -304,24 +311,11 @@ def _candidate_states(ephemerides: SatelliteSource, obs: ObservationTable, t_rx:
     idx = np.flatnonzero(candidate)
     # rows are independent (fixed Kepler iterations, GLONASS grid per record): two halves on
     # two threads give the same states
-    parts: list = [None, None] if idx.size >= 20 * _CHUNK_MIN_EPOCHS and _threads() > 1 else [None]
-    bounds = np.linspace(0, idx.size, len(parts) + 1).astype(np.int64)
-
-    def states(j: int) -> None:
-        r = idx[bounds[j]:bounds[j + 1]]
-        parts[j] = ephemerides.transmit_states(obs.sat_id[r], t_rx[r], obs.pr_m[r])
-
-    if len(parts) == 1:
-        states(0)
-    else:
-        other = _pool().submit(states, 1)
-        try:
-            states(0)
-        finally:
-            other.result()
+    parts = _in_halves(idx.size, lambda sl: ephemerides.transmit_states(obs.sat_id[idx[sl]], t_rx[idx[sl]],
+                                                                         obs.pr_m[idx[sl]]), _CHUNK_MIN_ROWS)
     sub = parts[0] if len(parts) == 1 else SatelliteStates(
         *(np.concatenate([getattr(q, f.name) for q in parts]) for f in dataclasses.fields(SatelliteStates)))
-    parts.clear()  # the halves: ~80 B a row, not to be held beside the whole
+    del parts  # the halves: ~80 B a row, not to be held beside the whole
     no_tgd = ~applies_broadcast_group_delay(obs.sat_id[idx], obs.signal[idx])
     clk = np.where(no_tgd, sub.clk_s + sub.tgd_s, sub.clk_s)
     n = obs.n_obs

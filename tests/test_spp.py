@@ -133,11 +133,11 @@ def test_two_threads_give_the_same_bits(monkeypatch) -> None:
 
     log = simulate(SimConfig(preset="deep_urban", duration_s=60.0, seed=3, rate_hz=10.0, systems="GECR")).log
     eph = EphemerisTable.from_records(log.ephemerides)
-    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)  # a one-thread process does not split
-    monkeypatch.setattr(spp, "_POOL_WORKERS", 1)
+    monkeypatch.setattr(spp, "_threads", lambda: 1)
     one = solve_spp(log.obs, eph, log.iono)
-    monkeypatch.setattr(spp, "_POOL_WORKERS", 2)
+    monkeypatch.setattr(spp, "_threads", lambda: 2)
     monkeypatch.setattr(spp, "_CHUNK_MIN_EPOCHS", 10)  # 601 epochs, ~16,000 rows: split here
+    monkeypatch.setattr(spp, "_CHUNK_MIN_ROWS", 100)
     two = solve_spp(log.obs, eph, log.iono)
     for f in fields(one):
         a, b = getattr(one, f.name), getattr(two, f.name)
