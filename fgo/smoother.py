@@ -524,10 +524,6 @@ class FgoEstimator:
         """
         t = pred.t_gps_s
         self._checked_t = t
-        # the common case, no jump at an epoch with a fix, in Python floats (~15 us less per epoch)
-        quick = [a / C - b for a, b in zip(np.asarray(spp_clk_m, dtype=np.float64).tolist(), pred.clk_s.tolist())]
-        if quick and all(math.isfinite(x) for x in quick) and max(map(abs, quick)) <= self.config.clock.jump_threshold_s:
-            return pred
         with np.errstate(invalid="ignore"):
             offset = np.asarray(spp_clk_m, dtype=np.float64) / C - pred.clk_s
         clock_system = np.asarray(clock_system)
