@@ -40,7 +40,8 @@ from gnss_io.corrections import geometric_range_m
 from gnss_io.types import SPEED_OF_LIGHT_MPS
 
 __all__ = ["KeyAnchor", "CarriedRows", "CarryBucket", "MergedPseudoranges", "MergedDopplers", "carry_state",
-           "carried_lever_m", "carried_rows", "AUTO_KEY_INTERVAL_S", "SETTLE_S", "resolve_key_interval"]
+           "carried_lever_m", "carried_rows", "AUTO_KEY_INTERVAL_S", "SETTLE_S", "declares_lever_arm",
+           "resolve_key_interval"]
 
 FloatArray = NDArray[np.float64]
 
@@ -53,6 +54,12 @@ AUTO_KEY_INTERVAL_S = 0.5
 SETTLE_S = 5.0
 
 
+def declares_lever_arm(lever_body_m) -> bool:
+    """Whether a log's antenna lever arm (3,) body frame, m, or None is declared: zero or None
+    is how a log says it does not know it (the antenna then sits at the IMU)."""
+    return lever_body_m is not None and bool(np.any(np.asarray(lever_body_m, dtype=np.float64) != 0.0))
+
+
 def resolve_key_interval(key_interval_s: float | None, has_imu: bool, lever_body_m) -> float:
     """The key interval an estimator uses, s: ``key_interval_s`` as given, or for ``None``
     ("auto") :data:`AUTO_KEY_INTERVAL_S` when there is an IMU and a non-zero lever arm, else 0
@@ -61,8 +68,7 @@ def resolve_key_interval(key_interval_s: float | None, has_imu: bool, lever_body
     walk, docs/fgo.md)."""
     if key_interval_s is not None:
         return float(key_interval_s)
-    declared = lever_body_m is not None and bool(np.any(np.asarray(lever_body_m, dtype=np.float64) != 0.0))
-    return AUTO_KEY_INTERVAL_S if (has_imu and declared) else 0.0
+    return AUTO_KEY_INTERVAL_S if (has_imu and declares_lever_arm(lever_body_m)) else 0.0
 
 
 @dataclass(frozen=True)

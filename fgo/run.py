@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from epochs.stream import EpochStream, StreamConfig, epoch_stream
+from fgo.carry import declares_lever_arm
 from fgo.noise import Weighting
 from fgo.config import FgoConfig, SolverKind
 from fgo.engines import EpochState
@@ -206,7 +207,7 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     systems = sol.systems
     lever = np.asarray(log.info.mounting.lever_body_m) if log.info.mounting is not None else np.zeros(3)
     est = FgoEstimator(config, systems, imu=log.imu, odometry=log.odometry, lever_body_m=lever)
-    if est.key_interval_s > 0 and est.imu is not None and not np.any(np.asarray(lever, dtype=np.float64)):
+    if est.key_interval_s > 0 and est.imu is not None and not declares_lever_arm(lever):
         # carried epochs take the IMU's motion as exact, antenna offset included; only when asked
         # for: "auto" carries nothing without a lever arm (docs/fgo.md, "Key states")
         logger.warning("%s: key states (--key-interval) with no lever arm declared: they assume the antenna "
