@@ -561,8 +561,8 @@ class LearnedGate:
         if not float(deweight) >= 0.0:
             raise FgoError(f"{self.kind}: deweight must be >= 0, got {deweight}")
         self.model_ = load_model(self.kind if model is None else model, inference_only=True)
-        #: what load_model read: a shipped model's name, or the file's absolute path (the prefetch worker reads it too)
-        self.model_ref_ = self.kind if model is None else (str(Path(model).resolve()) if Path(model).is_file() else str(model))
+        #: the model file load_model read (the prefetch worker reads the same one)
+        self.model_ref_ = str(resolve_model_path(self.kind if model is None else model).resolve())
         if self.model_.kind != self.kind:
             raise FgoError(f"{model}: holds a model of kind {self.model_.kind!r}, not {self.kind!r} "
                            f"(use --gate {self.model_.kind})")
