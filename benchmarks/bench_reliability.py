@@ -25,6 +25,8 @@ from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
+# tests/test_reliability.py imports its conftest as pytest does (tests/ on the path)
+sys.path.insert(1, str(REPO_ROOT / "tests"))
 
 VERDICTS = ("clean", "traceback", "internal", "accepted", "warned", "partial", "messy", "words")
 
