@@ -158,10 +158,17 @@ class CarryBucket:
                ) -> tuple[MergedPseudoranges, MergedDopplers]:
         """The bucket's factor rows: each signal's rows merged (module docstring), in the order
         of the signals' first rows. The key state's own epoch alone gives its rows as they are."""
-        if len(self.epochs) == 1 and self.epochs[0].is_anchor:
-            return _single(self.epochs[0])
-        return (_merge_pseudoranges(self.epochs),
-                _merge_dopplers(self.epochs, self.anchor.state, np.asarray(R_ecef_nav), np.asarray(lever_body_m)))
+        epochs = self.epochs
+        if len(epochs) == 1 and epochs[0].is_anchor:
+            return _single(epochs[0])
+        pr_groups = _groups(np.concatenate([e.pr_key for e in epochs]))
+        # Every row with its Doppler (the common case) names the same signals in the same order:
+        # grouped once
+        same = all(e.d_key is e.pr_key for e in epochs)
+        d_groups = pr_groups if same else _groups(np.concatenate([e.d_key for e in epochs]))
+        return (_merge_pseudoranges(epochs, pr_groups),
+                _merge_dopplers(epochs, d_groups, self.anchor.state, np.asarray(R_ecef_nav),
+                                np.asarray(lever_body_m)))
 
 
 def _single(e: CarriedRows) -> tuple[MergedPseudoranges, MergedDopplers]:
@@ -179,11 +186,21 @@ def _groups(keys: NDArray[np.str_]) -> tuple[NDArray[np.int64], NDArray[np.int64
         width = keys.dtype.itemsize // 4
         codes[:, :width] = np.ascontiguousarray(keys).view(np.int32).reshape(-1, width)
         keys = (codes[:, 0] << 42) | (codes[:, 1] << 21) | codes[:, 2]
-    _u, first, inv = np.unique(keys, return_index=True, return_inverse=True)
-    order = np.argsort(first, kind="stable")
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
-    return rank[inv], first[order], order.size
+    n = keys.shape[0]
+    # np.unique's steps without its argument handling (~25 us of a ~40 us call on ~130 rows):
+    # a stable sort keeps each group's first row first
+    order = np.argsort(keys, kind="stable")
+    ks = keys[order]
+    starts = np.empty(n, dtype=bool)
+    starts[:1] = True
+    np.not_equal(ks[1:], ks[:-1], out=starts[1:])
+    first_sorted = order[starts]                   # first row of each group, groups by key
+    by_first = np.argsort(first_sorted)            # groups by first row (the rows are distinct)
+    rank = np.empty_like(by_first)
+    rank[by_first] = np.arange(by_first.shape[0])
+    g = np.empty(n, dtype=np.int64)
+    g[order] = rank[np.cumsum(starts) - 1]
+    return g, first_sorted[by_first], by_first.shape[0]
 
 
 @dataclass(frozen=True)
@@ -195,8 +212,8 @@ class _Means:
     first: NDArray[np.int64]
 
     @classmethod
-    def of(cls, keys: NDArray[np.str_], sigma: FloatArray) -> "_Means":
-        g, first, n = _groups(keys)
+    def of(cls, groups: tuple[NDArray[np.int64], NDArray[np.int64], int], sigma: FloatArray) -> "_Means":
+        g, first, n = groups
         w = 1.0 / sigma**2
         W = np.bincount(g, weights=w, minlength=n)
         M = np.zeros((n, g.shape[0]))
@@ -204,13 +221,12 @@ class _Means:
         return cls(M, W, first)
 
 
-def _merge_pseudoranges(epochs: list[CarriedRows]) -> MergedPseudoranges:
+def _merge_pseudoranges(epochs: list[CarriedRows], groups) -> MergedPseudoranges:
     counts = [e.pr_m.shape[0] for e in epochs]
-    keys = np.concatenate([e.pr_key for e in epochs])
-    if keys.size == 0:
+    if groups[0].shape[0] == 0:
         e = epochs[0]
         return MergedPseudoranges(e.pr_clock_system[:0], np.zeros(0), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
-    mean = _Means.of(keys, np.concatenate([e.pr_sigma_m for e in epochs]))
+    mean = _Means.of(groups, np.concatenate([e.pr_sigma_m for e in epochs]))
     sat = np.concatenate([e.pr_sat_p_ecef_m for e in epochs])
     ant = np.repeat(np.array([e.pr_antenna_ecef_m for e in epochs]), counts, axis=0)
     lever = np.repeat(np.array([e.lever_body_m for e in epochs]), counts, axis=0)
@@ -230,14 +246,13 @@ def _range_rate_mps(ant: FloatArray, ant_v: FloatArray, sat: FloatArray, sat_v: 
     return np.sum(los * (sat_v - ant_v), axis=1) / np.sqrt(np.sum(los * los, axis=1))
 
 
-def _merge_dopplers(epochs: list[CarriedRows], anchor: EpochState, R_ecef_nav: FloatArray,
+def _merge_dopplers(epochs: list[CarriedRows], groups, anchor: EpochState, R_ecef_nav: FloatArray,
                     lever_body_m: FloatArray) -> MergedDopplers:
     counts = [e.doppler_hz.shape[0] for e in epochs]
-    keys = np.concatenate([e.d_key for e in epochs])
-    if keys.size == 0:
+    if groups[0].shape[0] == 0:
         z = np.zeros(0)
         return MergedDopplers(z, z, np.zeros((0, 3)), np.zeros((0, 3)), z, z, np.zeros((0, 3)), np.zeros((0, 3)))
-    mean = _Means.of(keys, np.concatenate([e.d_sigma_mps for e in epochs]))
+    mean = _Means.of(groups, np.concatenate([e.d_sigma_mps for e in epochs]))
     lam = np.concatenate([e.wavelength_m for e in epochs])
     dop = np.concatenate([e.doppler_hz for e in epochs])
     sat = np.concatenate([e.d_sat_p_ecef_m for e in epochs])
@@ -255,10 +270,22 @@ def _merge_dopplers(epochs: list[CarriedRows], anchor: EpochState, R_ecef_nav: F
     # The merged factor's antenna velocity at the key state's linearisation value A: its
     # velocity plus the lever's rotation at the mean body rate (navigation frame -> ECEF).
     R_a = anchor.pose.rotation().matrix()
-    ant_v_bar = (np.asarray(anchor.v_nav_mps)[None, :] + np.cross(omega_bar, lever_body_m) @ R_a.T) @ R_ecef_nav.T
+    ant_v_bar = (np.asarray(anchor.v_nav_mps)[None, :] + _cross_rows(omega_bar, lever_body_m) @ R_a.T) @ R_ecef_nav.T
     lam_g = lam[mean.first]
     dop_bar = dop_rr - _range_rate_mps(ant_bar, ant_v_bar, sat_bar, sat_v_bar) / lam_g
     return MergedDopplers(dop_bar, lam_g, sat_bar, sat_v_bar, drift_bar, 1.0 / np.sqrt(mean.W), ant_bar, omega_bar)
+
+
+def _cross_rows(a: FloatArray, b: FloatArray) -> FloatArray:
+    """a × b for rows a (n, 3) and one vector b (3,): np.cross's products and differences,
+    without its ~60 us of axis handling."""
+    b0, b1, b2 = b.tolist()
+    out = np.empty_like(a)
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    np.subtract(a1 * b2, a2 * b1, out=out[:, 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[:, 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[:, 2])
+    return out
 
 
 def carry_state(key_estimate: EpochState, anchor: EpochState, pred: EpochState,
@@ -282,14 +309,15 @@ def carry_state(key_estimate: EpochState, anchor: EpochState, pred: EpochState,
         v_out = v + (v_k - v_a)
     else:
         g = np.asarray(gravity_nav_mps2, dtype=np.float64)
+        half_g_dt2, g_dt = 0.5 * g * dt * dt, g * dt
         R_a, R_k = anchor.pose.rotation(), key_estimate.pose.rotation()
         Ra_T = R_a.matrix().T
-        dp = Ra_T @ (pred.pose.translation() - anchor.pose.translation() - v_a * dt - 0.5 * g * dt * dt)
-        dvel = Ra_T @ (v - v_a - g * dt)
+        dp = Ra_T @ (pred.pose.translation() - anchor.pose.translation() - v_a * dt - half_g_dt2)
+        dvel = Ra_T @ (v - v_a - g_dt)
         Rk = R_k.matrix()
-        p = key_estimate.pose.translation() + v_k * dt + 0.5 * g * dt * dt + Rk @ dp
+        p = key_estimate.pose.translation() + v_k * dt + half_g_dt2 + Rk @ dp
         pose = gtsam.Pose3(R_k.compose(R_a.between(pred.pose.rotation())), p)
-        v_out = v_k + g * dt + Rk @ dvel
+        v_out = v_k + g_dt + Rk @ dvel
     return EpochState(t_gps_s=pred.t_gps_s, pose=pose, v_nav_mps=v_out, bias=key_estimate.bias,
                       clk_s=key_estimate.clk_s + (pred.clk_s - anchor.clk_s), drift_sps=key_estimate.drift_sps)
 
@@ -333,7 +361,9 @@ def carried_rows(anchor: EpochState, pred: EpochState, obs, *, clock_index: NDAr
         v_ant = R_ecef_nav @ (np.asarray(pred.v_nav_mps) + R @ _cross3(omega_body_radps, lever_body_m))
     return CarriedRows(
         pr_key=obs.sat_id, pr_clock_system=obs.clock_system, pr_m=pr, pr_sigma_m=obs.pr_sigma_m,
-        pr_sat_p_ecef_m=sat_pr, pr_antenna_ecef_m=ant_pr, d_key=obs.doppler_sat_id[:q], doppler_hz=obs.doppler_hz[:q],
+        pr_sat_p_ecef_m=sat_pr, pr_antenna_ecef_m=ant_pr,
+        # the array itself when whole: CarryBucket.merged then sees the pseudoranges' signals
+        d_key=obs.doppler_sat_id if q == obs.doppler_sat_id.shape[0] else obs.doppler_sat_id[:q], doppler_hz=obs.doppler_hz[:q],
         wavelength_m=obs.wavelength_m[:q], d_sat_p_ecef_m=obs.doppler_sat_p_ecef_m[:q],
         d_sat_v_ecef_mps=obs.sat_v_ecef_mps[:q], d_sat_clk_drift_sps=obs.sat_clk_drift_sps[:q],
         d_sigma_mps=obs.doppler_sigma_mps[:q], lever_body_m=lever, antenna_ecef_m=np.asarray(antenna_ecef_m),

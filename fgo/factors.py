@@ -236,6 +236,9 @@ class ImuGrid:
     _acc_rows: list = field(default_factory=list, repr=False, compare=False)
     _gyr_rows: list = field(default_factory=list, repr=False, compare=False)
     _dt_list: list = field(default_factory=list, repr=False, compare=False)
+    # epoch time -> (its index in cuts_s, its index in t_epochs_s): the times integrate() and
+    # at() are asked for are epoch times, found without a search
+    _epoch_index: dict = field(default_factory=dict, repr=False, compare=False)
 
     @staticmethod
     def build(t_imu_s: NDArray, fw_imu: NDArray, t_epochs_s: NDArray) -> "ImuGrid":
@@ -244,17 +247,24 @@ class ImuGrid:
         t_ep = np.asarray(t_epochs_s, dtype=np.float64)
         fw_mid = interp_rows(t_imu_s, fw_imu, mid)
         dt = np.diff(cuts)
+        index = dict(zip(t_ep.tolist(), zip(np.searchsorted(cuts, t_ep).tolist(), range(t_ep.shape[0]))))
         return ImuGrid(cuts, fw_mid, dt, t_imu_s, fw_imu, t_ep, interp_rows(t_imu_s, fw_imu, t_ep),
                        list(np.ascontiguousarray(fw_mid[:, :3])), list(np.ascontiguousarray(fw_mid[:, 3:])),
-                       dt.tolist())
+                       dt.tolist(), index)
+
+    def _cut(self, t_s: float) -> int | None:
+        """Index of ``t_s`` in ``cuts_s``, None if it is not a cut point."""
+        hit = self._epoch_index.get(t_s)
+        if hit is not None:
+            return hit[0]
+        i = int(np.searchsorted(self.cuts_s, t_s))
+        return i if i < self.cuts_s.shape[0] and self.cuts_s[i] == t_s else None
 
     def integrate(self, pim: gtsam.PreintegratedCombinedMeasurements, t0_s: float, t1_s: float) -> bool:
         """Integrate [t0, t1] into ``pim`` if both are cut points; False (nothing done) otherwise."""
-        i0, i1 = np.searchsorted(self.cuts_s, [t0_s, t1_s])
-        n = self.cuts_s.shape[0]
-        if i0 >= n or i1 >= n or self.cuts_s[i0] != t0_s or self.cuts_s[i1] != t1_s:
+        i0, i1 = self._cut(t0_s), self._cut(t1_s)
+        if i0 is None or i1 is None:
             return False
-        i0, i1 = int(i0), int(i1)
         if self._dt_list:
             integrate = pim.integrateMeasurement
             for acc, gyr, dt in zip(self._acc_rows[i0:i1], self._gyr_rows[i0:i1], self._dt_list[i0:i1]):
@@ -266,6 +276,9 @@ class ImuGrid:
 
     def at(self, t_s: float) -> NDArray[np.float64]:
         """Measurement (6,) linearly interpolated at ``t_s`` (precomputed at the epoch times)."""
+        hit = self._epoch_index.get(t_s)
+        if hit is not None:
+            return self.fw_epochs[hit[1]]
         i = int(np.searchsorted(self.t_epochs_s, t_s))
         if i < self.t_epochs_s.shape[0] and self.t_epochs_s[i] == t_s:
             return self.fw_epochs[i]

@@ -6,8 +6,10 @@ wheel odometry, a relative-pose factor), the clock model, and the kept pseudoran
 Dopplers (:class:`EpochObservations`). See docs/fgo.md for the states and models.
 
 The smoother is updated every ``update_every_s`` (default 1 s) with the epochs collected
-since the last update; in between, epochs are predicted by the motion model (that is what
-the gate sees, and the initial value of their states). Each epoch's estimate is recorded
+since the last update (with key states, :mod:`fgo.carry`, at the last epoch carried onto
+a key state: see :meth:`FgoEstimator._update_ends_bucket`); in between, epochs are predicted
+by the motion model (that is what the gate sees, and the initial value of their states). Each
+epoch's estimate is recorded
 twice: ``online`` (what was known at its own time: its update, or its prediction inside an
 update batch) and ``smoothed`` (just before it leaves the window, having seen ``lag_s`` seconds
 of the future). With ``SolverKind.BATCH`` every factor is also kept and the whole graph is
@@ -198,6 +200,7 @@ class FgoEstimator:
         self._system_sorter = np.argsort(self._system_order)
         self._antenna_cache: tuple[EpochState | None, NDArray | None] = (None, None)
         self._last_update_t = -math.inf
+        self._next_t: dict[float, float] = {}  # epoch time -> the next epoch's (prepare())
         self.online: dict[int, EpochState] = {}
         self.smoothed: dict[int, EpochState] = {}
         #: smoother epoch k -> marginal covariance (6, 6) of a pose (Pose3 tangent: rotation rad,
@@ -220,9 +223,15 @@ class FgoEstimator:
         self._all_segments: list[_Segment] = []
 
     def prepare(self, epoch_times_s: NDArray) -> None:
-        """Precompute the IMU pieces between the given epoch times (optional; a speed-up)."""
+        """Precompute the IMU pieces between the given epoch times, and which epoch follows which
+        (optional: a speed-up, and with key states the update moves to a key state's last epoch,
+        see :meth:`_update_ends_bucket`)."""
+        t = np.asarray(epoch_times_s, dtype=np.float64)
         if self.imu is not None:
-            self._imu_grid = ImuGrid.build(self.imu.t_gps_s, self._imu_fw, np.asarray(epoch_times_s, dtype=np.float64))
+            self._imu_grid = ImuGrid.build(self.imu.t_gps_s, self._imu_fw, t)
+        if self.imu is not None and self.key_interval_s > 0:
+            u = np.unique(t[np.isfinite(t)])
+            self._next_t = dict(zip(u[:-1].tolist(), u[1:].tolist()))
 
     def _preintegrate(self, bias: gtsam.imuBias.ConstantBias, t0: float, t1: float):
         pim = gtsam.PreintegratedCombinedMeasurements(self._imu_params, bias)
@@ -524,10 +533,10 @@ class FgoEstimator:
         """
         t = pred.t_gps_s
         self._checked_t = t
-        with np.errstate(invalid="ignore"):
-            offset = np.asarray(spp_clk_m, dtype=np.float64) / C - pred.clk_s
+        offset = np.asarray(spp_clk_m, dtype=np.float64) / C - pred.clk_s  # NaN without a fix (no warning)
+        known = np.isfinite(offset)
         clock_system = np.asarray(clock_system)
-        if clock_system.size and not np.all(np.isfinite(offset)):
+        if clock_system.size and not known.all():
             p_ant = self.antenna_ecef(pred)[0]
             clk_of_row = np.zeros(clock_system.shape[0])
             for j, s in enumerate(self.systems):
@@ -538,12 +547,15 @@ class FgoEstimator:
                 sel = (clock_system == s) & np.isfinite(res_s)
                 if not np.isfinite(offset[j]) and sel.any():
                     offset[j] = float(np.median(res_s[sel]))
-        known = np.isfinite(offset)
-        if not known.any() or float(np.max(np.abs(offset[known]))) <= self.config.clock.jump_threshold_s:
+            known = np.isfinite(offset)
+        if not known.any():
+            return pred
+        worst = float(np.abs(offset).max()) if known.all() else float(np.max(np.abs(offset[known])))
+        if worst <= self.config.clock.jump_threshold_s:
             return pred
         if spp_p_ecef_m is not None and np.all(np.isfinite(spp_p_ecef_m)):
             moved_m = float(np.linalg.norm(np.asarray(spp_p_ecef_m) - self.antenna_ecef(pred)[0]))
-            if moved_m > 0.1 * C * float(np.max(np.abs(offset[known]))):
+            if moved_m > 0.1 * C * worst:
                 return pred
         offset = np.where(known, offset, float(np.median(offset[known])))
         self.clock_jumps += 1
@@ -639,6 +651,11 @@ class FgoEstimator:
             self._carried_of.setdefault(key_k, []).append((k, anchor.state, pred))
             self.online[k] = pred
             self._last = pred
+            if self._update_ends_bucket(t, t_key):
+                est = self._flush()
+                # this epoch's online estimate: carried from the update's estimate of its key state
+                self.online[k] = carry_state(est, anchor.state, pred, self._imu_params.n_gravity)
+                return self.online[k]
             return pred
         # The motion since the key state: from its time, reusing the prediction's
         # preintegration when the previous epoch was the key state itself.
@@ -698,6 +715,16 @@ class FgoEstimator:
             return self._flush()
         self._last = pred
         return pred
+
+    def _update_ends_bucket(self, t: float, t_key: float) -> bool:
+        """Update now, at the carried epoch ``t``, when the next epoch (prepare()) will be a new key
+        state that the update would be due at. The key state ``t_key``'s rows then go in as one
+        merged factor per signal; an update at the next key state itself would hold its own
+        epoch's rows alone and add the carried epochs after it as a second factor per signal
+        (1.5 factors per signal and key state instead of 1; docs/fgo.md, "Key states")."""
+        t_next = self._next_t.get(t)
+        return (t_next is not None and t_next - t_key >= self.key_interval_s - 1e-6
+                and t_next - self._last_update_t >= self.config.smoother.update_every_s - 1e-9)
 
     def _carry(self, pred: EpochState, obs: EpochObservations) -> None:
         """The epoch's GNSS rows into the current key state's bucket (fgo.carry): as they are

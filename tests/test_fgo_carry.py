@@ -189,3 +189,32 @@ def test_carried_state_is_the_imu_integration_from_the_key_estimate():
     np.testing.assert_allclose(got.pose.translation(), want.pose().translation(), atol=1e-9)
     np.testing.assert_allclose(got.v_nav_mps, want.velocity(), atol=1e-9)
     np.testing.assert_allclose(got.pose.rotation().matrix(), want.pose().rotation().matrix(), atol=1e-12)
+
+
+def test_updates_end_at_a_key_states_last_epoch(monkeypatch):
+    # With key states the smoother updates at the carried epoch before the key state that the
+    # update would be due at, so each key state's rows go in once, one factor per signal: an
+    # update at the key state itself would add its own epoch's rows, then the carried epochs'
+    # as a second factor per signal (FgoEstimator._update_ends_bucket).
+    from collections import Counter
+
+    import fgo.smoother
+    from fgo.config import FgoConfig, SmootherConfig
+    from fgo.run import run_fgo
+    from gate.base import make_gate
+    from gnss_io.sim.scenario import SimConfig, simulate
+
+    log = simulate(SimConfig(preset="urban", duration_s=20.0, seed=3, rate_hz=10.0)).log
+    emits: Counter = Counter()
+    real = fgo.smoother.add_pseudorange_factors
+
+    def counting(graph, pose_key, *args, **kwargs):
+        emits[pose_key] += 1
+        return real(graph, pose_key, *args, **kwargs)
+
+    monkeypatch.setattr(fgo.smoother, "add_pseudorange_factors", counting)
+    result = run_fgo(log, make_gate("passthrough"), FgoConfig(smoother=SmootherConfig(key_interval_s=0.5)))
+    assert result.key_states < int(np.sum(result.status == "fgo"))  # epochs were carried
+    carried_keys = [k for k, n in emits.items() if n > 1]
+    # the last key state may be cut by the end of the log; every other one is emitted once
+    assert len(carried_keys) <= 1, f"{len(carried_keys)} key states got their rows in two parts"

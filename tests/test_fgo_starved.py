@@ -344,7 +344,7 @@ def damaged_10_hz() -> GnssLog:
 def test_key_states_survive_every_damage_at_10_hz(damaged_10_hz):
     # Key states (fgo.carry) at 10 Hz through all damages at once: the carried epochs across the
     # outage, the two-satellite stretch, the clock jump (a forced key state) and the duplicate
-    # must neither abort nor reset the smoother. Measured: 3.54 m with key states against 2.94 m
+    # must neither abort nor reset the smoother. Measured: 3.44 m with key states against 2.94 m
     # with states at every epoch; twice the per-epoch error plus 1 m bounds it.
     _r, s_every, _e = run(damaged_10_hz, "raim", FgoConfig(smoother=SmootherConfig(key_interval_s=0.0)))
     _r, s_key, _e = run(damaged_10_hz, "raim", FgoConfig(smoother=SmootherConfig(key_interval_s=0.5)))
@@ -355,7 +355,7 @@ def test_key_states_survive_every_damage_at_10_hz(damaged_10_hz):
 def test_key_states_settle_after_a_gnss_gap(damaged_10_hz, monkeypatch):
     # After the outage (and after the start) the prediction's velocity is least certain and a
     # carried epoch takes it as exact, times up to 0.4 s; so every epoch gets states of its own
-    # for fgo.carry.SETTLE_S. Measured on this log (raim): 3.54 m settling, 4.45 m without.
+    # for fgo.carry.SETTLE_S. Measured on this log (raim): 3.44 m settling, 4.02 m without.
     _r, s_settled, _e = run(damaged_10_hz, "raim", FgoConfig(smoother=SmootherConfig(key_interval_s=0.5)))
     monkeypatch.setattr("fgo.smoother.SETTLE_S", 0.0)
     _r, s_unsettled, _e = run(damaged_10_hz, "raim", FgoConfig(smoother=SmootherConfig(key_interval_s=0.5)))
