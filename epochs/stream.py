@@ -31,7 +31,7 @@ labels and candidates of its training rows (``tests/test_epoch_stream.py``):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import pymap3d
@@ -42,11 +42,12 @@ from epochs.types import GateEpoch
 from gnss_io.corrections import elevation_azimuth_rad
 from gnss_io.obs_model import SigmaRule, clock_system, corrected_pseudorange_m
 from gnss_io.precise import orbit_source
-from gnss_io.spp import SppConfig, SppSolution, atmosphere_delays_m, solve_spp
-from gnss_io.types import SPEED_OF_LIGHT_MPS, GnssLog, KlobucharParams, ObservationTable
+from gnss_io.orbits import SatelliteSource
+from gnss_io.spp import SppConfig, SppLayout, SppSolution, atmosphere_delays_m, solve_spp, spp_layout
+from gnss_io.types import OBS_COLUMNS, SPEED_OF_LIGHT_MPS, GnssLog, KlobucharParams, ObservationTable
 from plumbing.errors import InputError
 
-__all__ = ["StreamConfig", "EpochStream", "epoch_stream"]
+__all__ = ["StreamConfig", "EpochStream", "epoch_stream", "epoch_stream_part", "concat_streams"]
 
 FloatArray = NDArray[np.float64]
 
@@ -173,7 +174,23 @@ def epoch_stream(log: GnssLog, config: StreamConfig = StreamConfig(), *, spp_con
     if obs.n_epochs == 0 or obs.n_obs == 0:
         raise InputError(f"{name}: no GNSS observations")
     spp_cfg = spp_config or SppConfig(elevation_mask_deg=config.elevation_mask_deg)
-    sol = solve_spp(obs, orbit_source(log, name=name), log.iono, spp_cfg)
+    return epoch_stream_part(log, config, 0, obs.n_epochs, spp_config=spp_cfg, source=orbit_source(log, name=name))
+
+
+def epoch_stream_part(log: GnssLog, config: StreamConfig, a: int, b: int, *, spp_config: SppConfig,
+                      source: SatelliteSource, layout: SppLayout | None = None) -> EpochStream:
+    """The stream of epochs ``a`` to ``b - 1`` of ``log`` (epoch and row numbers the whole log's).
+
+    With ``layout = spp_layout(log.obs, spp_config)`` (the default) its every number is the
+    whole stream's for those epochs, so parts concatenated (:func:`concat_streams`) give the
+    whole stream bit for bit (``tests/test_epoch_stream.py``): each epoch's single-point
+    solution depends on its own data and the layout alone (:class:`gnss_io.spp.SppLayout`), and
+    "later than every earlier epoch" looks at the epochs before ``a`` too.
+    """
+    whole = log.obs
+    obs = whole.epochs(a, b)
+    o0 = int(whole.epoch_start[a])
+    sol = solve_spp(obs, source, log.iono, spp_config, layout=layout or spp_layout(whole, spp_config))
     ep = obs.epoch_index
     clock_sys = clock_system(obs.system)
     ok = (np.isfinite(sol.pr_corrected_m) & sol.sat_valid & np.isin(clock_sys, sol.systems)
@@ -183,7 +200,8 @@ def epoch_stream(log: GnssLog, config: StreamConfig = StreamConfig(), *, spp_con
     row = np.flatnonzero(ok).astype(np.int64)
     epoch = ep[row]
     t = obs.epoch_t_gps_s
-    earlier_max = np.concatenate([[-np.inf], np.maximum.accumulate(t)[:-1]]) if t.size else t
+    before = np.max(whole.epoch_t_gps_s[:a]) if a > 0 else -np.inf
+    earlier_max = np.concatenate([[before], np.maximum(before, np.maximum.accumulate(t))[:-1]]) if t.size else t
     new_time = t > earlier_max
     t_row = t[epoch]
     wavelength = SPEED_OF_LIGHT_MPS / obs.freq_hz[row]
@@ -194,9 +212,9 @@ def epoch_stream(log: GnssLog, config: StreamConfig = StreamConfig(), *, spp_con
         nlos, err = align_labels(t_row, obs.sat_id[row], obs.signal[row], log.labels,
                                  tolerance_s=config.label_tolerance_s)
     return EpochStream(
-        config=config, spp_config=spp_cfg, sol=sol, iono=log.iono, table=obs.select(ok), epoch_t_gps_s=t,
+        config=config, spp_config=spp_config, sol=sol, iono=log.iono, table=obs.select(ok), epoch_t_gps_s=t,
         epoch_solved=sol.solved, epoch_new_time=new_time,
-        start=np.searchsorted(epoch, np.arange(obs.n_epochs + 1)).astype(np.int64), row=row, epoch=epoch,
+        start=np.searchsorted(epoch, np.arange(obs.n_epochs + 1)).astype(np.int64), row=row + o0, epoch=epoch + a,
         t_gps_s=t_row, sat_id=obs.sat_id[row], signal=obs.signal[row], clock_system=clock_sys[row],
         wavelength_m=wavelength, pr_m=obs.pr_m[row], iono_m=sol.iono_m[row], tropo_m=sol.tropo_m[row],
         pr_corrected_m=sol.pr_corrected_m[row], sat_p_ecef_m=sol.sat_p_ecef_m[row],
@@ -207,3 +225,30 @@ def epoch_stream(log: GnssLog, config: StreamConfig = StreamConfig(), *, spp_con
         ls_residual_m=sol.residual_m[row], feature_row=sol.solved[epoch] & new_time[epoch],
         nlos=nlos, label_pr_error_m=err,
     )
+
+
+def _concat_tables(tables: list[ObservationTable]) -> ObservationTable:
+    n = np.cumsum([0] + [tb.n_obs for tb in tables])
+    start = np.concatenate([tb.epoch_start[:-1] + k for tb, k in zip(tables, n)] + [n[-1:]]).astype(np.int64)
+    return ObservationTable(np.concatenate([tb.epoch_t_gps_s for tb in tables]), start,
+                            **{c: np.concatenate([getattr(tb, c) for tb in tables]) for c in OBS_COLUMNS})
+
+
+def concat_streams(parts: list[EpochStream]) -> EpochStream:
+    """The stream of consecutive parts (:func:`epoch_stream_part`, in epoch order) as one."""
+    if len(parts) == 1:
+        return parts[0]
+    first = parts[0]
+    sol = SppSolution(**{f.name: first.sol.systems if f.name == "systems"
+                         else np.concatenate([getattr(p.sol, f.name) for p in parts]) for f in fields(SppSolution)})
+    m = np.cumsum([0] + [p.n_candidates for p in parts])
+    start = np.concatenate([p.start[:-1] + k for p, k in zip(parts, m)] + [m[-1:]]).astype(np.int64)
+    special = {"config", "spp_config", "sol", "iono", "table", "start"}
+    cols = {}
+    for f in fields(EpochStream):
+        if f.name in special:
+            continue
+        values = [getattr(p, f.name) for p in parts]
+        cols[f.name] = None if any(v is None for v in values) else np.concatenate(values)
+    return EpochStream(config=first.config, spp_config=first.spp_config, sol=sol, iono=first.iono,
+                       table=_concat_tables([p.table for p in parts]), start=start, **cols)

@@ -28,6 +28,7 @@ from typing import Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from epochs.ahead import StreamAhead, ahead_enabled
 from epochs.stream import EpochStream, StreamConfig, epoch_stream
 from fgo.carry import declares_lever_arm
 from fgo.noise import Weighting
@@ -191,12 +192,30 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     t_start = time.perf_counter()
     cpu_start = time.process_time()
     obs = log.obs
-    stream = epoch_stream(log, StreamConfig(elevation_mask_deg=config.obs.elevation_mask_deg,
-                                            pr_noise=config.obs.pr_rule, doppler_noise=config.obs.doppler_rule),
-                          spp_config=spp_config, name=path)
-    sol = stream.sol
-    t_spp = time.perf_counter() - t_start
-    if stream.row.size == 0:
+    n_ep = obs.n_epochs
+    stream_config = StreamConfig(elevation_mask_deg=config.obs.elevation_mask_deg, pr_noise=config.obs.pr_rule,
+                                 doppler_noise=config.obs.doppler_rule)
+    prepare = getattr(gate, "prepare", None)
+    # A gate that reads the whole stream first (prepare) gets it whole; the others start on its
+    # first part while a worker computes the rest (epochs.ahead; the same numbers either way).
+    ahead = None
+    if not callable(prepare) and ahead_enabled(n_ep):
+        ahead = StreamAhead(log, stream_config, spp_config=spp_config, name=path)
+        stream = ahead.head
+        if stream.row.size == 0:  # nothing to start on: all of it now (and its checks)
+            stream = ahead.whole()
+    else:
+        stream = epoch_stream(log, stream_config, spp_config=spp_config, name=path)
+    try:
+        return _run(log, gate, config, stream, ahead, t_start, cpu_start, progress, path)
+    finally:
+        if ahead is not None:
+            ahead.close()
+
+
+def _check_stream(obs, sol: SppSolution, n_candidates: int, path: str) -> None:
+    """InputError when no observation has a usable orbit; a warning naming satellites without one."""
+    if n_candidates == 0:
         missing = sorted(set(obs.sat_id[~sol.sat_valid].tolist()))
         raise InputError(f"{path}: no observation has a usable ephemeris (satellites without one: "
                          f"{', '.join(missing[:12])}{' ...' if len(missing) > 12 else ''})")
@@ -204,6 +223,18 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     if no_eph:
         logger.warning("%s: no ephemeris for %d satellites, their observations are skipped: %s", path, len(no_eph),
                        ", ".join(no_eph[:20]))
+
+
+def _run(log: GnssLog, gate: ObservationGate, config: FgoConfig, stream: EpochStream, ahead: StreamAhead | None,
+         t_start: float, cpu_start: float, progress, path: str) -> RunResult:
+    """run_fgo's loop over the epochs of ``stream`` (with ``ahead``: its first part, the whole
+    from epoch ``ahead.split`` on)."""
+    obs = log.obs
+    sol = stream.sol
+    t_spp = time.perf_counter() - t_start
+    split = ahead.split if ahead is not None and stream is ahead.head else obs.n_epochs
+    if split == obs.n_epochs:
+        _check_stream(obs, sol, stream.row.size, path)
     systems = sol.systems
     lever = np.asarray(log.info.mounting.lever_body_m) if log.info.mounting is not None else np.zeros(3)
     est = FgoEstimator(config, systems, imu=log.imu, odometry=log.odometry, lever_body_m=lever)
@@ -231,6 +262,7 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     if callable(prepare):  # optional gate hook: the whole stream before the first epoch
         prepare(stream)
     gate_s = time.perf_counter() - tg
+    wait_s = 0.0  # time spent waiting for the rest of the stream (epochs.ahead)
     progress_every = max(n_ep // 200, 1)
     skip_reason = np.full(n_ep, "", dtype="<U20")
     copy_of = np.full(n_ep, -1, dtype=np.int64)  # duplicated epoch -> the epoch it repeats
@@ -244,6 +276,19 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     far_since: float | None = None  # first epoch of the current run of predictions far from the fix
 
     for i in range(n_ep):
+        if i == split:  # the rest of the stream, from the worker: the same arrays, longer
+            tw = time.perf_counter()
+            stream = ahead.whole()
+            wait_s += time.perf_counter() - tw
+            sol = stream.sol
+            _check_stream(obs, sol, stream.row.size, path)
+            m0, m = keep_all.shape[0], stream.row.size
+            keep_all = np.concatenate([keep_all, np.zeros(m - m0, dtype=bool)])
+            p_nlos, sigma_pred = (np.concatenate([a, np.full(m - m0, np.nan)]) for a in (p_nlos, sigma_pred))
+            sigma_used, el_all, az_all, pr_corr_all = (
+                np.concatenate([a, b[m0:]]) for a, b in ((sigma_used, stream.pr_sigma_m), (el_all, stream.el_rad),
+                                                         (az_all, stream.az_rad), (pr_corr_all, stream.pr_corrected_m)))
+            v_fd, v_fd_sigma = _difference_velocity(sol)
         t = float(obs.epoch_t_gps_s[i])
         if not stream.epoch_new_time[i]:
             # Same time twice (or going back): the state at that time is already estimated.
@@ -346,7 +391,7 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
 
     final = est.finish()
     wall_s = time.perf_counter() - t_start
-    timings = {"spp_s": t_spp, "gate_s": gate_s, "cpu_s": time.process_time() - cpu_start}
+    timings = {"spp_s": t_spp + wait_s, "gate_s": gate_s, "cpu_s": time.process_time() - cpu_start}
     result = _assemble(gate, obs, sol, stream, est, final, k_of_epoch, keep_all, p_nlos, sigma_pred, sigma_used,
                        el_all, az_all, pr_corr_all, wall_s, timings)
     return _with_status(result, est, k_of_epoch, n_factors, skip_reason, copy_of, restarts - restarts_diverged,

@@ -24,22 +24,16 @@ another job).
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
-import pickle
-import select
-import subprocess
 import sys
-import tempfile
-import weakref
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
 from plumbing.pool import PREFETCH_ENV  # "0" in fgo-compare's workers
+from plumbing.worker import STALL_S, WorkerGone, WorkerProcess, send, worker_main
 
 __all__ = ["PREFETCH_ENV", "MIN_EPOCHS", "EpochPrefetch", "prefetch_enabled"]
 
@@ -88,37 +82,12 @@ class _FeatureColumns:
                    _Table(stream.table.cn0_dbhz))
 
 
-#: a worker that sends nothing for this long is taken as hung: the run predicts by itself
-STALL_S = 60.0
-
-
-def _send(out, message) -> None:
-    """One message: its pickle's length (8 bytes, little-endian), then the pickle."""
-    data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
-    out.write(len(data).to_bytes(8, "little") + data)
-    out.flush()
-
-
-def _read_exact(fd: int, n: int, timeout_s: float) -> bytes:
-    """``n`` bytes from the pipe ``fd``; EOFError at its end or after ``timeout_s`` without data.
-    (Unbuffered, so that select() on the pipe sees every byte not yet read.)"""
-    parts, left = [], n
-    while left:
-        if not select.select([fd], [], [], timeout_s)[0]:
-            raise EOFError(f"no data for {timeout_s:.0f} s")
-        b = os.read(fd, min(left, 1 << 20))
-        if not b:
-            raise EOFError("the worker process ended")
-        parts.append(b)
-        left -= len(b)
-    return b"".join(parts)
-
-
-def _worker(model_ref: str, columns: _FeatureColumns, block_epochs: int, out) -> None:
+def _worker(job: tuple[str, _FeatureColumns, int], out) -> None:
     """The worker: each feature epoch's (p, err) in order, pickled to ``out`` a block at a time."""
     from gate.features import StreamFeatures
     from gate.learned import load_model
 
+    model_ref, columns, block_epochs = job
     model = load_model(model_ref, inference_only=True)
     sf = StreamFeatures(columns, model.features)
     epochs = sf.feature_epochs.tolist()
@@ -129,28 +98,8 @@ def _worker(model_ref: str, columns: _FeatureColumns, block_epochs: int, out) ->
             p, err = model.predict_epoch(sf.sequences_at(i))
             ps.append(np.asarray(p))
             errs.append(None if err is None else np.asarray(err))
-        _send(out, ("block", block, ps, errs))
-    _send(out, ("end", None, None, None))
-
-
-def _worker_main(job_path: str) -> int:
-    """``python -m gate.prefetch JOB``: the job file (model, columns, block size) is read and
-    removed, results go to stdout; an error is sent as one message, then exit 1."""
-    out = sys.stdout.buffer
-    try:
-        with open(job_path, "rb") as f:
-            model_ref, columns, block_epochs = pickle.load(f)
-        os.unlink(job_path)
-        _worker(model_ref, columns, block_epochs, out)
-        return 0
-    except (BrokenPipeError, KeyboardInterrupt):
-        return 0  # the run ended or was stopped
-    except Exception as err:  # reported to the run, which then predicts by itself
-        try:
-            _send(out, ("error", f"{type(err).__name__}: {err}", None, None))
-        except OSError:
-            pass
-        return 1
+        send(out, ("block", block, ps, errs))
+    send(out, ("end", None, None, None))
 
 
 class EpochPrefetch:
@@ -175,27 +124,13 @@ class EpochPrefetch:
         #: epochs whose prediction came from the worker
         self.served = 0
         self._done = False
-        self._proc = None
-        fd, job = tempfile.mkstemp(prefix="fgo-prefetch-", suffix=".pkl")
+        self._worker: WorkerProcess | None = None
         try:
-            with os.fdopen(fd, "wb") as f:  # a file, not the pipe: the worker reads it after its start-up
-                pickle.dump((str(model_ref), _FeatureColumns.of(stream), int(block_epochs)), f,
-                            protocol=pickle.HIGHEST_PROTOCOL)
-            env = dict(os.environ)
-            root = str(Path(__file__).resolve().parents[1])  # this very checkout's code in the worker
-            env["PYTHONPATH"] = os.pathsep.join([root, env["PYTHONPATH"]]) if env.get("PYTHONPATH") else root
-            self._proc = subprocess.Popen([sys.executable, "-m", "gate.prefetch", job], stdin=subprocess.DEVNULL,
-                                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, bufsize=0)
+            self._worker = WorkerProcess("gate.prefetch", (str(model_ref), _FeatureColumns.of(stream), int(block_epochs)),
+                                         prefix="fgo-prefetch-")
         except OSError as err:
             logger.info("gate prefetch: no worker process (%s); predicting in the run", err)
             self._done = True
-            with contextlib.suppress(OSError):
-                os.unlink(job)
-            return
-        self._job = job
-        self._fd = self._proc.stdout.fileno()
-        # a run that ends early (an error) must not leave the worker behind
-        weakref.finalize(self, _stop_process, self._proc, job)
 
     def get(self, epoch) -> tuple[NDArray, NDArray | None] | None:
         i = self._feature_index(epoch)
@@ -204,7 +139,7 @@ class EpochPrefetch:
         for k in [k for k in self._results if k < i]:
             del self._results[k]  # epochs the run went past without asking (not as the stream holds them)
         while i not in self._results and not self._done:
-            if not self._started and not select.select([self._fd], [], [], 0)[0]:
+            if not self._started and not self._worker.ready():
                 return None  # still starting: the run predicts this epoch itself
             self._receive()
         made = self._results.pop(i, None)
@@ -215,35 +150,24 @@ class EpochPrefetch:
 
     def _receive(self) -> None:
         try:
-            n = int.from_bytes(_read_exact(self._fd, 8, STALL_S), "little")
-            kind, block, ps, errs = pickle.loads(_read_exact(self._fd, n, STALL_S))
-        except (EOFError, OSError, pickle.UnpicklingError) as err:
-            kind, block = "error", str(err) or "the worker process ended"
+            kind, block, ps, errs = self._worker.receive(STALL_S)
+        except WorkerGone as err:
+            logger.warning("gate prefetch stopped (%s); the run predicts the remaining epochs itself", err)
+            self.close()
+            return
         if kind == "block":
             self._started = True
             self._results.update(zip(block, zip(ps, errs)))
         else:
-            if kind == "error":
-                logger.warning("gate prefetch stopped (%s); the run predicts the remaining epochs itself", block)
             self.close()
 
     def close(self) -> None:
         """Stop the worker (it ends by itself after the stream's last feature epoch)."""
         self._done = True
         self._results.clear()
-        if self._proc is not None:
-            _stop_process(self._proc, self._job)
-
-
-def _stop_process(proc: subprocess.Popen, job: str) -> None:
-    if proc.poll() is None:
-        proc.kill()  # it holds nothing to save (and a stopped or hung one ignores SIGTERM)
-        proc.wait()
-    if proc.stdout is not None:
-        proc.stdout.close()
-    with contextlib.suppress(OSError):
-        os.unlink(job)  # if the worker never read it
+        if self._worker is not None:
+            self._worker.close()
 
 
 if __name__ == "__main__":
-    sys.exit(_worker_main(sys.argv[1]))
+    sys.exit(worker_main(sys.argv[1], _worker))

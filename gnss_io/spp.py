@@ -34,7 +34,7 @@ from gnss_io.orbits import SatelliteSource, SatelliteStates
 from gnss_io.signals import applies_broadcast_group_delay, primary_signal_mask
 from gnss_io.types import SPEED_OF_LIGHT_MPS, KlobucharParams, ObservationTable
 
-__all__ = ["SppConfig", "SppSolution", "solve_spp", "atmosphere_delays_m"]
+__all__ = ["SppConfig", "SppLayout", "SppSolution", "solve_spp", "spp_layout", "atmosphere_delays_m"]
 
 logger = logging.getLogger(__name__)
 
@@ -100,23 +100,45 @@ class SppSolution:
     used: NDArray[np.bool_]
 
 
+@dataclass(frozen=True)
+class SppLayout:
+    """What every epoch's solution shares with the others of a log: the receiver clocks solved
+    for (``systems``, columns of ``clk_m``) and the padded width (``width``, observations of the
+    fullest epoch). Each epoch's numbers depend on its own data and on these alone, so a part of
+    a log solved with the whole log's layout (:func:`spp_layout`) gives the same bits as the
+    whole (numpy's sums over the padded axis round by its length)."""
+
+    systems: tuple[str, ...]
+    width: int
+
+
+def spp_layout(obs: ObservationTable, config: SppConfig = SppConfig()) -> SppLayout:
+    """The layout :func:`solve_spp` uses for ``obs`` by default."""
+    clock_sys = clock_system(obs.system)
+    systems = tuple(s for s in ("G", "R", "E", "C") if s in {CLOCK_OF_SYSTEM.get(x, "") for x in config.systems}
+                    and np.any(clock_sys == s))
+    return SppLayout(systems, int(np.diff(obs.epoch_start).max()) if obs.n_epochs else 0)
+
+
 def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: KlobucharParams | None,
-              config: SppConfig = SppConfig()) -> SppSolution:
+              config: SppConfig = SppConfig(), *, layout: SppLayout | None = None) -> SppSolution:
     """Solve every epoch of ``obs``; see the module docstring for the model.
 
     ``ephemerides`` is any satellite source: broadcast records (:class:`~gnss_io.orbits.EphemerisTable`)
     or precise products (:class:`~gnss_io.precise.PreciseSource`), as :func:`gnss_io.precise.orbit_source`
-    gives them for a log.
+    gives them for a log. ``layout``: the clocks and padded width (default ``spp_layout(obs)``;
+    a part of a log solved with the whole log's layout gives the whole's numbers for its epochs).
+    Each epoch iterates until its own step is below ``tol_m`` (from the third step on).
     """
     n, n_ep = obs.n_obs, obs.n_epochs
     if n_ep == 0:
         raise InputError("no observation epochs to solve")
+    layout = layout or spp_layout(obs, config)
     ep = obs.epoch_index
     t_rx = obs.epoch_t_gps_s[ep]
     system = obs.system
     clock_sys = clock_system(system)
-    systems = tuple(s for s in ("G", "R", "E", "C") if s in {CLOCK_OF_SYSTEM.get(x, "") for x in config.systems}
-                    and np.any(clock_sys == s))
+    systems = layout.systems
     candidate = (primary_signal_mask(obs.sat_id, obs.signal, ep) & np.isin(system, config.systems)
                  & np.isfinite(obs.pr_m) & (obs.pr_m > 1e6))
 
@@ -128,7 +150,9 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
 
     # Padded layout: row k = epoch, column = position within the epoch.
     col = np.arange(n) - obs.epoch_start[ep]
-    s_max = int(np.diff(obs.epoch_start).max())
+    s_max = layout.width
+    if int(np.diff(obs.epoch_start).max()) > s_max:
+        raise ValueError(f"SppLayout width {s_max} below the fullest epoch's {int(np.diff(obs.epoch_start).max())}")
     n_sys = len(systems)
     n_x = 3 + n_sys
     sys_col = np.full(n, -1)
@@ -184,6 +208,7 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
         H = np.concatenate([-los, onehot[sl]], axis=2)
         dx[sl] = _weighted_step(H, w, res)
 
+    done = np.zeros(n_ep, dtype=bool)  # epochs whose own step fell below tol_m: kept as they are
     for it in range(config.max_iterations):
         p_rx = x[:, :3]
         geometry_known = np.linalg.norm(p_rx, axis=1) > 6.0e6
@@ -192,9 +217,15 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
         stale = geometry_known & (np.linalg.norm(p_rx - p_geometry, axis=1) > 1.0)
         any_stale = bool(stale.any())
         _in_halves(n_ep, lambda sl: step(sl, geometry_known, stale, any_stale), _CHUNK_MIN_EPOCHS)
-        x = x + np.nan_to_num(dx)
-        if it >= 2 and geometry_known.all() and np.all(np.linalg.norm(np.nan_to_num(dx[:, :3]), axis=1) < config.tol_m):
-            break
+        # Each epoch stops on its own step (not when the last epoch converges): its solution
+        # then depends on its own data alone, whatever else is solved with it.
+        move = np.nan_to_num(dx)
+        move[done] = 0.0
+        x = x + move
+        if it >= 2:
+            done |= geometry_known & (np.linalg.norm(move[:, :3], axis=1) < config.tol_m)
+            if done.all():
+                break
 
     # Final residuals at the solution.
     p_rx = x[:, :3]

@@ -201,6 +201,12 @@ class ObservationTable:
     def __iter__(self) -> Iterator[Epoch]:
         return (self.epoch(i) for i in range(self.n_epochs))
 
+    def epochs(self, a: int, b: int) -> "ObservationTable":
+        """Epochs ``a`` to ``b - 1`` (views of the columns)."""
+        lo, hi = int(self.epoch_start[a]), int(self.epoch_start[b])
+        return ObservationTable(self.epoch_t_gps_s[a:b], self.epoch_start[a:b + 1] - lo,
+                                **{c: getattr(self, c)[lo:hi] for c in OBS_COLUMNS})
+
     def select(self, mask: NDArray[np.bool_]) -> "ObservationTable":
         """Keep observations where ``mask`` (shape ``(N,)``) is true; empty epochs stay."""
         mask = np.asarray(mask, dtype=bool)

@@ -181,3 +181,69 @@ def test_a_learned_gate_given_the_stream_decides_as_from_each_window(kind, block
     assert np.array_equal(given.p_nlos, alone.p_nlos, equal_nan=True)
     assert np.array_equal(given.sigma_pred_m, alone.sigma_pred_m, equal_nan=True)  # the predicted errors
     assert np.array_equal(given.p_ecef_m, alone.p_ecef_m, equal_nan=True)
+
+
+def _same_stream(a, b) -> None:
+    from dataclasses import fields, is_dataclass
+
+    for f in fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), f.name
+        elif is_dataclass(x) and not isinstance(x, type):
+            _same_stream(x, y)
+        else:
+            assert x == y, f.name
+
+
+def test_parts_joined_are_the_whole_stream() -> None:
+    # epochs.ahead computes a stream in parts (one in a worker): joined, they must be the whole
+    # stream bit for bit, labels and "later than every earlier epoch" included (a repeated time
+    # just after the cut).
+    from epochs.stream import concat_streams, epoch_stream_part
+    from gnss_io.precise import orbit_source
+    from gnss_io.spp import SppConfig
+
+    log = simulate(SimConfig(preset="urban", duration_s=40.0, seed=2, rate_hz=5.0)).log
+    t = log.obs.epoch_t_gps_s.copy()
+    t[101] = t[99]  # the epoch after the cut goes back in time
+    log = replace(log, obs=replace(log.obs, epoch_t_gps_s=t))
+    config = StreamConfig()
+    spp = SppConfig(elevation_mask_deg=config.elevation_mask_deg)
+    src = orbit_source(log)
+    cuts = (0, 100, 150, log.obs.n_epochs)
+    parts = [epoch_stream_part(log, config, a, b, spp_config=spp, source=src) for a, b in zip(cuts[:-1], cuts[1:])]
+    whole = epoch_stream(log)
+    assert whole.nlos is not None and not whole.epoch_new_time[101]
+    _same_stream(whole, concat_streams(parts))
+
+
+@pytest.mark.parametrize("worker", ["runs", "killed"])
+def test_a_run_on_a_stream_computed_ahead_is_the_same_run(worker, monkeypatch) -> None:
+    # With the later part of the stream from a worker process (or, when it dies, computed by the
+    # run itself) the run's every number is the run's with the whole stream made first.
+    import os
+    import signal
+
+    import epochs.ahead
+    from gate.base import make_gate
+    from plumbing.pool import PREFETCH_ENV
+
+    log = simulate(SimConfig(preset="urban", duration_s=30.0, seed=2, rate_hz=10.0)).log
+    monkeypatch.setenv(PREFETCH_ENV, "0")
+    alone = run_fgo(log, make_gate("raim"), FgoConfig())
+    monkeypatch.setenv(PREFETCH_ENV, "1")
+    monkeypatch.setattr(epochs.ahead, "MIN_EPOCHS", 100)  # 301 epochs here
+    made = []
+    start = epochs.ahead.StreamAhead.__init__
+
+    def start_and_watch(self, *args, **kwargs):
+        start(self, *args, **kwargs)
+        made.append(self)
+        if worker == "killed":
+            os.kill(self._worker.proc.pid, signal.SIGKILL)
+    monkeypatch.setattr(epochs.ahead.StreamAhead, "__init__", start_and_watch)
+    ahead = run_fgo(log, make_gate("raim"), FgoConfig())
+    assert len(made) == 1 and made[0].split < log.obs.n_epochs
+    for name in ("p_ecef_m", "keep", "p_online_ecef_m", "el_rad", "pr_sigma_m", "residual_m", "obs_row"):
+        np.testing.assert_array_equal(getattr(ahead, name), getattr(alone, name), err_msg=name)

@@ -34,7 +34,7 @@ def test_prefetched_predictions_are_the_gates_own(log, monkeypatch):
     def start_and_wait(self, *args, **kwargs):
         # this short run would be over before the worker's start-up (~1 s): wait for its first block
         start(self, *args, **kwargs)
-        assert select.select([self._fd], [], [], 60.0)[0]
+        assert select.select([self._worker._fd], [], [], 60.0)[0]
     monkeypatch.setattr(EpochPrefetch, "__init__", start_and_wait)
     gate = make_gate("attn_lstm")
     ahead = run_fgo(log, gate, FgoConfig())
@@ -53,7 +53,7 @@ def test_a_failed_worker_leaves_the_epochs_to_the_gate(log, failure, monkeypatch
     gate.prepare(stream)  # the gate's own inputs, for what the worker stops giving
     pf = EpochPrefetch(stream, "attn_lstm", gate._stream_features, block_epochs=16)
     # the worker's first block (this loop is faster than its start-up)
-    assert select.select([pf._fd], [], [], 60.0)[0]
+    assert select.select([pf._worker._fd], [], [], 60.0)[0]
     got = {}
     for i in range(stream.n_epochs):
         ge = stream.gate_epoch(i)
@@ -64,7 +64,7 @@ def test_a_failed_worker_leaves_the_epochs_to_the_gate(log, failure, monkeypatch
             got[i] = made
         if pf.served == 20:
             # a crash in native code or an out-of-memory kill; a worker that stops answering
-            os.kill(pf._proc.pid, signal.SIGKILL if failure == "killed" else signal.SIGSTOP)
+            os.kill(pf._worker.proc.pid, signal.SIGKILL if failure == "killed" else signal.SIGSTOP)
     pf.close()
     assert 20 <= len(got) < stream.n_epochs // 2
     for i, (p, err) in got.items():  # what it gave before it died is the model's answer

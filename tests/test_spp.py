@@ -145,3 +145,29 @@ def test_two_threads_give_the_same_bits(monkeypatch) -> None:
             assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), f.name
         else:
             assert a == b, f.name
+
+
+def test_parts_of_a_log_give_the_whole_logs_bits() -> None:
+    # Each epoch iterates to its own convergence, with the whole log's clocks and padded width
+    # (SppLayout): a part of the epochs solved alone gives the whole solution's numbers for
+    # them, which is what lets epochs.ahead compute the rest of a stream elsewhere. 10 Hz, four
+    # constellations, BeiDou absent from the first part's last epochs would change the clocks.
+    from dataclasses import fields
+
+    from gnss_io.sim.scenario import SimConfig, simulate
+    from gnss_io.spp import spp_layout
+
+    log = simulate(SimConfig(preset="deep_urban", duration_s=30.0, seed=3, rate_hz=10.0, systems="GECR")).log
+    eph = EphemerisTable.from_records(log.ephemerides)
+    whole = solve_spp(log.obs, eph, log.iono)
+    layout = spp_layout(log.obs)
+    cut = 123
+    parts = [solve_spp(log.obs.epochs(a, b), eph, log.iono, layout=layout)
+             for a, b in ((0, cut), (cut, log.obs.n_epochs))]
+    for f in fields(whole):
+        a = getattr(whole, f.name)
+        if isinstance(a, np.ndarray):
+            b = np.concatenate([getattr(p, f.name) for p in parts])
+            assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), f.name
+        else:
+            assert all(getattr(p, f.name) == a for p in parts), f.name
