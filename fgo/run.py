@@ -518,24 +518,26 @@ def _assemble(gate, obs, sol, stream, est, final, k_of_epoch, keep, p_nlos, sigm
     sd_states: list[EpochState] = []
     sd_cov: list[NDArray] = []
     batch = est.config.smoother.solver is SolverKind.BATCH
+    rows, states, onlines = [], [], []
     for i in np.flatnonzero(k_of_epoch >= 0).tolist():
         k = int(k_of_epoch[i])
         s: EpochState | None = final.get(k)
         if s is None:
             continue
-        p[i], v[i] = est.antenna_ecef(s)
-        p_body[i] = est.frame.to_ecef(s.pose.translation())
-        on = est.online[k]
-        p_online[i] = est.antenna_ecef(on)[0]
-        p_online_body[i] = est.frame.to_ecef(on.pose.translation())
-        clk[i] = s.clk_s * C
-        drift[i] = s.drift_sps * C
-        source[i] = TrajectorySource.FGO.value
+        rows.append(i)
+        states.append(s)
+        onlines.append(est.online[k])
         cov = est.pose_cov.get(k)
         if cov is not None and not batch:  # the fixed-lag covariance belongs to the fixed-lag state
             sd_rows.append(i)
             sd_states.append(s)
             sd_cov.append(cov)
+    if rows:  # all epochs at once (the estimator's antenna_ecef, one epoch at a time, took ~40 us each)
+        p[rows], v[rows], p_body[rows] = est.antennas_ecef(states)
+        p_online[rows], _v, p_online_body[rows] = est.antennas_ecef(onlines)
+        clk[rows] = np.array([s.clk_s for s in states]) * C
+        drift[rows] = np.array([s.drift_sps for s in states]) * C
+        source[rows] = TrajectorySource.FGO.value
     p_sd = None
     if est.config.position_covariance:
         p_sd = np.full((n_ep, 3), np.nan)

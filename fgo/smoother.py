@@ -455,6 +455,21 @@ class FgoEstimator:
         p_nav = state.pose.translation() + R @ self.lever_body_m
         return self.frame.to_ecef(p_nav), self.frame.vec_to_ecef(state.v_nav_mps)
 
+    def antennas_ecef(self, states: list[EpochState]) -> tuple[NDArray, NDArray, NDArray]:
+        """:meth:`antenna_ecef` of many states at once: antenna positions (N, 3), antenna
+        velocities (N, 3, the body's, as there) and body positions (N, 3), ECEF, m and m/s."""
+        R = np.array([s.pose.rotation().matrix() for s in states])
+        t = np.array([s.pose.translation() for s in states])
+        v = np.array([s.v_nav_mps for s in states], dtype=np.float64)
+        # each row as antenna_ecef computes it, (1, 3) @ (3, 3): an (N, 3) @ (3, 3) product
+        # rounds differently in the last bit
+        A = self.frame.R_ecef_nav.T
+        p_nav = t + R @ self.lever_body_m
+
+        def rows(x):
+            return np.matmul(x[:, None, :], A)[:, 0, :]
+        return rows(p_nav) + self.frame.origin_ecef_m, rows(v), rows(t) + self.frame.origin_ecef_m
+
     def position_sd_enu_m(self, states: list[EpochState], pose_cov: NDArray) -> NDArray[np.float64]:
         """Standard deviations (N, 3) of the antenna positions of ``states``, east/north/up of the
         local ENU frame at each antenna (m), from their pose covariances ``pose_cov`` (N, 6, 6)
