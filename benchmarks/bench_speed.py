@@ -17,7 +17,11 @@ script, so the numbers share the machine's load of that moment:
   of the process, shares of its total; ``pip install py-spy``), grouped as in docs/fgo.md.
 
 On a shared machine wall seconds follow the other jobs; CPU seconds (user + system of the
-process) are the fairer figure, and the tables give both.
+process) are the fairer figure, and the tables give both. Each command runs ``--repeat`` times
+(3) and the run with the median own time is printed. The project is byte-compiled first
+(``compileall``), as a first run does wherever Python writes bytecode. The smoother's own CPU
+seconds are its process's: a worker process's (attn_lstm's model calls, the rest of the epoch
+stream) count in the command's CPU seconds only.
 
     python benchmarks/bench_speed.py --workdir out/bench_speed [--durations 60,600,3600] [--profile]
 """
@@ -79,16 +83,42 @@ def simulated_log(work: Path, duration_s: float) -> Path:
     return log
 
 
-def fgo_run(log: Path, gate: str, out: Path, prefix: Sequence[str] = (), key_interval_s: str = "auto"
-            ) -> tuple[Proc, dict]:
-    proc = _run([*prefix, _bin("fgo-run"), "--gate", gate, str(log), "--out", str(out), "--no-viewer",
-                 "--no-progress", "--force", "--key-interval", key_interval_s])
-    return proc, json.loads((out / "summary.json").read_text())
+#: times each command runs; its figures are those of the run with the median own time (peak
+#: memory: the largest of the runs), so that one slow minute of a shared machine does not decide
+REPEAT = 3
 
 
-def fgo_spp(log: Path, out: Path) -> tuple[Proc, dict]:
-    proc = _run([_bin("fgo-spp"), str(log), "--out", str(out), "--force"])
-    return proc, json.loads((out / "summary.json").read_text())
+def _median_run(runs: list[tuple[Proc, dict]], own: str) -> tuple[Proc, dict]:
+    runs = sorted(runs, key=lambda r: r[1][own])
+    proc, s = runs[len(runs) // 2]
+    return Proc(proc.wall_s, proc.cpu_s, max(r[0].max_rss_mb for r in runs)), s
+
+
+def fgo_run(log: Path, gate: str, out: Path, prefix: Sequence[str] = (), key_interval_s: str = "auto",
+            repeat: int = 1) -> tuple[Proc, dict]:
+    runs = []
+    for _ in range(repeat):
+        proc = _run([*prefix, _bin("fgo-run"), "--gate", gate, str(log), "--out", str(out), "--no-viewer",
+                     "--no-progress", "--force", "--key-interval", key_interval_s])
+        runs.append((proc, json.loads((out / "summary.json").read_text())))
+    return _median_run(runs, "wall_s")
+
+
+def fgo_spp(log: Path, out: Path, repeat: int = 1) -> tuple[Proc, dict]:
+    runs = []
+    for _ in range(repeat):
+        proc = _run([_bin("fgo-spp"), str(log), "--out", str(out), "--force"])
+        runs.append((proc, json.loads((out / "summary.json").read_text())))
+    return _median_run(runs, "solve_s")
+
+
+def compile_project() -> None:
+    """Byte-compile the project once, as a first import does wherever Python writes bytecode:
+    where ``PYTHONDONTWRITEBYTECODE`` is set (as on this machine) every command would otherwise
+    compile ~40 modules again (~0.1 s of its start-up)."""
+    root = Path(__file__).resolve().parents[1]
+    pkgs = [str(root / d) for d in ("fgo", "gnss_io", "gate", "epochs", "evaluation", "plumbing") if (root / d).is_dir()]
+    subprocess.run([sys.executable, "-m", "compileall", "-q", *pkgs], check=False, stdout=subprocess.DEVNULL)
 
 
 # ------------------------------------------------------------------------------ profile
@@ -150,7 +180,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--key-intervals", default="auto,0",
                    help="fgo-run --key-interval values to time, s or auto (auto, the default: 0.5 on these logs; "
                         "0: states at every epoch)")
+    p.add_argument("--repeat", type=int, default=REPEAT,
+                   help=f"runs of each command; the median run's figures are printed (default {REPEAT})")
     args = p.parse_args(argv)
+    repeat = max(1, args.repeat)
+    compile_project()
     kis = [k.strip() if k.strip() == "auto" else f"{float(k):g}" for k in args.key_intervals.split(",") if k.strip()]
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_speed_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -159,13 +193,14 @@ def main(argv: list[str] | None = None) -> int:
 
     log = simulated_log(work, SPEED_DURATION_S)
     rows = []
-    proc, s = fgo_spp(log, work / "spp_600")
+    proc, s = fgo_spp(log, work / "spp_600", repeat)
     rows.append(("fgo-spp", proc, s["solve_s"], None, s))  # its own time: the solution, not reading
     for ki in kis:
         for gate in SPEED_GATES:
-            proc, s = fgo_run(log, gate, work / f"run_600_{gate}_k{ki}", key_interval_s=ki)
+            proc, s = fgo_run(log, gate, work / f"run_600_{gate}_k{ki}", key_interval_s=ki, repeat=repeat)
             rows.append((f"fgo-run --gate {gate} --key-interval {ki}", proc, s["wall_s"], s["timings_s"]["cpu_s"], s))
-    print(f"\n600 s urban, 10 Hz, GECR, 100 Hz IMU ({log.name}): realtime factor = duration / time")
+    print(f"\n600 s urban, 10 Hz, GECR, 100 Hz IMU ({log.name}): realtime factor = duration / time "
+          f"(each command run {repeat}x: the median run)")
     print("| command | obs/epoch | own wall s | own CPU s | RTF wall | RTF CPU | command wall s | command CPU s "
           "| command / own (wall) | (CPU) | peak RSS MB | summary command_s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -185,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
     for ki in kis:
         for d in durations:
             lg = simulated_log(work, d)
-            proc, s = fgo_run(lg, "passthrough", work / f"run_{d:g}_passthrough_k{ki}", key_interval_s=ki)
+            proc, s = fgo_run(lg, "passthrough", work / f"run_{d:g}_passthrough_k{ki}", key_interval_s=ki,
+                              repeat=repeat)
             n = s["epochs"]
             print(f"| {ki} | {d:g} | {n} | {1e3 * s['wall_s'] / n:.2f} | {1e3 * s['timings_s']['cpu_s'] / n:.2f} "
                   f"| {proc.wall_s:.1f} | {proc.max_rss_mb:.0f} |")

@@ -279,8 +279,9 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
     )
 
 
-#: epochs below which a batch is not split (threads cost ~0.1 ms to hand work to)
-_CHUNK_MIN_EPOCHS = 2000
+#: epochs below which a batch is not split (threads cost ~0.1 ms to hand work to; a step of
+#: 300 epochs takes ~5 ms: a 60 s 10 Hz log's solution 180 -> 110-140 ms split)
+_CHUNK_MIN_EPOCHS = 300
 #: observation rows below which the satellite states are not split
 _CHUNK_MIN_ROWS = 20 * _CHUNK_MIN_EPOCHS
 
