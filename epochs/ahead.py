@@ -93,9 +93,13 @@ class StreamAhead:
                                                                   str(name)), prefix="fgo-stream-")
             except OSError as err:
                 logger.info("epoch stream: no worker process (%s); computing it here", err)
-        self._source = orbit_source(log, name=name)
-        self.head: EpochStream = epoch_stream_part(log, config, 0, self.split, spp_config=self._spp,
-                                                   source=self._source, layout=self._layout)
+        try:
+            self._source = orbit_source(log, name=name)
+            self.head: EpochStream = epoch_stream_part(log, config, 0, self.split, spp_config=self._spp,
+                                                       source=self._source, layout=self._layout)
+        except BaseException:  # a bad log or an interrupt: the worker goes with it
+            self.close()
+            raise
         self._whole: EpochStream | None = None if self.split < obs.n_epochs else self.head
 
     def whole(self) -> EpochStream:
