@@ -37,6 +37,7 @@ __all__ = [
     "imu_params",
     "preintegrate_imu",
     "ImuGrid",
+    "sorted_unique",
     "cv_params",
     "constant_velocity_factor",
     "level_factor",
@@ -214,6 +215,15 @@ def preintegrate_imu(pim: gtsam.PreintegratedCombinedMeasurements, t_imu_s: NDAr
     return pim
 
 
+def sorted_unique(x: NDArray) -> NDArray:
+    """np.unique of a float array without NaN (the same sorted values). np.unique's first call on
+    floats imports numpy.ma (~10 ms of a run's own time) to look for NaNs."""
+    s = np.sort(x)
+    if s.size and np.isnan(s[-1]):
+        return np.unique(s)
+    return s[np.concatenate([[True], s[1:] != s[:-1]])] if s.size else s
+
+
 @dataclass(frozen=True)
 class ImuGrid:
     """IMU measurements prepared once for a whole run: the time axis cut at every IMU sample
@@ -242,7 +252,7 @@ class ImuGrid:
 
     @staticmethod
     def build(t_imu_s: NDArray, fw_imu: NDArray, t_epochs_s: NDArray) -> "ImuGrid":
-        cuts = np.union1d(t_imu_s, t_epochs_s)
+        cuts = sorted_unique(np.concatenate([np.ravel(t_imu_s), np.ravel(t_epochs_s)]))
         mid = 0.5 * (cuts[1:] + cuts[:-1])
         t_ep = np.asarray(t_epochs_s, dtype=np.float64)
         fw_mid = interp_rows(t_imu_s, fw_imu, mid)

@@ -49,6 +49,7 @@ from fgo.factors import (
     odometry_factor,
     odometry_increment,
     preintegrate_imu,
+    sorted_unique,
     zero_clock_prior,
 )
 from fgo.keys import ZERO_BIAS_KEY, ZERO_CLOCK_KEY, EpochKeys
@@ -230,7 +231,7 @@ class FgoEstimator:
         if self.imu is not None:
             self._imu_grid = ImuGrid.build(self.imu.t_gps_s, self._imu_fw, t)
         if self.imu is not None and self.key_interval_s > 0:
-            u = np.unique(t[np.isfinite(t)])
+            u = sorted_unique(t[np.isfinite(t)])
             self._next_t = dict(zip(u[:-1].tolist(), u[1:].tolist()))
 
     def _preintegrate(self, bias: gtsam.imuBias.ConstantBias, t0: float, t1: float):
