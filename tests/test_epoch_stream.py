@@ -247,3 +247,27 @@ def test_a_run_on_a_stream_computed_ahead_is_the_same_run(worker, monkeypatch) -
     assert len(made) == 1 and made[0].split < log.obs.n_epochs
     for name in ("p_ecef_m", "keep", "p_online_ecef_m", "el_rad", "pr_sigma_m", "residual_m", "obs_row"):
         np.testing.assert_array_equal(getattr(ahead, name), getattr(alone, name), err_msg=name)
+
+
+def test_a_stream_ahead_whose_first_part_has_no_candidate(monkeypatch) -> None:
+    # No observation in the first part (an antenna connected late): the run takes the whole
+    # stream at once and gives what the run without a worker gives; with no usable orbit at all
+    # it stops with the same one-line error.
+    import epochs.ahead
+    from gate.base import make_gate
+    from plumbing.errors import InputError
+    from plumbing.pool import PREFETCH_ENV
+
+    log = simulate(SimConfig(preset="urban", duration_s=30.0, seed=2, rate_hz=10.0)).log
+    o = log.obs
+    late = o.select(np.repeat(np.arange(o.n_epochs) >= 120, np.diff(o.epoch_start)))
+    log = replace(log, obs=late)
+    monkeypatch.setenv(PREFETCH_ENV, "0")
+    alone = run_fgo(log, make_gate("passthrough"), FgoConfig())
+    monkeypatch.setenv(PREFETCH_ENV, "1")
+    monkeypatch.setattr(epochs.ahead, "MIN_EPOCHS", 100)
+    ahead = run_fgo(log, make_gate("passthrough"), FgoConfig())
+    np.testing.assert_array_equal(ahead.p_ecef_m, alone.p_ecef_m)
+    no_orbits = replace(log, ephemerides=tuple(e for e in log.ephemerides if e.sat_id.startswith("S")))
+    with pytest.raises(InputError, match="satellite orbits|usable ephemeris"):
+        run_fgo(no_orbits, make_gate("passthrough"), FgoConfig())
