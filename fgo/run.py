@@ -187,6 +187,10 @@ def run_fgo(log: GnssLog, gate: ObservationGate, config: FgoConfig = FgoConfig()
     spp_config : settings of the single-point solution (defaults: SPP defaults with the
         smoother's elevation mask).
     progress : called as ``progress(done, total)`` every few epochs.
+
+    On more than one core, a run of 3,000-20,000 epochs behind a gate without a ``prepare`` hook
+    computes the later part of its epoch stream in a worker process (:mod:`epochs.ahead`: the
+    same numbers); ``FGO_GATE_PREFETCH=0`` keeps it in this process.
     """
     check_log(log, gate, path=path)
     t_start = time.perf_counter()
