@@ -94,22 +94,23 @@ def _median_run(runs: list[tuple[Proc, dict]], own: str) -> tuple[Proc, dict]:
     return Proc(proc.wall_s, proc.cpu_s, max(r[0].max_rss_mb for r in runs)), s
 
 
-def fgo_run(log: Path, gate: str, out: Path, prefix: Sequence[str] = (), key_interval_s: str = "auto",
-            repeat: int = 1) -> tuple[Proc, dict]:
+def _repeated(cmd: Sequence[str], out: Path, own: str, repeat: int) -> tuple[Proc, dict]:
+    """``cmd`` (writing ``out``/summary.json) ``repeat`` times: the run with the median ``own``."""
     runs = []
     for _ in range(repeat):
-        proc = _run([*prefix, _bin("fgo-run"), "--gate", gate, str(log), "--out", str(out), "--no-viewer",
-                     "--no-progress", "--force", "--key-interval", key_interval_s])
+        proc = _run(cmd)
         runs.append((proc, json.loads((out / "summary.json").read_text())))
-    return _median_run(runs, "wall_s")
+    return _median_run(runs, own)
+
+
+def fgo_run(log: Path, gate: str, out: Path, prefix: Sequence[str] = (), key_interval_s: str = "auto",
+            repeat: int = 1) -> tuple[Proc, dict]:
+    return _repeated([*prefix, _bin("fgo-run"), "--gate", gate, str(log), "--out", str(out), "--no-viewer",
+                      "--no-progress", "--force", "--key-interval", key_interval_s], out, "wall_s", repeat)
 
 
 def fgo_spp(log: Path, out: Path, repeat: int = 1) -> tuple[Proc, dict]:
-    runs = []
-    for _ in range(repeat):
-        proc = _run([_bin("fgo-spp"), str(log), "--out", str(out), "--force"])
-        runs.append((proc, json.loads((out / "summary.json").read_text())))
-    return _median_run(runs, "solve_s")
+    return _repeated([_bin("fgo-spp"), str(log), "--out", str(out), "--force"], out, "solve_s", repeat)
 
 
 def compile_project() -> None:

@@ -21,17 +21,14 @@ costs more than it saves; above, joining the parts would hold the stream twice, 
 from __future__ import annotations
 
 import logging
-import os
 import sys
 from dataclasses import dataclass, replace
 
-from epochs.stream import EpochStream, StreamConfig, concat_streams, epoch_stream_part
+from epochs.stream import EpochStream, StreamConfig, concat_streams, epoch_stream_part, stream_spp_config
 from gnss_io.precise import orbit_source
 from gnss_io.spp import SppConfig, SppLayout, spp_layout
 from gnss_io.types import GnssLog
-from plumbing.errors import InputError
-from plumbing.pool import PREFETCH_ENV
-from plumbing.worker import STALL_S, WorkerGone, WorkerProcess, send, worker_main
+from plumbing.worker import STALL_S, WorkerGone, WorkerProcess, helpers_allowed, send, worker_main
 
 __all__ = ["HEAD_FRACTION", "MIN_EPOCHS", "MAX_EPOCHS", "StreamAhead", "ahead_enabled"]
 
@@ -48,8 +45,7 @@ MAX_EPOCHS = 20000
 
 def ahead_enabled(n_epochs: int) -> bool:
     """Whether a run of ``n_epochs`` should have the later part of its stream computed ahead."""
-    return (os.environ.get(PREFETCH_ENV, "1") != "0" and (os.cpu_count() or 1) > 1
-            and MIN_EPOCHS <= n_epochs <= MAX_EPOCHS and os.name == "posix")  # select() on a pipe
+    return helpers_allowed() and MIN_EPOCHS <= n_epochs <= MAX_EPOCHS
 
 
 @dataclass(frozen=True)
@@ -79,10 +75,8 @@ class StreamAhead:
 
     def __init__(self, log: GnssLog, config: StreamConfig, *, spp_config: SppConfig | None = None, name: str = "log"):
         obs = log.obs
-        if obs.n_epochs == 0 or obs.n_obs == 0:
-            raise InputError(f"{name}: no GNSS observations")
         self._log, self._config, self._name = log, config, name
-        self._spp = spp_config or SppConfig(elevation_mask_deg=config.elevation_mask_deg)
+        self._spp = stream_spp_config(log, config, spp_config, name)
         self._layout = spp_layout(obs, self._spp)
         self.split = max(1, min(obs.n_epochs, int(round(HEAD_FRACTION * obs.n_epochs))))
         self._worker: WorkerProcess | None = None

@@ -44,10 +44,10 @@ from gnss_io.obs_model import SigmaRule, clock_system, corrected_pseudorange_m
 from gnss_io.precise import orbit_source
 from gnss_io.orbits import SatelliteSource
 from gnss_io.spp import SppConfig, SppLayout, SppSolution, atmosphere_delays_m, solve_spp, spp_layout
-from gnss_io.types import OBS_COLUMNS, SPEED_OF_LIGHT_MPS, GnssLog, KlobucharParams, ObservationTable
+from gnss_io.types import SPEED_OF_LIGHT_MPS, GnssLog, KlobucharParams, ObservationTable
 from plumbing.errors import InputError
 
-__all__ = ["StreamConfig", "EpochStream", "epoch_stream", "epoch_stream_part", "concat_streams"]
+__all__ = ["StreamConfig", "EpochStream", "epoch_stream", "epoch_stream_part", "concat_streams", "stream_spp_config"]
 
 FloatArray = NDArray[np.float64]
 
@@ -170,11 +170,16 @@ def epoch_stream(log: GnssLog, config: StreamConfig = StreamConfig(), *, spp_con
     ``spp_config`` : settings of the single-point solution (default: its defaults with the
     stream's elevation mask). ``name`` names the log in error messages.
     """
-    obs = log.obs
-    if obs.n_epochs == 0 or obs.n_obs == 0:
+    spp_cfg = stream_spp_config(log, config, spp_config, name)
+    return epoch_stream_part(log, config, 0, log.obs.n_epochs, spp_config=spp_cfg, source=orbit_source(log, name=name))
+
+
+def stream_spp_config(log: GnssLog, config: StreamConfig, spp_config: SppConfig | None, name: str) -> SppConfig:
+    """The single-point settings of ``log``'s stream (``spp_config``, or the defaults with the
+    stream's elevation mask); InputError for a log without GNSS observations."""
+    if log.obs.n_epochs == 0 or log.obs.n_obs == 0:
         raise InputError(f"{name}: no GNSS observations")
-    spp_cfg = spp_config or SppConfig(elevation_mask_deg=config.elevation_mask_deg)
-    return epoch_stream_part(log, config, 0, obs.n_epochs, spp_config=spp_cfg, source=orbit_source(log, name=name))
+    return spp_config or SppConfig(elevation_mask_deg=config.elevation_mask_deg)
 
 
 def epoch_stream_part(log: GnssLog, config: StreamConfig, a: int, b: int, *, spp_config: SppConfig,
@@ -227,13 +232,6 @@ def epoch_stream_part(log: GnssLog, config: StreamConfig, a: int, b: int, *, spp
     )
 
 
-def _concat_tables(tables: list[ObservationTable]) -> ObservationTable:
-    n = np.cumsum([0] + [tb.n_obs for tb in tables])
-    start = np.concatenate([tb.epoch_start[:-1] + k for tb, k in zip(tables, n)] + [n[-1:]]).astype(np.int64)
-    return ObservationTable(np.concatenate([tb.epoch_t_gps_s for tb in tables]), start,
-                            **{c: np.concatenate([getattr(tb, c) for tb in tables]) for c in OBS_COLUMNS})
-
-
 def concat_streams(parts: list[EpochStream]) -> EpochStream:
     """The stream of consecutive parts (:func:`epoch_stream_part`, in epoch order) as one."""
     if len(parts) == 1:
@@ -251,4 +249,4 @@ def concat_streams(parts: list[EpochStream]) -> EpochStream:
         values = [getattr(p, f.name) for p in parts]
         cols[f.name] = None if any(v is None for v in values) else np.concatenate(values)
     return EpochStream(config=first.config, spp_config=first.spp_config, sol=sol, iono=first.iono,
-                       table=_concat_tables([p.table for p in parts]), start=start, **cols)
+                       table=ObservationTable.concat([p.table for p in parts]), start=start, **cols)

@@ -25,15 +25,13 @@ another job).
 from __future__ import annotations
 
 import logging
-import os
 import sys
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from plumbing.pool import PREFETCH_ENV  # "0" in fgo-compare's workers
-from plumbing.worker import STALL_S, WorkerGone, WorkerProcess, send, worker_main
+from plumbing.worker import PREFETCH_ENV, STALL_S, WorkerGone, WorkerProcess, helpers_allowed, send, worker_main
 
 __all__ = ["PREFETCH_ENV", "MIN_EPOCHS", "EpochPrefetch", "prefetch_enabled"]
 
@@ -47,8 +45,7 @@ MIN_EPOCHS = 3000
 def prefetch_enabled(n_feature_epochs: int) -> bool:
     """Whether a run of ``n_feature_epochs`` should have its predictions made ahead: not when
     ``FGO_GATE_PREFETCH=0``, on a single core, for fewer than :data:`MIN_EPOCHS`, or off POSIX."""
-    return (os.environ.get(PREFETCH_ENV, "1") != "0" and (os.cpu_count() or 1) > 1
-            and n_feature_epochs >= MIN_EPOCHS and os.name == "posix")  # select() on a pipe
+    return helpers_allowed() and n_feature_epochs >= MIN_EPOCHS
 
 
 @dataclass(frozen=True)

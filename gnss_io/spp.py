@@ -151,8 +151,9 @@ def solve_spp(obs: ObservationTable, ephemerides: SatelliteSource, iono: Klobuch
     # Padded layout: row k = epoch, column = position within the epoch.
     col = np.arange(n) - obs.epoch_start[ep]
     s_max = layout.width
-    if int(np.diff(obs.epoch_start).max()) > s_max:
-        raise ValueError(f"SppLayout width {s_max} below the fullest epoch's {int(np.diff(obs.epoch_start).max())}")
+    fullest = int(np.diff(obs.epoch_start).max())
+    if fullest > s_max:
+        raise ValueError(f"SppLayout width {s_max} below the fullest epoch's {fullest}")
     n_sys = len(systems)
     n_x = 3 + n_sys
     sys_col = np.full(n, -1)

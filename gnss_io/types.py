@@ -207,6 +207,14 @@ class ObservationTable:
         return ObservationTable(self.epoch_t_gps_s[a:b], self.epoch_start[a:b + 1] - lo,
                                 **{c: getattr(self, c)[lo:hi] for c in OBS_COLUMNS})
 
+    @staticmethod
+    def concat(tables: list["ObservationTable"]) -> "ObservationTable":
+        """Consecutive tables (e.g. parts from :meth:`epochs`) as one."""
+        n = np.cumsum([0] + [tb.n_obs for tb in tables])
+        start = np.concatenate([tb.epoch_start[:-1] + k for tb, k in zip(tables, n)] + [n[-1:]]).astype(np.int64)
+        return ObservationTable(np.concatenate([tb.epoch_t_gps_s for tb in tables]), start,
+                                **{c: np.concatenate([getattr(tb, c) for tb in tables]) for c in OBS_COLUMNS})
+
     def select(self, mask: NDArray[np.bool_]) -> "ObservationTable":
         """Keep observations where ``mask`` (shape ``(N,)``) is true; empty epochs stay."""
         mask = np.asarray(mask, dtype=bool)

@@ -39,6 +39,8 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol, Sequence
 
+from plumbing.worker import PREFETCH_ENV  # "0" in this module's workers
+
 __all__ = ["limit_torch_threads", "PREFETCH_ENV", "MAX_WORKERS", "JobFailure", "Executor", "LocalExecutor", "local_executor", "n_workers", "parallel_map",
            "call_catching", "JobProgress"]
 
@@ -352,11 +354,6 @@ def _die_with_parent(parent_pid: int) -> None:
             os._exit(1)
 
         threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
-#: environment variable a worker sets to "0": its job shares the cores with the other workers'
-#: jobs, so a helper process that would take another core (gate.prefetch) stays off
-PREFETCH_ENV = "FGO_GATE_PREFETCH"
 
 
 def _worker_init(n_threads: int, parent_pid: int | None = None) -> None:

@@ -24,10 +24,21 @@ import weakref
 from pathlib import Path
 from typing import Any, Callable
 
-__all__ = ["STALL_S", "WorkerProcess", "WorkerGone", "send", "worker_main"]
+__all__ = ["PREFETCH_ENV", "STALL_S", "WorkerProcess", "WorkerGone", "helpers_allowed", "send", "worker_main"]
 
 #: a worker that sends nothing for this long is taken as hung
 STALL_S = 60.0
+
+#: environment variable a pool's worker sets to "0" (plumbing.pool, plumbing.ray_pool): its job
+#: shares the cores with the other workers' jobs, so no run starts a helper process on another
+#: core (gate.prefetch, epochs.ahead)
+PREFETCH_ENV = "FGO_GATE_PREFETCH"
+
+
+def helpers_allowed() -> bool:
+    """Whether a run may start a helper process on another core: more than one core, POSIX (the
+    results are read with select() on a pipe), and not where ``FGO_GATE_PREFETCH=0``."""
+    return os.environ.get(PREFETCH_ENV, "1") != "0" and (os.cpu_count() or 1) > 1 and os.name == "posix"
 
 
 class WorkerGone(Exception):
