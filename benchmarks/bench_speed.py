@@ -9,7 +9,8 @@ script, so the numbers share the machine's load of that moment:
   the smoother's own ``wall_s``, and / its CPU time ``cpu_s``), and the whole command (process
   start to exit: start-up, reading, writing) beside the smoother's own time; ``fgo-spp`` on the
   same log the same way.
-- 60 / 600 / 3600 s (``--durations``): passthrough time per epoch and peak memory (max RSS).
+- 60 / 600 / 3600 s (``--durations``): passthrough time per epoch and peak memory (max RSS); a
+  short drive runs until its runs add up to ``--min-own-s`` (6 s: the 60 s drive ~11 times).
 - every figure for each ``--key-intervals`` value (``fgo-run --key-interval``; ``auto``, the
   default, is 0.5 on these logs, which declare a lever arm: 4 of 5 epochs carried onto key
   states; 0 makes states at every epoch, docs/fgo.md "Key states").
@@ -83,9 +84,14 @@ def simulated_log(work: Path, duration_s: float) -> Path:
     return log
 
 
-#: times each command runs; its figures are those of the run with the median own time (peak
-#: memory: the largest of the runs), so that one slow minute of a shared machine does not decide
+#: times each command runs at least; its figures are those of the run with the median own time
+#: (peak memory: the largest of the runs), so that one slow minute of a shared machine does not decide
 REPEAT = 3
+#: a short command runs until its runs' own times add up to this, s (at most MAX_RUNS runs): one
+#: 0.55 s run of the 60 s drive moves by ±10 % with the machine's load, a median of 3 such runs
+#: by nearly as much (as timeit's autorange, more samples where each is short)
+MIN_OWN_S = 6.0
+MAX_RUNS = 15
 
 
 def _median_run(runs: list[tuple[Proc, dict]], own: str) -> tuple[Proc, dict]:
@@ -94,19 +100,23 @@ def _median_run(runs: list[tuple[Proc, dict]], own: str) -> tuple[Proc, dict]:
     return Proc(proc.wall_s, proc.cpu_s, max(r[0].max_rss_mb for r in runs)), s
 
 
-def _repeated(cmd: Sequence[str], out: Path, own: str, repeat: int) -> tuple[Proc, dict]:
-    """``cmd`` (writing ``out``/summary.json) ``repeat`` times: the run with the median ``own``."""
-    runs = []
-    for _ in range(repeat):
+def _repeated(cmd: Sequence[str], out: Path, own: str, repeat: int, min_own_s: float = 0.0) -> tuple[Proc, dict]:
+    """``cmd`` (writing ``out``/summary.json) ``repeat`` times, and more (up to ``MAX_RUNS``) until
+    the runs' ``own`` seconds add up to ``min_own_s``: the run with the median ``own``; the
+    summary gets ``bench_runs``, the number of runs."""
+    runs: list[tuple[Proc, dict]] = []
+    while len(runs) < repeat or (sum(r[1][own] for r in runs) < min_own_s and len(runs) < max(MAX_RUNS, repeat)):
         proc = _run(cmd)
         runs.append((proc, json.loads((out / "summary.json").read_text())))
-    return _median_run(runs, own)
+    proc, s = _median_run(runs, own)
+    return proc, {**s, "bench_runs": len(runs)}
 
 
 def fgo_run(log: Path, gate: str, out: Path, prefix: Sequence[str] = (), key_interval_s: str = "auto",
-            repeat: int = 1) -> tuple[Proc, dict]:
+            repeat: int = 1, min_own_s: float = 0.0) -> tuple[Proc, dict]:
     return _repeated([*prefix, _bin("fgo-run"), "--gate", gate, str(log), "--out", str(out), "--no-viewer",
-                      "--no-progress", "--force", "--key-interval", key_interval_s], out, "wall_s", repeat)
+                      "--no-progress", "--force", "--key-interval", key_interval_s], out, "wall_s", repeat,
+                     min_own_s)
 
 
 def fgo_spp(log: Path, out: Path, repeat: int = 1) -> tuple[Proc, dict]:
@@ -183,6 +193,9 @@ def main(argv: list[str] | None = None) -> int:
                         "0: states at every epoch)")
     p.add_argument("--repeat", type=int, default=REPEAT,
                    help=f"runs of each command; the median run's figures are printed (default {REPEAT})")
+    p.add_argument("--min-own-s", type=float, default=MIN_OWN_S,
+                   help=f"per drive length: run more (up to {MAX_RUNS}) until the runs' own times add up to this "
+                        f"many seconds (default {MIN_OWN_S:g}; 0: --repeat runs)")
     args = p.parse_args(argv)
     repeat = max(1, args.repeat)
     compile_project()
@@ -215,19 +228,29 @@ def main(argv: list[str] | None = None) -> int:
               f"| {proc.max_rss_mb:.0f} | {s.get('command_s', float('nan')):.1f} |")
         out["speed"].append({"command": name, "own_wall_s": own_wall, "own_cpu_s": own_cpu, **asdict(proc)})
 
-    print("\nfgo-run --gate passthrough per drive length (time per epoch: the smoother's own; peak RSS of the command)")
-    print("| --key-interval | duration s | epochs | own wall ms/epoch | own CPU ms/epoch | command wall s | peak RSS MB |")
-    print("|---|---|---|---|---|---|---|")
+    print("\nfgo-run --gate passthrough per drive length (time per epoch: the smoother's own, the median of "
+          "`runs`; of it, the epoch stream's part: `timings_s.spp_s`, in this process or waited for; peak RSS of "
+          "the command)")
+    print("| --key-interval | duration s | epochs | runs | own wall ms/epoch | of it stream | own CPU ms/epoch "
+          "| command wall s | peak RSS MB |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for ki in kis:
+        per_epoch = []
         for d in durations:
             lg = simulated_log(work, d)
             proc, s = fgo_run(lg, "passthrough", work / f"run_{d:g}_passthrough_k{ki}", key_interval_s=ki,
-                              repeat=repeat)
+                              repeat=repeat, min_own_s=args.min_own_s)
             n = s["epochs"]
-            print(f"| {ki} | {d:g} | {n} | {1e3 * s['wall_s'] / n:.2f} | {1e3 * s['timings_s']['cpu_s'] / n:.2f} "
+            per_epoch.append(s["wall_s"] / n)
+            print(f"| {ki} | {d:g} | {n} | {s['bench_runs']} | {1e3 * s['wall_s'] / n:.2f} "
+                  f"| {1e3 * s['timings_s']['spp_s'] / n:.2f} | {1e3 * s['timings_s']['cpu_s'] / n:.2f} "
                   f"| {proc.wall_s:.1f} | {proc.max_rss_mb:.0f} |")
-            out["length"].append({"key_interval_s": ki, "duration_s": d, "epochs": n, "own_wall_s": s["wall_s"],
-                                  "own_cpu_s": s["timings_s"]["cpu_s"], **asdict(proc)})
+            out["length"].append({"key_interval_s": ki, "duration_s": d, "epochs": n, "runs": s["bench_runs"],
+                                  "own_wall_s": s["wall_s"], "own_cpu_s": s["timings_s"]["cpu_s"],
+                                  "stream_s": s["timings_s"]["spp_s"], **asdict(proc)})
+        if len(per_epoch) > 1:
+            print(f"\n--key-interval {ki}: slowest / fastest time per epoch {max(per_epoch) / min(per_epoch):.2f} "
+                  f"(issue 11: within ±20 % of each other)")
 
     if args.profile:
         for gate in SPEED_GATES:

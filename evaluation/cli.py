@@ -263,7 +263,7 @@ def _compare_one(args: Namespace) -> None:
 
 def _compare_fleet(args: Namespace) -> None:
     from evaluation.compare import DEFAULT_GATES, check_gate_names, check_gates, parse_gate_list, warn_skipped
-    from evaluation.fleet import FleetLog, fleet_json, fleet_md, fleet_products, fleet_table_md, run_fleet, write_log_outputs
+    from evaluation.fleet import FleetLog, LogOutputs, fleet_json, fleet_md, fleet_products, fleet_table_md, run_fleet
     from gnss_io.log import read_log
     from plumbing.errors import FgoError
     from plumbing.log_sets import expand_logs, log_names
@@ -332,22 +332,28 @@ def _compare_fleet(args: Namespace) -> None:
         executor = LocalExecutor(1)
     print(f"fgo-compare: {len(fleet)} logs x {len(gates)} gates = {n_jobs} runs on {executor.workers} "
           f"worker{'s' if executor.workers > 1 else ''} ({where})", file=sys.stderr)
-    with executor, JobProgress("fgo-compare", n_jobs, enabled=not args.no_progress) as bar:
-        res = run_fleet(fleet, logs, config, executor=executor, settings=settings, executor_name=where,
-                        on_done=lambda name, run: bar.done(f"{name}: {_run_line(run)}"),
-                        on_failed=lambda name, g, why: bar.done(f"{name}: {g}: FAILED twice ({why})"))
-        bar.close()
+    def run_done(name: str, text: str) -> None:
+        bar.done(f"{name}: {text}")
+        writer.poll()  # folders written meanwhile
+
+    # the workers are stopped (leaving `with executor`) before an interrupted run's staged
+    # outputs are removed (leaving `outs.writing()`), so that none writes into a removed folder
+    try:
         with outs.writing():
             stage = outs.staging(out)
-            items = [(stage / f.name, res.comparisons[f.name], logs[f.name]) for f in fleet
-                     if res.comparisons[f.name].runs]
-            # the local workers write the per-log folders (plots, recordings) too; a Ray cluster's
-            # nodes may not see this file system, so then this process writes them
-            writer = executor if isinstance(executor, LocalExecutor) else LocalExecutor(1)
-            with JobProgress("fgo-compare", len(items), enabled=not args.no_progress, desc="writing") as wbar:
-                writer.map(write_log_outputs, items, on_done=lambda i, _r: wbar.done(f"{items[i][0].name}: outputs written"))
+            with executor, JobProgress("fgo-compare", n_jobs + len(fleet), enabled=not args.no_progress) as bar:
+                # each log's folder is written (on the workers) as soon as its last gate has run
+                writer = LogOutputs(executor, stage, logs, on_written=lambda name, what: bar.done(f"{name}: {what}"))
+                res = run_fleet(fleet, logs, config, executor=executor, settings=settings, executor_name=where,
+                                on_done=lambda name, run: run_done(name, _run_line(run)),
+                                on_failed=lambda name, g, why: run_done(name, f"{g}: FAILED twice ({why})"),
+                                on_log_done=writer)
+                writer.wait()
             write_json(stage / "fleet.json", fleet_json(res))
             (stage / "fleet.md").write_text(fleet_md(res))
+    except BaseException:
+        executor.close(cancel=True)  # e.g. the outputs could not be claimed
+        raise
     print(fleet_table_md(res), end="")
     print(f"fgo-compare: wrote {out}/fleet.md, fleet.json and per log <log>/comparison.* ({len(fleet)} logs, "
           f"{n_jobs} runs, {time.perf_counter() - t0:.1f} s)", file=sys.stderr)

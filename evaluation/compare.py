@@ -368,7 +368,8 @@ def compare_many(plan: dict[str, tuple[GnssLog, Sequence[GateSpec], str]], confi
                  jobs: int = MAX_WORKERS, settings: dict | None = None, executor: Executor | None = None,
                  min_parallel_epochs: int = MIN_PARALLEL_EPOCHS,
                  on_done: Callable[[str, GateRun], None] | None = None, retry_errors: bool = False,
-                 on_failed: Callable[[str, str, str], None] | None = None) -> dict[str, Comparison]:
+                 on_failed: Callable[[str, str, str], None] | None = None,
+                 on_log_done: Callable[[str, Comparison], None] | None = None) -> dict[str, Comparison]:
     """Several comparisons at once: ``plan`` maps a name to (log, specs, log path).
 
     All (log, gate) runs share the workers, so a short log does not leave one idle. Without
@@ -379,6 +380,10 @@ def compare_many(plan: dict[str, tuple[GnssLog, Sequence[GateSpec], str]], confi
     (:mod:`plumbing.pool`); one that fails twice is listed in its comparison's ``failed``,
     ``on_failed(name, gate label, reason)`` is called, and a log whose every run failed gets
     a comparison without runs instead of an error. Without it a raising run stops the call.
+
+    ``on_log_done(name, comparison)`` is called (in this process) as soon as every run of a log
+    has finished, with the comparison returned for it; its ``wall_s`` is then the time from the
+    call's start to that log's last run (e.g. to write a log's outputs while others still run).
     """
     for _log, specs, _p in plan.values():
         _check_specs(list(specs))
@@ -391,29 +396,41 @@ def compare_many(plan: dict[str, tuple[GnssLog, Sequence[GateSpec], str]], confi
         for s in specs:
             items.append((log, s, config, path, settings))
             where.append(name)
+    n_jobs = executor.workers if executor is not None else n_workers(jobs, len(items))
+    results: dict[int, Any] = {}
+    left = {name: len(specs) for name, (_log, specs, _p) in plan.items()}
+    out: dict[str, Comparison] = {}
+
+    def comparison(name: str, wall: float) -> Comparison:
+        mine = [(items[i][1], results[i]) for i in range(len(items)) if where[i] == name]
+        lost = tuple((s.key, r.reason) for s, r in mine if isinstance(r, JobFailure))
+        return Comparison(plan[name][2], tuple(r for _s, r in mine if isinstance(r, GateRun)),
+                          () if retry_errors else lost, wall, n_jobs, dict(settings or {}),
+                          failed=lost if retry_errors else ())
+
     def finished(i: int, r: Any) -> None:
+        results[i] = r
         if isinstance(r, GateRun):
             if on_done is not None:
                 on_done(where[i], r)
         elif on_failed is not None:
             on_failed(where[i], items[i][1].key, r.reason)
+        left[where[i]] -= 1
+        if on_log_done is not None and left[where[i]] == 0:
+            out[where[i]] = comparison(where[i], time.perf_counter() - t0)
+            on_log_done(where[i], out[where[i]])
 
     labels = [f"{items[i][3] or where[i]}: {items[i][1].key}" for i in range(len(items))] if retry_errors else None
-    runs = parallel_map(_run_gate_item, items, jobs=jobs, executor=executor,
-                        on_done=None if on_done is None and on_failed is None else finished,
+    runs = parallel_map(_run_gate_item, items, jobs=jobs, executor=executor, on_done=finished,
                         retry_errors=retry_errors, labels=labels)
     wall = time.perf_counter() - t0
-    n_jobs = executor.workers if executor is not None else n_workers(jobs, len(items))
-    out = {}
-    for name, (_log, _specs, path) in plan.items():
-        mine = [(it[1], r) for it, r, w in zip(items, runs, where) if w == name]
-        lost = tuple((s.key, r.reason) for s, r in mine if isinstance(r, JobFailure))
-        out[name] = Comparison(path, tuple(r for _s, r in mine if isinstance(r, GateRun)),
-                               () if retry_errors else lost, wall, n_jobs, dict(settings or {}),
-                               failed=lost if retry_errors else ())
+    results = dict(enumerate(runs))
+    for name in plan:
+        if name not in out:
+            out[name] = comparison(name, wall)
         if not out[name].runs and not retry_errors:
-            raise FgoError(f"{path or name}: every gate run failed ({out[name].skipped[0][1]})")
-    return out
+            raise FgoError(f"{plan[name][2] or name}: every gate run failed ({out[name].skipped[0][1]})")
+    return {name: out[name] for name in plan}
 
 
 def _run_gate_item(log: GnssLog, spec: GateSpec, config: FgoConfig, log_path: str, settings: dict | None) -> GateRun:

@@ -17,13 +17,17 @@ Outputs, in ``--out``: per log ``<name>/`` with exactly what single-log ``fgo-co
 ``<name>/comparison.rrd`` (its Rerun recording, every gate side by side); ``fleet.md`` (one
 table, a row per log and a column per gate) and ``fleet.json`` (every summary, the failures,
 the executor). The per-log outputs are written by the local worker processes too
-(:func:`write_log_outputs` is a pool job), so plotting does not serialise a parallel run.
+(:func:`write_log_outputs` is a pool job, handed to the pool as soon as the log's last gate has
+run: ``run_fleet(..., on_log_done=...)``), so plotting does not serialise a parallel run and
+mostly happens while other logs still run.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import Future, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -32,10 +36,10 @@ from evaluation.compare import (Comparison, GateRun, GateSpec, comparison_produc
                                 write_comparison)
 from fgo.config import FgoConfig
 from gnss_io.types import GnssLog
-from plumbing.pool import Executor
+from plumbing.pool import Executor, LocalExecutor
 
 __all__ = ["TIMING_KEYS", "FleetLog", "FleetResult", "run_fleet", "comparable_summary", "fleet_table_md",
-           "fleet_json", "fleet_products", "write_log_outputs", "RECORDING"]
+           "fleet_json", "fleet_products", "write_log_outputs", "LogOutputs", "RECORDING"]
 
 logger = logging.getLogger(__name__)
 
@@ -94,16 +98,21 @@ def comparable_summary(d: dict[str, Any]) -> dict[str, Any]:
 def run_fleet(fleet: Sequence[FleetLog], logs: dict[str, GnssLog], config: FgoConfig = FgoConfig(), *,
               executor: Executor | None = None, jobs: int = 2, settings: dict | None = None,
               executor_name: str = "local", on_done: Callable[[str, GateRun], None] | None = None,
-              on_failed: Callable[[str, str, str], None] | None = None) -> FleetResult:
+              on_failed: Callable[[str, str, str], None] | None = None,
+              on_log_done: Callable[[str, Comparison], None] | None = None) -> FleetResult:
     """Every gate of every log of ``fleet`` (``logs``: name -> the read log) through one executor.
 
     ``on_done(log name, run)`` / ``on_failed(log name, gate label, reason)`` are called as jobs
-    finish (in this process). Returns the :class:`FleetResult`.
+    finish, ``on_log_done(log name, comparison)`` when a log's last run has (in this process; its
+    comparison's ``wall_s`` runs from the start to that run). Returns the :class:`FleetResult`.
     """
     plan = {f.name: (logs[f.name], list(f.specs), str(f.path)) for f in fleet}
+    skipped = {f.name: f.skipped for f in fleet}
     t0 = time.perf_counter()
     comps = compare_many(plan, config, jobs=jobs, settings=settings, executor=executor, on_done=on_done,
-                         retry_errors=True, on_failed=on_failed)
+                         retry_errors=True, on_failed=on_failed,
+                         on_log_done=None if on_log_done is None else
+                         lambda name, comp: on_log_done(name, _with_skipped(comp, skipped[name])))
     wall = time.perf_counter() - t0
     comps = {f.name: _with_skipped(comps[f.name], f.skipped) for f in fleet}
     failed = tuple((f.name, g, why) for f in fleet for g, why in comps[f.name].failed)
@@ -137,6 +146,53 @@ def write_log_outputs(out_dir: Path, comp: Comparison, log: GnssLog) -> str:
     write_comparison(out_dir, comp, log)
     log_comparison(comp, log, save=out_dir / RECORDING)
     return str(out_dir)
+
+
+class LogOutputs:
+    """Each log's folder (:func:`write_log_outputs` into ``stage/<name>``), started as soon as
+    the log's last run has finished (pass it as ``run_fleet(..., on_log_done=...)``): on the
+    local worker processes of ``executor`` (in this process with one worker), so that plots and
+    recordings are made while other logs still run; in this process for any other executor (a
+    Ray cluster's nodes may not see this file system). :meth:`wait` returns when all are
+    written (and raises what a writer raised). ``on_written(name, what)`` reports each log, in
+    this process."""
+
+    def __init__(self, executor: Executor, stage: Path, logs: dict[str, GnssLog], *,
+                 on_written: Callable[[str, str], None] | None = None):
+        self._ex = executor if isinstance(executor, LocalExecutor) else LocalExecutor(1)
+        self._stage, self._logs, self._on_written = Path(stage), logs, on_written
+        self._pending: dict[Future, tuple[str, tuple]] = {}
+
+    def __call__(self, name: str, comp: Comparison) -> None:
+        if not comp.runs:
+            self._report(name, "no run finished: no outputs")
+        else:
+            item = (self._stage / name, comp, self._logs[name])
+            self._pending[self._ex.submit(write_log_outputs, *item)] = (name, item)
+        self.poll()
+
+    def poll(self) -> None:
+        """Report the folders written since the last call (e.g. as each run finishes)."""
+        self._collect(block=False)
+
+    def wait(self) -> None:
+        """Block until every log's folder is written."""
+        self._collect(block=True)
+
+    def _collect(self, *, block: bool) -> None:
+        futures = list(self._pending)
+        ready = as_completed(futures) if block else [f for f in futures if f.done()]
+        for fut in ready:
+            name, item = self._pending.pop(fut)
+            if isinstance(fut.exception(), BrokenProcessPool):  # its worker died: write here
+                write_log_outputs(*item)
+            else:
+                fut.result()
+            self._report(name, "outputs written")
+
+    def _report(self, name: str, what: str) -> None:
+        if self._on_written is not None:
+            self._on_written(name, what)
 
 
 def fleet_table_md(res: FleetResult) -> str:

@@ -49,6 +49,10 @@ logger = logging.getLogger(__name__)
 #: Most worker processes (the target machine has two cores; more only adds contention).
 MAX_WORKERS = 2
 
+#: Jobs of one :meth:`LocalExecutor.map` queued or running per worker (the pool's own queue
+#: holds one job beyond the running ones: two keep a worker from waiting for this process)
+IN_FLIGHT = 2
+
 #: ``on_done(i, result)``: job ``i`` (its index in the input) finished with ``result``.
 OnDone = Callable[[int, Any], None]
 #: ``progress(done, total)``: ``done`` of ``total`` jobs have finished.
@@ -168,7 +172,20 @@ class LocalExecutor:
         results: list = [pending] * total
         try:
             pool = self._process_pool()
-            futures = {_submit(pool, call, *head, *it): i for i, it in enumerate(items)}
+            # Submitted a few at a time (IN_FLIGHT per worker), not all at once: the pool runs
+            # jobs in the order they are given, so work an ``on_done`` hands on (a log's outputs
+            # once its last gate has run, :meth:`submit`) runs next, not after every queued job.
+            queue = iter(enumerate(items))
+            futures: dict[Future, int] = {}
+
+            def top_up() -> None:
+                while len(futures) < IN_FLIGHT * self._workers:
+                    nxt = next(queue, None)
+                    if nxt is None:
+                        return
+                    futures[_submit(pool, call, *head, *nxt[1])] = nxt[0]
+
+            top_up()
             retried: set[int] = set()
             while futures:
                 ready, _ = wait(list(futures), return_when=FIRST_COMPLETED)
@@ -184,6 +201,7 @@ class LocalExecutor:
                         r = _give_up(_job_name(labels, fn, i), r.reason)
                     results[i] = r
                     finished(i, r)
+                top_up()
         except BrokenProcessPool:
             self._drop_pool()
             missing = [i for i, r in enumerate(results) if r is pending]
@@ -210,7 +228,8 @@ class LocalExecutor:
     def submit(self, fn: Callable, *args: Any) -> Future:
         """``fn(*args)`` on a worker, now, beside this process's own work (one worker: here, at
         once); the future's ``result()`` returns or raises what ``fn`` did. For work ahead of a
-        :meth:`map` (e.g. checking the gates while this process reads the logs)."""
+        :meth:`map` (e.g. checking the gates while this process reads the logs), or handed on
+        by its ``on_done`` (it then runs after the few jobs already queued)."""
         if self._workers <= 1:
             fut: Future = Future()
             try:

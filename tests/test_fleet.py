@@ -165,8 +165,11 @@ def test_cli_many_logs_writes_a_folder_and_a_recording_per_log(fleet_dir, tmp_pa
         assert (out / n / "comparison.rrd").stat().st_size > 0 and (out / n / "error_cdf.png").is_file()
     rows = [ln for ln in cap.out.splitlines() if ln.startswith("| drive_")]
     assert len(rows) == 3
-    progress = [ln for ln in cap.err.splitlines() if "/6] " in ln]
-    assert [ln.split("]")[0].split("[")[1] for ln in progress] == [f"{k}/6" for k in range(1, 7)]
+    # 6 runs and 3 log folders, counted together; one worker: each folder right after its log's runs
+    progress = [ln for ln in cap.err.splitlines() if "/9] " in ln]
+    assert [ln.split("]")[0].split("[")[1] for ln in progress] == [f"{k}/9" for k in range(1, 10)]
+    assert [ln.split("] ")[1].split(":")[0] + (" written" if "outputs written" in ln else "") for ln in progress] == \
+        [n for n in ("drive_603", "drive_601", "drive_602") for n in (n, n, f"{n} written")]
 
 
 def test_no_progress_silences_the_job_lines(fleet_dir, tmp_path, capsys):

@@ -109,3 +109,25 @@ def test_close_stops_the_idle_workers_at_once():
     assert pids and all(psutil.pid_exists(p) for p in pids)
     ex.close()
     assert not any(psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE for p in pids)
+
+
+def _started_at(x: int, pause_s: float) -> tuple[int, float]:
+    import time
+
+    t = time.monotonic()  # system-wide clock: comparable between the worker processes
+    time.sleep(pause_s)
+    return x, t
+
+
+def test_a_job_handed_on_by_on_done_runs_before_the_maps_later_jobs():
+    # fgo-compare writes a log's outputs once its last gate has run: that job must not wait
+    # behind every gate run still queued (the map submits a few jobs at a time)
+    with LocalExecutor(2) as ex:
+        ex.map(_started_at, [(-1, 0.0), (-2, 0.0)])  # both workers started
+        follow: list = []
+        res = ex.map(_started_at, [(i, 0.1) for i in range(12)],
+                     on_done=lambda i, r: follow.append(ex.submit(_started_at, 100, 0.0)) if i == 0 else None)
+        _x, t_follow = follow[0].result()
+    started = sorted(t for _x, t in res)
+    # queued behind at most IN_FLIGHT jobs per worker, not behind the other 11
+    assert t_follow < started[6]
