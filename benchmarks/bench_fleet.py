@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     ratio = pool["wall_s"] / seq["wall_s"]
     print()
     print(f"2 workers / sequential (fastest of each) = {ratio:.2f} (issue 11: <= 0.6): {'met' if ratio <= 0.6 else 'NOT met'}"
-          f"; runs' own time (fleet.json wall_s): {pool['fleet']['wall_s']:.1f} / {seq['fleet']['wall_s']:.1f} s")
+          f"; runs' own time (fleet.json wall_s, with the folders written meanwhile): {pool['fleet']['wall_s']:.1f} / {seq['fleet']['wall_s']:.1f} s")
     if args.json:
         args.json.write_text(json.dumps([{k: (str(v) if k == "out" else v) for k, v in r.items() if k != "fleet"}
                                          for r in rows], indent=2) + "\n")

@@ -66,8 +66,9 @@ class FleetResult:
     """Every comparison of a fleet run, by log name (the order of the logs).
 
     ``failed``: (log name, gate label, reason) of the runs that failed twice; ``wall_s``: the
-    runs' elapsed time (s, not the writing); ``workers``: jobs at once; ``executor``: where
-    they ran (``local`` or ``ray ADDRESS``).
+    runs' elapsed time (s; with :class:`LogOutputs` as ``on_log_done`` it includes the folders
+    written meanwhile, all of them on one worker); ``workers``: jobs at once; ``executor``:
+    where they ran (``local`` or ``ray ADDRESS``).
     """
 
     logs: tuple[FleetLog, ...]

@@ -34,7 +34,7 @@ from fgo.carry import declares_lever_arm
 from fgo.noise import Weighting
 from fgo.config import FgoConfig, SolverKind
 from fgo.engines import EpochState
-from fgo.smoother import EpochObservations, FgoEstimator
+from fgo.smoother import EpochObservations, FgoEstimator, usable_rows
 from gate.base import GateEpoch, ObservationGate, PredictedState, PredictionSource, check_decision
 from gnss_io.corrections import geometric_range_m
 from plumbing.errors import InputError
@@ -257,6 +257,7 @@ def _run(log: GnssLog, gate: ObservationGate, config: FgoConfig, stream: EpochSt
     el_all = stream.el_rad.copy()
     az_all = stream.az_rad.copy()
     pr_corr_all = stream.pr_corrected_m.copy()
+    clean = _clean_epochs(stream, sigma_used)
     k_of_epoch = np.full(n_ep, -1, dtype=np.int64)
     window: deque[GateEpoch] = deque()
     window_s = float(getattr(gate, "window_s", 0.0) or 0.0)
@@ -293,6 +294,7 @@ def _run(log: GnssLog, gate: ObservationGate, config: FgoConfig, stream: EpochSt
                 np.concatenate([a, b[m0:]]) for a, b in ((sigma_used, stream.pr_sigma_m), (el_all, stream.el_rad),
                                                          (az_all, stream.az_rad), (pr_corr_all, stream.pr_corrected_m)))
             v_fd, v_fd_sigma = _difference_velocity(sol)
+            clean = _clean_epochs(stream, sigma_used)
         t = float(obs.epoch_t_gps_s[i])
         if not stream.epoch_new_time[i]:
             # Same time twice (or going back): the state at that time is already estimated.
@@ -323,7 +325,9 @@ def _run(log: GnssLog, gate: ObservationGate, config: FgoConfig, stream: EpochSt
         if not est.started:
             pred_state = None
             predicted = _spp_prediction(sol, i)
+        as_streamed = bool(clean[i])  # the epoch's rows are the stream's, all usable (until changed below)
         if not sol.solved[i] and predicted.known and len(ge):
+            as_streamed = False
             ge = stream.at_position(ge, predicted.p_ecef_m)
             mask = ge.el_rad >= np.deg2rad(config.obs.elevation_mask_deg)
             el_all[sl], az_all[sl], pr_corr_all[sl] = ge.el_rad, ge.az_rad, ge.pr_corrected_m
@@ -346,9 +350,11 @@ def _run(log: GnssLog, gate: ObservationGate, config: FgoConfig, stream: EpochSt
         if decision.sigma_m is not None:
             sigma_pred[sl] = decision.sigma_m
             if config.obs.weighting is Weighting.PREDICTED:
+                as_streamed = False
                 s = np.asarray(decision.sigma_m, dtype=np.float64)
                 sigma_used[sl] = np.where(np.isfinite(s), np.maximum(s, config.obs.min_sigma_m), sigma_used[sl])
         if decision.extra_sigma_m is not None:  # de-weighting: the predicted error in quadrature
+            as_streamed = False
             extra = np.asarray(decision.extra_sigma_m, dtype=np.float64)
             sigma_used[sl] = np.where(np.isfinite(extra), np.hypot(sigma_used[sl], extra), sigma_used[sl])
         if window_s > 0:
@@ -356,11 +362,13 @@ def _run(log: GnssLog, gate: ObservationGate, config: FgoConfig, stream: EpochSt
             while window and window[0].t_gps_s < t - window_s:
                 window.popleft()
         if decision.bias_m is not None:  # the predicted bias out of the pseudoranges the factors use
+            as_streamed = False
             bias = np.asarray(decision.bias_m, dtype=np.float64)
             ge = replace(ge, pr_corrected_m=ge.pr_corrected_m - np.where(np.isfinite(bias), bias, 0.0))
             pr_corr_all[sl] = ge.pr_corrected_m
 
-        epoch_obs = _epoch_observations(ge, keep, mask, sigma_used[sl], stream, sl, sol, i, config).finite()
+        epoch_obs = _epoch_observations(ge, keep, mask, sigma_used[sl], stream, sl, sol, i, config, as_streamed)
+        epoch_obs = epoch_obs.finite()
         n_factors[i] = epoch_obs.pr_corrected_m.shape[0] + (epoch_obs.doppler_hz.shape[0] if config.use_doppler else 0)
         v_i, v_sigma = _start_velocity(sol, v_fd, v_fd_sigma, i)
         if est.started:
@@ -478,26 +486,40 @@ def _with_status(result: RunResult, est: FgoEstimator, k_of_epoch: NDArray, n_fa
                    restarts_diverged=restarts_diverged)
 
 
+def _clean_epochs(stream: EpochStream, sigma: NDArray) -> NDArray[np.bool_]:
+    """(E,) whether every candidate row of an epoch is usable as the stream gives it (with the
+    pseudorange sigmas ``sigma``): :func:`fgo.smoother.usable_rows` once for the whole log, so
+    that such an epoch skips the check of each row (``EpochObservations.checked_finite``)."""
+    pr_ok, d_ok = usable_rows(stream.pr_corrected_m, sigma, stream.sat_p_ecef_m, stream.table.doppler_hz,
+                              stream.wavelength_m, stream.doppler_sigma_mps, stream.sat_p_ecef_m,
+                              stream.sat_v_ecef_mps, stream.sat_clk_drift_sps)
+    clean = np.ones(stream.n_epochs, dtype=bool)
+    clean[stream.epoch[~(pr_ok & d_ok)]] = False
+    return clean
+
+
 def _epoch_observations(ge: GateEpoch, keep: NDArray, usable: NDArray, sigma: NDArray, stream: EpochStream,
-                        sl: slice, sol: SppSolution, i: int, cfg: FgoConfig) -> EpochObservations:
+                        sl: slice, sol: SppSolution, i: int, cfg: FgoConfig, clean: bool = False) -> EpochObservations:
     """The factors' inputs: kept pseudoranges; Dopplers of kept rows (or of all usable rows
-    when ``cfg.gate_doppler`` is false)."""
+    when ``cfg.gate_doppler`` is false). ``clean``: every row of the epoch is known usable
+    (:func:`_clean_epochs`), so is every subset."""
     d_sel = keep if cfg.gate_doppler else usable
     lam_all = stream.wavelength_m[sl]
     dop_all = ge.epoch.doppler_hz
-    if keep.all() and d_sel.all() and np.isfinite(dop_all).all() and np.isfinite(lam_all).all():
+    if keep.all() and d_sel.all() and (clean or (np.isfinite(dop_all).all() and np.isfinite(lam_all).all())):
         # Everything kept (the common case): the epoch's views as they are, no gathers.
-        return EpochObservations(
+        eo = EpochObservations(
             clock_system=ge.clock_system, pr_corrected_m=ge.pr_corrected_m, pr_sigma_m=sigma,
             sat_p_ecef_m=ge.sat_p_ecef_m, doppler_clock_system=ge.clock_system, doppler_hz=dop_all,
             wavelength_m=lam_all, doppler_sat_p_ecef_m=ge.sat_p_ecef_m, sat_v_ecef_mps=ge.sat_v_ecef_mps,
             sat_clk_drift_sps=ge.sat_clk_drift_sps, doppler_sigma_mps=stream.doppler_sigma_mps[sl],
             spp_clk_m=_spp_clock_m(sol, i), sat_id=ge.sat_id, doppler_sat_id=ge.sat_id,
         )
+        return eo.checked_finite() if clean else eo
     k = np.flatnonzero(keep)
     d = np.flatnonzero(d_sel)
     d = d[np.isfinite(dop_all[d]) & np.isfinite(lam_all[d])]
-    return EpochObservations(
+    eo = EpochObservations(
         clock_system=ge.clock_system[k], pr_corrected_m=ge.pr_corrected_m[k], pr_sigma_m=sigma[k],
         sat_p_ecef_m=ge.sat_p_ecef_m[k],
         doppler_clock_system=ge.clock_system[d], doppler_hz=dop_all[d], wavelength_m=lam_all[d],
@@ -505,6 +527,7 @@ def _epoch_observations(ge: GateEpoch, keep: NDArray, usable: NDArray, sigma: ND
         sat_clk_drift_sps=ge.sat_clk_drift_sps[d], doppler_sigma_mps=stream.doppler_sigma_mps[sl][d],
         spp_clk_m=_spp_clock_m(sol, i), sat_id=ge.sat_id[k], doppler_sat_id=ge.sat_id[d],
     )
+    return eo.checked_finite() if clean else eo
 
 
 def _assemble(gate, obs, sol, stream, est, final, k_of_epoch, keep, p_nlos, sigma_pred, sigma_used, el, az, pr_corr,

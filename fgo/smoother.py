@@ -58,7 +58,7 @@ from gnss_io.frames import EnuFrame, r_ecef_enu
 from gnss_io.types import SPEED_OF_LIGHT_MPS, ImuSamples, OdometrySamples
 from plumbing.errors import FgoError
 
-__all__ = ["SegmentStart", "EpochObservations", "FgoEstimator"]
+__all__ = ["SegmentStart", "EpochObservations", "FgoEstimator", "usable_rows"]
 
 logger = logging.getLogger(__name__)
 
@@ -115,18 +115,34 @@ class EpochObservations:
         """
         if self.__dict__.get("_checked_finite"):  # already checked (run_fgo, then step)
             return self
-        pr_ok = (np.isfinite(self.pr_corrected_m) & np.isfinite(self.pr_sigma_m) & (self.pr_sigma_m > 0)
-                 & np.isfinite(self.sat_p_ecef_m).all(axis=1))
-        d_ok = (np.isfinite(self.doppler_hz) & np.isfinite(self.wavelength_m) & np.isfinite(self.doppler_sigma_mps)
-                & (self.doppler_sigma_mps > 0) & np.isfinite(self.doppler_sat_p_ecef_m).all(axis=1)
-                & np.isfinite(self.sat_v_ecef_mps).all(axis=1) & np.isfinite(self.sat_clk_drift_sps))
+        pr_ok, d_ok = usable_rows(self.pr_corrected_m, self.pr_sigma_m, self.sat_p_ecef_m, self.doppler_hz,
+                                  self.wavelength_m, self.doppler_sigma_mps, self.doppler_sat_p_ecef_m,
+                                  self.sat_v_ecef_mps, self.sat_clk_drift_sps)
         if pr_ok.all() and d_ok.all():
-            object.__setattr__(self, "_checked_finite", True)  # a cache, not state: frozen otherwise
-            return self
+            return self.checked_finite()
         pr_names = ("clock_system", "pr_corrected_m", "pr_sigma_m", "sat_p_ecef_m", "sat_id")
         return EpochObservations(**{
             f.name: getattr(self, f.name) if f.name == "spp_clk_m"
             else getattr(self, f.name)[pr_ok if f.name in pr_names else d_ok] for f in fields(self)})
+
+
+    def checked_finite(self) -> "EpochObservations":
+        """This epoch, known to have only rows :meth:`finite` keeps (checked by the caller, e.g.
+        ``run_fgo`` for a whole log at once with :func:`usable_rows`): :meth:`finite` is then free."""
+        object.__setattr__(self, "_checked_finite", True)  # a cache, not state: frozen otherwise
+        return self
+
+
+def usable_rows(pr_corrected_m, pr_sigma_m, sat_p_ecef_m, doppler_hz, wavelength_m, doppler_sigma_mps,
+                doppler_sat_p_ecef_m, sat_v_ecef_mps, sat_clk_drift_sps) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """(pseudorange rows, Doppler rows) whose every factor input is finite and whose sigma is
+    positive: the rule of :meth:`EpochObservations.finite`, for any number of rows."""
+    pr_ok = (np.isfinite(pr_corrected_m) & np.isfinite(pr_sigma_m) & (pr_sigma_m > 0)
+             & np.isfinite(sat_p_ecef_m).all(axis=1))
+    d_ok = (np.isfinite(doppler_hz) & np.isfinite(wavelength_m) & np.isfinite(doppler_sigma_mps)
+            & (doppler_sigma_mps > 0) & np.isfinite(doppler_sat_p_ecef_m).all(axis=1)
+            & np.isfinite(sat_v_ecef_mps).all(axis=1) & np.isfinite(sat_clk_drift_sps))
+    return pr_ok, d_ok
 
 
 # --------------------------------------------------------------------------- estimator

@@ -222,6 +222,23 @@ def test_without_doppler_the_imu_smoother_still_starts(drive):
     assert s["h_rmse_m"] < 5.0  # urban code noise with an IMU: a few metres
 
 
+def test_dopplers_missing_on_some_rows_are_dropped_alone(drive, monkeypatch):
+    # Receivers leave Doppler out on some signals: those epochs keep their pseudoranges and lose
+    # only those Doppler rows. run_fgo checks the rows of the whole log at once and skips the
+    # per-epoch check for epochs found clean; the same run checked epoch by epoch (as before
+    # that shortcut) must give the same bits.
+    import fgo.run as fgo_run
+
+    dop = drive.obs.doppler_hz.copy()
+    dop[::7] = np.nan
+    log = _with_columns(drive, doppler_hz=dop)
+    fast = run_fgo(log, make_gate("raim"), FgoConfig())
+    monkeypatch.setattr(fgo_run, "_clean_epochs", lambda stream, sigma: np.zeros(stream.n_epochs, dtype=bool))
+    slow = run_fgo(log, make_gate("raim"), FgoConfig())
+    assert np.array_equal(fast.p_ecef_m, slow.p_ecef_m, equal_nan=True)
+    assert np.array_equal(fast.keep, slow.keep)
+
+
 def test_gps_only_log(drive):
     result, s, _err = run(gps_only(drive))
     assert s["systems"] == ["G"] and s["epochs_fgo"] > 0.8 * s["epochs"]
