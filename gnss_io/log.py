@@ -27,6 +27,7 @@ from __future__ import annotations
 import itertools
 import json
 import logging
+import struct
 from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -41,6 +42,7 @@ from mcap_protobuf.writer import Writer
 from plumbing.errors import InputError
 from plumbing.products import OutputSet
 from gnss_io.log_schema import SCHEMA_VERSION, messages
+from gnss_io.mcap_messages import iter_metadata, iter_topic_messages
 from gnss_io.types import (
     GPS_UNIX_OFFSET_S,
     OBS_COLUMNS,
@@ -366,15 +368,14 @@ def read_log(path: Path, *, topics: Iterable[str] | None = None) -> GnssLog:
     with _open(path) as f:
         try:
             reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
-            for record in reader.iter_metadata():
+            for record in iter_metadata(f, reader):
                 if record.name == _METADATA_NAME:
                     meta = dict(record.metadata)
             topic_names = [TOPICS[k] for k in wanted]
             by_topic = {v: k for k, v in TOPICS.items()}
-            for _schema, channel, _message, decoded in reader.iter_decoded_messages(topics=topic_names,
-                                                                                      log_time_order=False):
-                collected[by_topic[channel.topic]].append(decoded)
-        except (McapError, EOFError, ValueError, KeyError, OSError) as err:
+            for topic, decoded in iter_topic_messages(f, reader, topic_names):
+                collected[by_topic[topic]].append(decoded)
+        except (McapError, EOFError, ValueError, KeyError, OSError, struct.error) as err:
             raise InputError(f"{path}: not a readable fgo MCAP log ({type(err).__name__}: {err})") from None
         except Exception as err:  # protobuf DecodeError and friends from a damaged chunk
             raise InputError(f"{path}: corrupt MCAP log ({type(err).__name__}: {err})") from None

@@ -77,14 +77,42 @@ def test_refuses_to_overwrite_without_force(tmp_path: Path) -> None:
     assert read_log(out).obs.n_epochs == 50
 
 
-@pytest.mark.parametrize("damage", ["truncated", "garbage", "empty"])
+@pytest.mark.parametrize("layout", ["lz4", "uncompressed", "no chunk index"])
+def test_other_writers_layouts_read_the_same(tmp_path: Path, monkeypatch, layout: str) -> None:
+    # read_log walks the chunks itself (gnss_io.mcap_messages): any compression MCAP allows, and
+    # a file without a chunk index (the mcap library's own reading then), give the same log
+    import functools
+
+    import mcap_protobuf.writer as pbw
+    from mcap.writer import CompressionType, IndexType
+
+    from gnss_io import log as log_module
+
+    log = _log(np.random.default_rng(11))
+    write_log(tmp_path / "zstd.mcap", log)
+    kw = {"lz4": {"compression": CompressionType.LZ4}, "uncompressed": {"compression": CompressionType.NONE},
+          "no chunk index": {"index_types": IndexType.NONE}}[layout]
+    monkeypatch.setattr(pbw, "McapWriter", functools.partial(pbw.McapWriter, **kw))
+    with open(tmp_path / "other.mcap", "xb") as f:
+        writer = pbw.Writer(f)
+        log_module._write_contents(writer, log)
+        writer.finish()
+    a, b = read_log(tmp_path / "zstd.mcap"), read_log(tmp_path / "other.mcap")
+    assert dataclass_arrays_equal(a.obs, b.obs) and a.ephemerides == b.ephemerides and a.info == b.info
+    for name in ("imu", "odometry", "truth", "labels"):
+        assert dataclass_arrays_equal(getattr(a, name), getattr(b, name)), name
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "empty", "flipped byte"])
 def test_damaged_file_gives_input_error(tmp_path: Path, damage: str) -> None:
     good = tmp_path / "good.mcap"
     write_log(good, _log(np.random.default_rng(10)))
     data = good.read_bytes()
     bad = tmp_path / "bad.mcap"
+    flipped = bytearray(data)
+    flipped[len(data) // 3] ^= 0xFF  # inside the first chunk's compressed records
     bad.write_bytes({"truncated": data[: len(data) // 2], "garbage": b"\x89MCAP0\r\n" + bytes(range(256)) * 20,
-                     "empty": b""}[damage])
+                     "empty": b"", "flipped byte": bytes(flipped)}[damage])
     with pytest.raises(InputError):
         read_log(bad)
 
