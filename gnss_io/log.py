@@ -473,7 +473,7 @@ def _obs_from_msgs(msgs: list) -> ObservationTable:
         # per epoch per column was a third of reading a 10 Hz log).
         flat = itertools.chain.from_iterable(getattr(m, c) for m in msgs)
         if c in ("sat_id", "signal"):
-            cols[c] = np.array(list(flat), dtype="<U3")
+            cols[c] = np.fromiter(flat, dtype="<U3", count=total)
         elif c == "lli":
             cols[c] = np.fromiter(flat, dtype=np.int32, count=total)
         else:
