@@ -67,7 +67,7 @@ class FleetResult:
 
     ``failed``: (log name, gate label, reason) of the runs that failed twice; ``wall_s``: the
     runs' elapsed time (s; with :class:`LogOutputs` as ``on_log_done`` it includes the folders
-    written meanwhile, all of them on one worker); ``workers``: jobs at once; ``executor``:
+    written meanwhile, and all of them with one worker); ``workers``: jobs at once; ``executor``:
     where they ran (``local`` or ``ray ADDRESS``).
     """
 
