@@ -71,6 +71,8 @@ def iter_topic_messages(f: IO[bytes], reader: McapReader, topics: Sequence[str],
                 hit = decoders.get(channel_id)
                 if hit is not None:
                     yield hit[0], hit[1](data[body + _MESSAGE_HEAD.size:off])
+                elif channel_id not in summary.channels:  # as the library: a damaged or foreign file
+                    raise ValueError(f"message on channel {channel_id}, which the file's summary does not list")
 
 
 def iter_metadata(f: IO[bytes], reader: McapReader) -> Iterator[Metadata]:
