@@ -44,7 +44,7 @@ from gnss_io.obs_model import SigmaRule, clock_system, corrected_pseudorange_m
 from gnss_io.precise import orbit_source
 from gnss_io.orbits import SatelliteSource
 from gnss_io.spp import SppConfig, SppLayout, SppSolution, atmosphere_delays_m, solve_spp, spp_layout
-from gnss_io.types import SPEED_OF_LIGHT_MPS, GnssLog, KlobucharParams, ObservationTable
+from gnss_io.types import SPEED_OF_LIGHT_MPS, GnssLog, KlobucharParams, ObservationTable, concat_starts
 from plumbing.errors import InputError
 
 __all__ = ["StreamConfig", "EpochStream", "epoch_stream", "epoch_stream_part", "concat_streams", "stream_spp_config"]
@@ -239,8 +239,7 @@ def concat_streams(parts: list[EpochStream]) -> EpochStream:
     first = parts[0]
     sol = SppSolution(**{f.name: first.sol.systems if f.name == "systems"
                          else np.concatenate([getattr(p.sol, f.name) for p in parts]) for f in fields(SppSolution)})
-    m = np.cumsum([0] + [p.n_candidates for p in parts])
-    start = np.concatenate([p.start[:-1] + k for p, k in zip(parts, m)] + [m[-1:]]).astype(np.int64)
+    start = concat_starts([p.start for p in parts], [p.n_candidates for p in parts])
     special = {"config", "spp_config", "sol", "iono", "table", "start"}
     cols = {}
     for f in fields(EpochStream):

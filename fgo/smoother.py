@@ -125,7 +125,6 @@ class EpochObservations:
             f.name: getattr(self, f.name) if f.name == "spp_clk_m"
             else getattr(self, f.name)[pr_ok if f.name in pr_names else d_ok] for f in fields(self)})
 
-
     def checked_finite(self) -> "EpochObservations":
         """This epoch, known to have only rows :meth:`finite` keeps (checked by the caller, e.g.
         ``run_fgo`` for a whole log at once with :func:`usable_rows`): :meth:`finite` is then free."""

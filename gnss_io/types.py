@@ -31,6 +31,7 @@ __all__ = [
     "gps_week_tow",
     "Epoch",
     "ObservationTable",
+    "concat_starts",
     "KeplerEphemeris",
     "GlonassEphemeris",
     "Ephemeris",
@@ -136,6 +137,14 @@ class Epoch:
         return self.sat_id.astype("<U1")
 
 
+def concat_starts(starts: list[NDArray[np.int64]], sizes: list[int]) -> NDArray[np.int64]:
+    """The ``(E + 1,)`` group starts of consecutive parts joined: each part's ``starts`` (its
+    groups' first rows, and its row count last) shifted by the ``sizes`` (rows) of the parts
+    before it."""
+    offset = np.cumsum([0] + list(sizes))
+    return np.concatenate([st[:-1] + k for st, k in zip(starts, offset)] + [offset[-1:]]).astype(np.int64)
+
+
 @dataclass(frozen=True)
 class ObservationTable:
     """Columnar store of many epochs: every observation of a log in flat arrays.
@@ -210,8 +219,7 @@ class ObservationTable:
     @staticmethod
     def concat(tables: list["ObservationTable"]) -> "ObservationTable":
         """Consecutive tables (e.g. parts from :meth:`epochs`) as one."""
-        n = np.cumsum([0] + [tb.n_obs for tb in tables])
-        start = np.concatenate([tb.epoch_start[:-1] + k for tb, k in zip(tables, n)] + [n[-1:]]).astype(np.int64)
+        start = concat_starts([tb.epoch_start for tb in tables], [tb.n_obs for tb in tables])
         return ObservationTable(np.concatenate([tb.epoch_t_gps_s for tb in tables]), start,
                                 **{c: np.concatenate([getattr(tb, c) for tb in tables]) for c in OBS_COLUMNS})
 
