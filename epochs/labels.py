@@ -35,12 +35,17 @@ def align_labels(t_gps_s: NDArray, sat_id: NDArray, signal: NDArray, labels: Nlo
     err = np.full(n, np.nan)
     if labels is None or len(labels) == 0 or n == 0:
         return nlos, err
+    # Only labels within the tolerance of the observations' time span can match: a part of a
+    # long log (epochs.ahead) then sorts its own labels, not the whole log's.
+    lab_t_all = np.asarray(labels.t_gps_s, dtype=np.float64)
+    near = np.flatnonzero((lab_t_all >= t.min() - tolerance_s) & (lab_t_all <= t.max() + tolerance_s))
+    lab_t = lab_t_all[near]
     sat = np.asarray(sat_id).astype("<U4")
     sig = np.asarray(signal).astype("<U4")
-    lab_sat = labels.sat_id.astype("<U4")
-    lab_sig = labels.signal.astype("<U4")
-    t0 = float(min(t.min(), labels.t_gps_s.min()))
-    span = float(max(t.max(), labels.t_gps_s.max()) - t0) + 100.0 * max(tolerance_s, 1.0)
+    lab_sat = labels.sat_id[near].astype("<U4")
+    lab_sig = labels.signal[near].astype("<U4")
+    t0 = float(min(t.min(), lab_t_all.min()))
+    span = float(max(t.max(), lab_t_all.max()) - t0) + 100.0 * max(tolerance_s, 1.0)
     for specific in (False, True):  # "any signal" labels first, so signal-specific ones win
         sel = (lab_sig != "") if specific else (lab_sig == "")
         if not sel.any():
@@ -49,7 +54,7 @@ def align_labels(t_gps_s: NDArray, sat_id: NDArray, signal: NDArray, labels: Nlo
         lab_name = np.char.add(np.char.add(lab_sat[sel], "|"), lab_sig[sel]) if specific else lab_sat[sel]
         names, inv = np.unique(np.concatenate([obs_name, lab_name]), return_inverse=True)
         c_obs = inv[:n].astype(np.float64) * span + (t - t0)
-        c_lab = inv[n:].astype(np.float64) * span + (labels.t_gps_s[sel] - t0)
+        c_lab = inv[n:].astype(np.float64) * span + (lab_t[sel] - t0)
         order = np.argsort(c_lab, kind="stable")
         cl = c_lab[order]
         pos = np.searchsorted(cl, c_obs)
@@ -58,7 +63,7 @@ def align_labels(t_gps_s: NDArray, sat_id: NDArray, signal: NDArray, labels: Nlo
         take_hi = np.abs(cl[hi] - c_obs) <= np.abs(c_obs - cl[lo])
         best = np.where(take_hi, hi, lo)
         hit = np.abs(cl[best] - c_obs) <= tolerance_s
-        src = np.flatnonzero(sel)[order[best[hit]]]
+        src = near[np.flatnonzero(sel)[order[best[hit]]]]
         nlos[hit] = labels.nlos[src]
         err[hit] = labels.pr_error_m[src]
     return nlos, err

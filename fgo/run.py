@@ -231,8 +231,8 @@ def _check_stream(obs, sol: SppSolution, n_candidates: int, path: str) -> None:
 
 def _run(log: GnssLog, gate: ObservationGate, config: FgoConfig, stream: EpochStream, ahead: StreamAhead | None,
          t_start: float, cpu_start: float, progress, path: str) -> RunResult:
-    """run_fgo's loop over the epochs of ``stream`` (with ``ahead``: its first part, the whole
-    from epoch ``ahead.split`` on)."""
+    """run_fgo's loop over the epochs of ``stream`` (with ``ahead``: its first part, longer
+    from epoch ``ahead.split`` on, :meth:`epochs.ahead.StreamAhead.extend`)."""
     obs = log.obs
     sol = stream.sol
     t_spp = time.perf_counter() - t_start
@@ -281,12 +281,14 @@ def _run(log: GnssLog, gate: ObservationGate, config: FgoConfig, stream: EpochSt
     far_since: float | None = None  # first epoch of the current run of predictions far from the fix
 
     for i in range(n_ep):
-        if i == split:  # the rest of the stream, from the worker: the same arrays, longer
+        if i == split:  # the next part of the stream, from the worker: the same arrays, longer
             tw = time.perf_counter()
-            stream = ahead.whole()
+            stream = ahead.extend()
             wait_s += time.perf_counter() - tw
+            split = ahead.split
             sol = stream.sol
-            _check_stream(obs, sol, stream.row.size, path)
+            if split == n_ep:
+                _check_stream(obs, sol, stream.row.size, path)
             m0, m = keep_all.shape[0], stream.row.size
             keep_all = np.concatenate([keep_all, np.zeros(m - m0, dtype=bool)])
             p_nlos, sigma_pred = (np.concatenate([a, np.full(m - m0, np.nan)]) for a in (p_nlos, sigma_pred))

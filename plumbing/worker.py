@@ -16,15 +16,18 @@ from __future__ import annotations
 import contextlib
 import os
 import pickle
+import queue
 import select
 import subprocess
 import sys
 import tempfile
+import threading
 import weakref
 from pathlib import Path
 from typing import Any, Callable
 
-__all__ = ["PREFETCH_ENV", "STALL_S", "WorkerProcess", "WorkerGone", "helpers_allowed", "send", "worker_main"]
+__all__ = ["PREFETCH_ENV", "STALL_S", "SendBehind", "WorkerProcess", "WorkerGone", "helpers_allowed", "send",
+           "worker_main"]
 
 #: a worker that sends nothing for this long is taken as hung
 STALL_S = 60.0
@@ -45,11 +48,50 @@ class WorkerGone(Exception):
     """The worker ended, failed, sent an error, or sent nothing for the stall timeout."""
 
 
+def _framed(message: Any) -> bytes:
+    data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+    return len(data).to_bytes(8, "little") + data
+
+
 def send(out, message: Any) -> None:
     """One message to ``out``: its pickle's length (8 bytes, little-endian), then the pickle."""
-    data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
-    out.write(len(data).to_bytes(8, "little") + data)
+    out.write(_framed(message))
     out.flush()
+
+
+class SendBehind:
+    """Messages to ``out`` (as :func:`send` frames them) written by a thread, in order, so the
+    worker goes on computing while the parent is not reading yet: a pipe holds 64 KB, and a
+    worker whose parent reads its first message only later would wait on the write of it.
+    :meth:`close` waits until all are written and raises what the writing raised
+    (BrokenPipeError: the parent is done)."""
+
+    def __init__(self, out):
+        self._out = out
+        self._queue: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._write, name="send-behind", daemon=True)
+        self._thread.start()
+
+    def send(self, message: Any) -> None:
+        if self._error is not None:
+            raise self._error
+        self._queue.put(_framed(message))
+
+    def _write(self) -> None:
+        while (data := self._queue.get()) is not None:
+            try:
+                self._out.write(data)
+                self._out.flush()
+            except BaseException as err:  # noqa: BLE001 - handed to the computing thread
+                self._error = err
+                return
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
 
 
 def _read_exact(fd: int, n: int, timeout_s: float) -> bytes:

@@ -218,10 +218,11 @@ def test_parts_joined_are_the_whole_stream() -> None:
     _same_stream(whole, concat_streams(parts))
 
 
-@pytest.mark.parametrize("worker", ["runs", "killed"])
+@pytest.mark.parametrize("worker", ["runs", "killed", "killed_after_a_part"])
 def test_a_run_on_a_stream_computed_ahead_is_the_same_run(worker, monkeypatch) -> None:
-    # With the later part of the stream from a worker process (or, when it dies, computed by the
-    # run itself) the run's every number is the run's with the whole stream made first.
+    # With the later parts of the stream from a worker process (or, when it dies at the start or
+    # after its first part, computed by the run itself) the run's every number is the run's with
+    # the whole stream made first.
     import os
     import signal
 
@@ -234,17 +235,29 @@ def test_a_run_on_a_stream_computed_ahead_is_the_same_run(worker, monkeypatch) -
     alone = run_fgo(log, make_gate("raim"), FgoConfig())
     monkeypatch.setenv(PREFETCH_ENV, "1")
     monkeypatch.setattr(epochs.ahead, "MIN_EPOCHS", 100)  # 301 epochs here
-    made = []
-    start = epochs.ahead.StreamAhead.__init__
+    splits = []
+    start, extend = epochs.ahead.StreamAhead.__init__, epochs.ahead.StreamAhead.extend
 
     def start_and_watch(self, *args, **kwargs):
         start(self, *args, **kwargs)
-        made.append(self)
+        splits.append(self.split)
         if worker == "killed":
             os.kill(self._worker.proc.pid, signal.SIGKILL)
+
+    def extend_and_watch(self):
+        stream = extend(self)
+        splits.append(self.split)
+        if worker == "killed_after_a_part" and len(splits) == 2:
+            os.kill(self._worker.proc.pid, signal.SIGKILL)
+        return stream
     monkeypatch.setattr(epochs.ahead.StreamAhead, "__init__", start_and_watch)
+    monkeypatch.setattr(epochs.ahead.StreamAhead, "extend", extend_and_watch)
     ahead = run_fgo(log, make_gate("raim"), FgoConfig())
-    assert len(made) == 1 and made[0].split < log.obs.n_epochs
+    bounds = list(epochs.ahead.part_bounds(log.obs.n_epochs))
+    assert len(bounds) == 4  # a head and three parts
+    # the parts the run went through: the worker's, or the rest computed here after it died
+    expected = {"runs": bounds, "killed": [bounds[0], bounds[-1]], "killed_after_a_part": [*bounds[:2], bounds[-1]]}
+    assert splits == expected[worker]
     for name in ("p_ecef_m", "keep", "p_online_ecef_m", "el_rad", "pr_sigma_m", "residual_m", "obs_row"):
         np.testing.assert_array_equal(getattr(ahead, name), getattr(alone, name), err_msg=name)
 
