@@ -39,7 +39,7 @@ from fgo.engines import EpochState
 from gnss_io.corrections import geometric_range_m
 from gnss_io.types import SPEED_OF_LIGHT_MPS
 
-__all__ = ["KeyAnchor", "CarriedRows", "CarryBucket", "MergedPseudoranges", "MergedDopplers", "carry_state",
+__all__ = ["KeyAnchor", "CarriedRows", "CarryBucket", "MergedPseudoranges", "MergedDopplers", "carry_state", "carry_states",
            "carried_lever_m", "carried_rows", "AUTO_KEY_INTERVAL_S", "SETTLE_S", "declares_lever_arm",
            "resolve_key_interval"]
 
@@ -161,11 +161,11 @@ class CarryBucket:
         epochs = self.epochs
         if len(epochs) == 1 and epochs[0].is_anchor:
             return _single(epochs[0])
-        pr_groups = _groups(np.concatenate([e.pr_key for e in epochs]))
+        pr_groups = _groups_of([e.pr_key for e in epochs])
         # Every row with its Doppler (the common case) names the same signals in the same order:
         # grouped once
         same = all(e.d_key is e.pr_key for e in epochs)
-        d_groups = pr_groups if same else _groups(np.concatenate([e.d_key for e in epochs]))
+        d_groups = pr_groups if same else _groups_of([e.d_key for e in epochs])
         return (_merge_pseudoranges(epochs, pr_groups),
                 _merge_dopplers(epochs, d_groups, self.anchor.state, np.asarray(R_ecef_nav),
                                 np.asarray(lever_body_m)))
@@ -175,6 +175,18 @@ def _single(e: CarriedRows) -> tuple[MergedPseudoranges, MergedDopplers]:
     return (MergedPseudoranges(e.pr_clock_system, e.pr_m, e.pr_sigma_m, e.pr_sat_p_ecef_m, e.lever_body_m),
             MergedDopplers(e.doppler_hz, e.wavelength_m, e.d_sat_p_ecef_m, e.d_sat_v_ecef_mps, e.d_sat_clk_drift_sps,
                            e.d_sigma_mps, e.antenna_ecef_m, e.omega_body_radps))
+
+
+def _groups_of(keys: list[NDArray[np.str_]]) -> tuple[NDArray[np.int64], NDArray[np.int64], int]:
+    """:func:`_groups` of the epochs' rows one after the other. When every epoch names the same
+    signals in the same order (the common case: the same satellites tracked over a key
+    interval) they are the rows' positions in the epoch, without the sort."""
+    first = keys[0]
+    n = first.shape[0]
+    if all(k is first or (k.shape[0] == n and np.array_equal(k, first)) for k in keys[1:]) \
+            and np.unique(first).shape[0] == n:
+        return np.tile(np.arange(n, dtype=np.int64), len(keys)), np.arange(n, dtype=np.int64), n
+    return _groups(np.concatenate(keys))
 
 
 def _groups(keys: NDArray[np.str_]) -> tuple[NDArray[np.int64], NDArray[np.int64], int]:
@@ -301,25 +313,49 @@ def carry_state(key_estimate: EpochState, anchor: EpochState, pred: EpochState,
     that is not an IMU), the relation the factors assumed: pose = T_K · (T_A⁻¹ · T_pred) with its
     position moved by (v_K − v_A)·Δt, velocity = v_pred + (v_K − v_A). Clocks = clk_K + (clk_pred
     − clk_A), the key state's drift and IMU bias."""
-    dt = pred.t_gps_s - anchor.t_gps_s
-    v_a, v_k, v = (np.asarray(x.v_nav_mps, dtype=np.float64) for x in (anchor, key_estimate, pred))
+    return carry_states(key_estimate, [(anchor, pred)], gravity_nav_mps2)[0]
+
+
+def carry_states(key_estimate: EpochState, carried: list[tuple[EpochState, EpochState]],
+                 gravity_nav_mps2: FloatArray | None = None) -> list[EpochState]:
+    """:func:`carry_state` of each (anchor, prediction) of ``carried`` onto one key estimate:
+    what depends only on the key estimate and the anchor is computed once per anchor."""
+    v_k = np.asarray(key_estimate.v_nav_mps, dtype=np.float64)
+    out = []
     if gravity_nav_mps2 is None:
-        pose = key_estimate.pose.compose(anchor.pose.between(pred.pose))
-        pose = gtsam.Pose3(pose.rotation(), pose.translation() + (v_k - v_a) * dt)
-        v_out = v + (v_k - v_a)
-    else:
-        g = np.asarray(gravity_nav_mps2, dtype=np.float64)
+        for anchor, pred in carried:
+            dt = pred.t_gps_s - anchor.t_gps_s
+            v_a = np.asarray(anchor.v_nav_mps, dtype=np.float64)
+            v = np.asarray(pred.v_nav_mps, dtype=np.float64)
+            pose = key_estimate.pose.compose(anchor.pose.between(pred.pose))
+            pose = gtsam.Pose3(pose.rotation(), pose.translation() + (v_k - v_a) * dt)
+            out.append(EpochState(t_gps_s=pred.t_gps_s, pose=pose, v_nav_mps=v + (v_k - v_a), bias=key_estimate.bias,
+                                  clk_s=key_estimate.clk_s + (pred.clk_s - anchor.clk_s),
+                                  drift_sps=key_estimate.drift_sps))
+        return out
+    g = np.asarray(gravity_nav_mps2, dtype=np.float64)
+    R_k = key_estimate.pose.rotation()
+    Rk = R_k.matrix()
+    t_k = key_estimate.pose.translation()
+    last = None
+    for anchor, pred in carried:
+        if anchor is not last:
+            last = anchor
+            v_a = np.asarray(anchor.v_nav_mps, dtype=np.float64)
+            R_a = anchor.pose.rotation()
+            Ra_T = R_a.matrix().T
+            t_a = anchor.pose.translation()
+        dt = pred.t_gps_s - anchor.t_gps_s
+        v = np.asarray(pred.v_nav_mps, dtype=np.float64)
         half_g_dt2, g_dt = 0.5 * g * dt * dt, g * dt
-        R_a, R_k = anchor.pose.rotation(), key_estimate.pose.rotation()
-        Ra_T = R_a.matrix().T
-        dp = Ra_T @ (pred.pose.translation() - anchor.pose.translation() - v_a * dt - half_g_dt2)
+        dp = Ra_T @ (pred.pose.translation() - t_a - v_a * dt - half_g_dt2)
         dvel = Ra_T @ (v - v_a - g_dt)
-        Rk = R_k.matrix()
-        p = key_estimate.pose.translation() + v_k * dt + half_g_dt2 + Rk @ dp
+        p = t_k + v_k * dt + half_g_dt2 + Rk @ dp
         pose = gtsam.Pose3(R_k.compose(R_a.between(pred.pose.rotation())), p)
-        v_out = v_k + g_dt + Rk @ dvel
-    return EpochState(t_gps_s=pred.t_gps_s, pose=pose, v_nav_mps=v_out, bias=key_estimate.bias,
-                      clk_s=key_estimate.clk_s + (pred.clk_s - anchor.clk_s), drift_sps=key_estimate.drift_sps)
+        out.append(EpochState(t_gps_s=pred.t_gps_s, pose=pose, v_nav_mps=v_k + g_dt + Rk @ dvel, bias=key_estimate.bias,
+                              clk_s=key_estimate.clk_s + (pred.clk_s - anchor.clk_s),
+                              drift_sps=key_estimate.drift_sps))
+    return out
 
 
 def carried_rows(anchor: EpochState, pred: EpochState, obs, *, clock_index: NDArray[np.int64] | None,

@@ -316,7 +316,7 @@ def _run(log: GnssLog, gate: ObservationGate, config: FgoConfig, stream: EpochSt
             predicted = est.predicted_state(pred_state)
             if sol.solved[i]:
                 d_nav = est.frame.to_nav(predicted.p_ecef_m) - est.frame.to_nav(sol.p_ecef_m[i])
-                d_h = float(np.linalg.norm(d_nav[:2]))
+                d_h = math.hypot(d_nav[0], d_nav[1])
                 far_since = (far_since if far_since is not None else t) if d_h > config.divergence_restart_m else None
                 if far_since is not None and t - far_since >= config.divergence_restart_s:
                     logger.warning("the smoother stayed > %.0f m from the single-point fixes for %.0f s; restarting "
@@ -372,7 +372,8 @@ def _run(log: GnssLog, gate: ObservationGate, config: FgoConfig, stream: EpochSt
         epoch_obs = _epoch_observations(ge, keep, mask, sigma_used[sl], stream, sl, sol, i, config, as_streamed)
         epoch_obs = epoch_obs.finite()
         n_factors[i] = epoch_obs.pr_corrected_m.shape[0] + (epoch_obs.doppler_hz.shape[0] if config.use_doppler else 0)
-        v_i, v_sigma = _start_velocity(sol, v_fd, v_fd_sigma, i)
+        if not est.started:  # the velocity a start needs (a running smoother is not stopped by a step)
+            v_i, v_sigma = _start_velocity(sol, v_fd, v_fd_sigma, i)
         if est.started:
             est.step(pred_state, epoch_obs)
             k_of_epoch[i] = est.last_k

@@ -31,7 +31,7 @@ import pymap3d
 from numpy.typing import NDArray
 
 from epochs.types import PredictedState, PredictionSource
-from fgo.carry import SETTLE_S, CarryBucket, KeyAnchor, carried_rows, carry_state, resolve_key_interval
+from fgo.carry import SETTLE_S, CarryBucket, KeyAnchor, carried_rows, carry_state, carry_states, resolve_key_interval
 from fgo.config import FgoConfig, SolverKind
 from fgo.engines import EpochState, FixedLagEngine, IflEngine, SmootherFailure
 from fgo.factors import (
@@ -651,8 +651,11 @@ class FgoEstimator:
     def _carried_estimates(self, est: EpochState, carried) -> list[tuple[int, EpochState]]:
         """The estimates of epochs carried onto a key state with estimate ``est``: the IMU's
         motion from it (:func:`fgo.carry.carry_state`)."""
-        g = self._imu_params.n_gravity if carried else None
-        return [(kc, carry_state(est, anchor, pred, g)) for kc, anchor, pred in carried]
+        if not carried:
+            return []
+        g = self._imu_params.n_gravity if self.imu is not None else None
+        states = carry_states(est, [(anchor, pred) for _kc, anchor, pred in carried], g)
+        return [(kc, st) for (kc, _a, _p), st in zip(carried, states)]
 
     def _step(self, pred: EpochState, obs: EpochObservations) -> EpochState:
         cfg = self.config

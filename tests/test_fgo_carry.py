@@ -218,3 +218,23 @@ def test_updates_end_at_a_key_states_last_epoch(monkeypatch):
     carried_keys = [k for k, n in emits.items() if n > 1]
     # the last key state may be cut by the end of the log; every other one is emitted once
     assert len(carried_keys) <= 1, f"{len(carried_keys)} key states got their rows in two parts"
+
+
+def test_signal_groups_without_the_sort_are_the_sorted_ones():
+    # The shortcut for epochs naming the same signals in the same order gives the groups the
+    # sort gives; a satellite lost, gained, reordered or named twice in an epoch takes the sort.
+    from fgo.carry import _groups, _groups_of
+
+    base = np.array(["G01", "E11", "R07", "C20", "G05"])
+    cases = {
+        "same": [base, base.copy(), base.copy()],
+        "lost": [base, base[:-1], base.copy()],
+        "gained": [base, np.append(base, "J02"), base.copy()],
+        "reordered": [base, base[::-1].copy(), base.copy()],
+        "twice": [np.append(base, "G01"), np.append(base, "G01")],
+    }
+    for name, keys in cases.items():
+        got, want = _groups_of(keys), _groups(np.concatenate(keys))
+        np.testing.assert_array_equal(got[0], want[0], err_msg=name)
+        np.testing.assert_array_equal(got[1], want[1], err_msg=name)
+        assert got[2] == want[2], name
