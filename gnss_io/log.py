@@ -548,8 +548,8 @@ def _labels_from_msgs(msgs: list) -> NlosLabels | None:
                          f"{', '.join(repr(s.value) for s in LabelSource)})") from None
     return NlosLabels(
         t_gps_s=t,
-        sat_id=np.array(list(itertools.chain.from_iterable(m.sat_id for m in msgs)), dtype="<U3"),
-        signal=np.array(list(itertools.chain.from_iterable(m.signal for m in msgs)), dtype="<U3"),
+        sat_id=np.fromiter(itertools.chain.from_iterable(m.sat_id for m in msgs), dtype="<U3"),
+        signal=np.fromiter(itertools.chain.from_iterable(m.signal for m in msgs), dtype="<U3"),
         nlos=np.fromiter(itertools.chain.from_iterable(m.nlos for m in msgs), dtype=np.int8),
         pr_error_m=np.fromiter(itertools.chain.from_iterable(m.pr_error_m for m in msgs), dtype=np.float64),
         source=source,
