@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 from fgo.engines import EpochState
 from gnss_io.corrections import geometric_range_m
 from gnss_io.types import SPEED_OF_LIGHT_MPS
+from gnss_io.vec3 import dot3
 
 __all__ = ["KeyAnchor", "CarriedRows", "CarryBucket", "MergedPseudoranges", "MergedDopplers", "carry_state", "carry_states",
            "carried_lever_m", "carried_rows", "AUTO_KEY_INTERVAL_S", "SETTLE_S", "declares_lever_arm",
@@ -255,7 +256,7 @@ def _merge_pseudoranges(epochs: list[CarriedRows], groups) -> MergedPseudoranges
 def _range_rate_mps(ant: FloatArray, ant_v: FloatArray, sat: FloatArray, sat_v: FloatArray) -> FloatArray:
     """Geometric range rate e·(v_sat − v_ant), e the unit line of sight antenna → satellite (m/s)."""
     los = sat - ant
-    return np.sum(los * (sat_v - ant_v), axis=1) / np.sqrt(np.sum(los * los, axis=1))
+    return dot3(los, sat_v - ant_v) / np.sqrt(dot3(los, los))
 
 
 def _merge_dopplers(epochs: list[CarriedRows], groups, anchor: EpochState, R_ecef_nav: FloatArray,

@@ -24,6 +24,7 @@ import pymap3d
 from numpy.typing import ArrayLike, NDArray
 
 from gnss_io.types import SECONDS_PER_WEEK, SPEED_OF_LIGHT_MPS, KlobucharParams
+from gnss_io.vec3 import norm3
 
 __all__ = [
     "OMEGA_E_WGS84_RADPS",
@@ -101,7 +102,7 @@ def geometric_range_m(*, rx_ecef_m: ArrayLike, sat_ecef_m: ArrayLike) -> FloatAr
     """Range |p_sat − p_rx| + Sagnac term, m, shape (N,); inputs (N, 3), or (3,) for the receiver."""
     s = np.asarray(sat_ecef_m, dtype=np.float64)
     r = np.asarray(rx_ecef_m, dtype=np.float64)
-    return np.linalg.norm(s - r, axis=-1) + sagnac_m(rx_ecef_m=r, sat_ecef_m=s)
+    return norm3(s - r) + sagnac_m(rx_ecef_m=r, sat_ecef_m=s)
 
 
 def klobuchar_delay_m(

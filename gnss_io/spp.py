@@ -33,6 +33,7 @@ from plumbing.errors import InputError
 from gnss_io.orbits import SatelliteSource, SatelliteStates
 from gnss_io.signals import applies_broadcast_group_delay, primary_signal_mask
 from gnss_io.types import SPEED_OF_LIGHT_MPS, KlobucharParams, ObservationTable
+from gnss_io.vec3 import norm3
 
 __all__ = ["SppConfig", "SppLayout", "SppSolution", "solve_spp", "spp_layout", "atmosphere_delays_m"]
 
@@ -292,7 +293,7 @@ def _range_model(p_rx: NDArray, p_sat: NDArray, onehot: NDArray, clk_m: NDArray,
     """Unit lines of sight receiver -> satellite (E, S, 3) and predicted pseudoranges (E, S), m,
     of receivers ``p_rx`` (E, 3) with clocks ``clk_m`` (E, n_sys) (ECEF, padded layout)."""
     diff = p_sat - p_rx[:, None, :]
-    rng = np.linalg.norm(diff, axis=2)
+    rng = norm3(diff)
     los = diff / np.where(rng > 0, rng, 1.0)[..., None]
     pred = (rng + sagnac_m(rx_ecef_m=p_rx[:, None, :], sat_ecef_m=p_sat)
             + np.einsum("esj,ej->es", onehot, clk_m) + iono_m + tropo_m)
@@ -447,7 +448,7 @@ def _solve_velocity(obs, sat, used, p_rx, ep, col, n_ep, s_max, sigma_pad):
     use[ep[ok], col[ok]] = True
     p = np.where(np.isfinite(p_rx), p_rx, 0.0)
     diff = p_sat - p[:, None, :]
-    rng = np.linalg.norm(diff, axis=2)
+    rng = norm3(diff)
     los = diff / np.where(rng > 0, rng, 1.0)[..., None]
     # Sagnac rate: the time derivative of the range's Sagnac term ω/c·(x_s·y_r − y_s·x_r) for
     # the satellite's motion, as GTSAM's DopplerFactorArm and the simulator model it (RTKLIB's
