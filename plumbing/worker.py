@@ -144,7 +144,9 @@ class WorkerProcess:
             env = dict(os.environ)
             root = str(Path(__file__).resolve().parents[1])  # this very checkout's code in the worker
             env["PYTHONPATH"] = os.pathsep.join([root, env["PYTHONPATH"]]) if env.get("PYTHONPATH") else root
-            self.proc = subprocess.Popen([sys.executable, "-m", module, self.job_path], stdin=subprocess.DEVNULL,
+            # -P: `python -m` would put the working directory first on the path, and a folder
+            # holding another checkout would then run its code with this one's job
+            self.proc = subprocess.Popen([sys.executable, "-P", "-m", module, self.job_path], stdin=subprocess.DEVNULL,
                                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, bufsize=0)
         except OSError:
             with contextlib.suppress(OSError):

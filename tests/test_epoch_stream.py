@@ -284,3 +284,30 @@ def test_a_stream_ahead_whose_first_part_has_no_candidate(monkeypatch) -> None:
     no_orbits = replace(log, ephemerides=tuple(e for e in log.ephemerides if e.sat_id.startswith("S")))
     with pytest.raises(InputError, match="satellite orbits|usable ephemeris"):
         run_fgo(no_orbits, make_gate("passthrough"), FgoConfig())
+
+
+def test_a_stream_worker_runs_this_checkouts_code_from_any_folder(tmp_path, monkeypatch, caplog) -> None:
+    # `python -m` puts the working directory first on the path: run from a folder holding an
+    # older checkout, the worker must still run this one's code (else it dies on this job and
+    # the run computes the rest itself, with a warning).
+    import logging
+
+    import epochs.ahead
+    from gnss_io.precise import orbit_source
+    from gnss_io.spp import SppConfig
+    from epochs.stream import epoch_stream_part
+
+    other = tmp_path / "epochs"
+    other.mkdir()
+    (other / "__init__.py").write_text("")
+    (other / "ahead.py").write_text("raise SystemExit('an older checkout')\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("FGO_GATE_PREFETCH", "1")
+    log = simulate(SimConfig(preset="urban", duration_s=20.0, seed=2, rate_hz=5.0)).log
+    config = StreamConfig()
+    with caplog.at_level(logging.WARNING, logger="epochs.ahead"):
+        ahead = epochs.ahead.StreamAhead(log, config)
+        whole = ahead.whole()
+    assert not [r for r in caplog.records if "worker stopped" in r.getMessage()]
+    spp = SppConfig(elevation_mask_deg=config.elevation_mask_deg)
+    _same_stream(epoch_stream_part(log, config, 0, log.obs.n_epochs, spp_config=spp, source=orbit_source(log)), whole)
