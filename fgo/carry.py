@@ -185,7 +185,7 @@ def _groups_of(keys: list[NDArray[np.str_]]) -> tuple[NDArray[np.int64], NDArray
     first = keys[0]
     n = first.shape[0]
     if all(k is first or (k.shape[0] == n and np.array_equal(k, first)) for k in keys[1:]) \
-            and np.unique(first).shape[0] == n:
+            and len(set(first.tolist())) == n:  # (np.unique would import numpy.ma on first use: 16 ms)
         return np.tile(np.arange(n, dtype=np.int64), len(keys)), np.arange(n, dtype=np.int64), n
     return _groups(np.concatenate(keys))
 
