@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 from fgo.engines import EpochState
 from gnss_io.corrections import geometric_range_m
 from gnss_io.types import SPEED_OF_LIGHT_MPS
-from gnss_io.vec3 import dot3
+from gnss_io.vec3 import cross3, cross_rows, dot3
 
 __all__ = ["KeyAnchor", "CarriedRows", "CarryBucket", "MergedPseudoranges", "MergedDopplers", "carry_state", "carry_states",
            "carried_lever_m", "carried_rows", "AUTO_KEY_INTERVAL_S", "SETTLE_S", "declares_lever_arm",
@@ -184,7 +184,7 @@ def _groups_of(keys: list[NDArray[np.str_]]) -> tuple[NDArray[np.int64], NDArray
     interval) they are the rows' positions in the epoch, without the sort."""
     first = keys[0]
     n = first.shape[0]
-    if all(k is first or (k.shape[0] == n and np.array_equal(k, first)) for k in keys[1:]) \
+    if all(k is first or np.array_equal(k, first) for k in keys[1:]) \
             and len(set(first.tolist())) == n:  # (np.unique would import numpy.ma on first use: 16 ms)
         return np.tile(np.arange(n, dtype=np.int64), len(keys)), np.arange(n, dtype=np.int64), n
     return _groups(np.concatenate(keys))
@@ -283,22 +283,10 @@ def _merge_dopplers(epochs: list[CarriedRows], groups, anchor: EpochState, R_ece
     # The merged factor's antenna velocity at the key state's linearisation value A: its
     # velocity plus the lever's rotation at the mean body rate (navigation frame -> ECEF).
     R_a = anchor.pose.rotation().matrix()
-    ant_v_bar = (np.asarray(anchor.v_nav_mps)[None, :] + _cross_rows(omega_bar, lever_body_m) @ R_a.T) @ R_ecef_nav.T
+    ant_v_bar = (np.asarray(anchor.v_nav_mps)[None, :] + cross_rows(omega_bar, lever_body_m) @ R_a.T) @ R_ecef_nav.T
     lam_g = lam[mean.first]
     dop_bar = dop_rr - _range_rate_mps(ant_bar, ant_v_bar, sat_bar, sat_v_bar) / lam_g
     return MergedDopplers(dop_bar, lam_g, sat_bar, sat_v_bar, drift_bar, 1.0 / np.sqrt(mean.W), ant_bar, omega_bar)
-
-
-def _cross_rows(a: FloatArray, b: FloatArray) -> FloatArray:
-    """a × b for rows a (n, 3) and one vector b (3,): np.cross's products and differences,
-    without its ~60 us of axis handling."""
-    b0, b1, b2 = b.tolist()
-    out = np.empty_like(a)
-    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-    np.subtract(a1 * b2, a2 * b1, out=out[:, 0])
-    np.subtract(a2 * b0, a0 * b2, out=out[:, 1])
-    np.subtract(a0 * b1, a1 * b0, out=out[:, 2])
-    return out
 
 
 def carry_state(key_estimate: EpochState, anchor: EpochState, pred: EpochState,
@@ -395,7 +383,7 @@ def carried_rows(anchor: EpochState, pred: EpochState, obs, *, clock_index: NDAr
     v_ant = np.zeros(3)
     if q:
         R = pred.pose.rotation().matrix()
-        v_ant = R_ecef_nav @ (np.asarray(pred.v_nav_mps) + R @ _cross3(omega_body_radps, lever_body_m))
+        v_ant = R_ecef_nav @ (np.asarray(pred.v_nav_mps) + R @ cross3(omega_body_radps, lever_body_m))
     return CarriedRows(
         pr_key=obs.sat_id, pr_clock_system=obs.clock_system, pr_m=pr, pr_sigma_m=obs.pr_sigma_m,
         pr_sat_p_ecef_m=sat_pr, pr_antenna_ecef_m=ant_pr,
@@ -415,10 +403,3 @@ def carried_lever_m(anchor: EpochState, pred: EpochState, lever_body_m: FloatArr
     p_ant = np.asarray(pred.pose.translation()) + pred.pose.rotation().matrix() @ lever_body_m
     d = p_ant - np.asarray(anchor.pose.translation())
     return R_a.T @ (d if u_nav_m is None else d - u_nav_m)
-
-
-def _cross3(a: FloatArray, b: FloatArray) -> FloatArray:
-    """a × b for two 3-vectors (np.cross costs ~20 µs of argument handling per call)."""
-    a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from gnss_io.vec3 import dot3, norm3
+from gnss_io.vec3 import cross3, cross_rows, dot3, norm3
 
 
 def _vectors(shape, seed):
@@ -27,3 +27,10 @@ def test_dot3_is_numpys_sum_of_products_bit_for_bit():
     a, b = _vectors((1000, 3), 2), _vectors((1000, 3), 3)
     np.testing.assert_array_equal(dot3(a, b), np.sum(a * b, axis=1))
     np.testing.assert_array_equal(dot3(a, b[0]), np.sum(a * b[0], axis=1))  # one vector against rows
+
+
+@np.errstate(invalid="ignore")
+def test_cross_products_are_numpys_bit_for_bit():
+    a, b = _vectors((1000, 3), 4), _vectors((1000, 3), 5)
+    np.testing.assert_array_equal(cross_rows(a, b[7]), np.cross(a, b[7]))
+    np.testing.assert_array_equal(cross3(a[9], b[7]), np.cross(a[9], b[7]))
