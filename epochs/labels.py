@@ -44,6 +44,7 @@ def align_labels(t_gps_s: NDArray, sat_id: NDArray, signal: NDArray, labels: Nlo
     sig = np.asarray(signal).astype("<U4")
     lab_sat = labels.sat_id[near].astype("<U4")
     lab_sig = labels.signal[near].astype("<U4")
+    # the time offset and span from all labels, as before the cut: the same keys, the same bits
     t0 = float(min(t.min(), lab_t_all.min()))
     span = float(max(t.max(), lab_t_all.max()) - t0) + 100.0 * max(tolerance_s, 1.0)
     for specific in (False, True):  # "any signal" labels first, so signal-specific ones win
